@@ -1,0 +1,108 @@
+"""The ``jaxquad`` command line. Thin: parse, validate, call one library function."""
+
+from __future__ import annotations
+
+import json
+import math
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from jaxquad.controllers import CONTROLLER_NAMES
+from jaxquad.scenario import SCENARIOS
+
+app = typer.Typer(
+    help="JAX-vectorised robustness studies for quadrotor attitude control (DO-AFMPC and baselines).",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+ControllerName = Enum("ControllerName", {n.replace("-", "_"): n for n in CONTROLLER_NAMES}, type=str)
+ScenarioName = Enum("ScenarioName", {n.replace("-", "_"): n for n in SCENARIOS}, type=str)
+
+
+class LimitsName(str, Enum):
+    paper = "paper"
+    motor_x = "motor-x"
+    motor_plus = "motor-plus"
+
+
+class Precision(str, Enum):
+    float64 = "float64"
+    float32 = "float32"
+
+
+PLOT_FORMATS = ("png", "pdf", "svg")
+
+
+@app.callback()
+def _root() -> None:
+    """Run `jaxquad COMMAND --help` for each command's options."""
+
+
+def _bad(param: str, message: str) -> typer.BadParameter:
+    return typer.BadParameter(message, param_hint=param)
+
+
+@app.command()
+def simulate(
+    controller: Annotated[ControllerName, typer.Option(help="Controller under test.")] = "do-afmpc",
+    scenario: Annotated[ScenarioName, typer.Option(help="tracking: Section 6.1 references; "
+                                                   "hover-disturbance: Section 6.2.")] = "tracking",
+    inertia_scale: Annotated[float, typer.Option(
+        help="Scale of the plant's true inertias (the controller keeps the nominal model).")] = 1.0,
+    disturbance: Annotated[float | None, typer.Option(
+        help="Torque disturbance amplitude, N m (0.0318 Hz sine on all axes). "
+             "Default: 0 for tracking, 0.1 for hover-disturbance.")] = None,
+    steps: Annotated[int, typer.Option(help="Number of control samples (dt = 0.2 s).")] = 150,
+    limits: Annotated[LimitsName, typer.Option(
+        help="Input limits: Section 6's numbers, or derived from the rotor speeds (X or plus frame).")] = "paper",
+    precision: Annotated[Precision, typer.Option(help="Floating-point precision.")] = "float64",
+    as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as one JSON object.")] = False,
+    plot: Annotated[Path | None, typer.Option(
+        help="Write a figure of angles vs references and inputs vs limits (.png, .pdf or .svg).")] = None,
+) -> None:
+    """Simulate one closed loop with the paper's defaults and print its metrics."""
+    if not (math.isfinite(inertia_scale) and inertia_scale > 0):
+        raise _bad("--inertia-scale", f"must be a finite number > 0, got {inertia_scale}")
+    if disturbance is not None and not math.isfinite(disturbance):
+        raise _bad("--disturbance", f"must be a finite amplitude in N m, got {disturbance}")
+    if not 1 <= steps <= 100_000:
+        raise _bad("--steps", f"must be an integer in 1..100000, got {steps}")
+    if plot is not None:
+        fmt = plot.suffix.lstrip(".").lower()
+        if fmt not in PLOT_FORMATS:
+            raise _bad("--plot", f"file must end in one of .{', .'.join(PLOT_FORMATS)}; got {str(plot)!r}")
+        if not plot.parent.is_dir():
+            raise _bad("--plot", f"folder {str(plot.parent)!r} does not exist")
+
+    from jaxquad.runner import run_single
+
+    result = run_single(
+        controller=ControllerName(controller).value,
+        scenario=ScenarioName(scenario).value,
+        inertia_scale=inertia_scale,
+        disturbance=disturbance,
+        steps=steps,
+        limits=LimitsName(limits).value,
+        precision=Precision(precision).value,
+    )
+    if plot is not None:
+        from jaxquad.plots import save_figure_atomically, trajectory_figure
+
+        fig = trajectory_figure(result.trajectory, result.limits, title=result.title)
+        save_figure_atomically(fig, plot)
+    if as_json:
+        typer.echo(json.dumps(result.summary))
+    else:
+        typer.echo(result.table())
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

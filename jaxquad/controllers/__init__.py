@@ -1,0 +1,36 @@
+"""Controllers with one interface (see :mod:`jaxquad.controllers.base`).
+
+``REGISTRY`` maps the CLI names to constructors; a new controller is one file
+plus one line here, and every controller test is parametrised over it.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from jaxquad.controllers.base import ControlOutput, Controller
+from jaxquad.controllers.mpc import MPC, MPCState, afmpc, do_afmpc, linear_mpc
+from jaxquad.controllers.pid import PID, PIDState, pid
+
+REGISTRY: dict[str, Callable[..., Controller]] = {
+    "pid": pid,
+    "mpc": linear_mpc,
+    "afmpc": afmpc,
+    "do-afmpc": do_afmpc,
+}
+CONTROLLER_NAMES = tuple(REGISTRY)
+
+
+def make_controller(name: str, **options) -> Controller:
+    """Build a registered controller with the paper's defaults, overridden by ``options``."""
+    if name not in REGISTRY:
+        raise ValueError(f"controller must be one of {', '.join(CONTROLLER_NAMES)}; got {name!r}")
+    controller = REGISTRY[name](**options)
+    controller.validate()
+    return controller
+
+
+__all__ = [
+    "CONTROLLER_NAMES", "REGISTRY", "ControlOutput", "Controller", "MPC", "MPCState", "PID",
+    "PIDState", "afmpc", "do_afmpc", "linear_mpc", "make_controller", "pid",
+]

@@ -1,0 +1,164 @@
+"""Physical parameters of the quadrotor (paper Table 1) and its input limits.
+
+Units: SI throughout. Inertias in kg m^2, torques in N m, rotor speeds in
+rad/s, the torque-rate limit in N m per sample (the paper's ``u(k) - u(k-1)``).
+
+The paper gives two sets of input limits (see ``docs/paper-notes.md``, note 7):
+Section 6's numbers, ``|u| <= [1.182, 1.182, 0.131]`` and ``|du| <= 0.709``,
+are the default; :func:`motor_limits` derives amplitude limits from the rotor
+speed range through the motor mixer instead, for either frame layout.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import jax.numpy as jnp
+from jax import Array
+
+from jaxquad._pytree import pytree_dataclass, replace
+
+Frame = Literal["x", "plus"]
+
+
+def default_dtype():
+    """float64 when ``jax_enable_x64`` is on, else float32."""
+    return jnp.asarray(1.0).dtype
+
+
+@pytree_dataclass
+class QuadParams:
+    """Rigid-body and rotor parameters (paper Table 1).
+
+    Attributes:
+        inertia: (3,) principal inertias [Jxx, Jyy, Jzz], kg m^2. A traced leaf,
+            so a batch may carry one inertia per sample.
+        mass: kg (not used by the attitude loop; kept for completeness).
+        arm_length: m.
+        k_thrust: N / (rad/s)^2.
+        k_drag: N m / (rad/s)^2.
+        omega_min: minimum rotor speed, rad/s.
+        omega_max: maximum rotor speed, rad/s.
+    """
+
+    inertia: Array
+    mass: Array
+    arm_length: Array
+    k_thrust: Array
+    k_drag: Array
+    omega_min: Array
+    omega_max: Array
+
+
+def nominal_params(dtype=None) -> QuadParams:
+    """The paper's Table 1 quadrotor."""
+    dtype = dtype or default_dtype()
+    f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    return QuadParams(
+        inertia=f([0.029, 0.029, 0.055]),
+        mass=f(1.545),
+        arm_length=f(0.255),
+        k_thrust=f(5.84e-6),
+        k_drag=f(1.168e-7),
+        omega_min=f(805.0),
+        omega_max=f(1100.0),
+    )
+
+
+def scale_inertia(params: QuadParams, scale) -> QuadParams:
+    """Scale the inertias by ``scale`` (scalar or (3,)), e.g. a +-10% mismatch."""
+    return replace(params, inertia=params.inertia * jnp.asarray(scale, params.inertia.dtype))
+
+
+@pytree_dataclass
+class InputLimits:
+    """Symmetric limits on the applied torque and on its change per sample.
+
+    Attributes:
+        u_max: (3,) amplitude limit, |u_i| <= u_max_i, N m.
+        du_max: (3,) rate limit, |u_i(k) - u_i(k-1)| <= du_max_i, N m per sample.
+    """
+
+    u_max: Array
+    du_max: Array
+
+
+def paper_limits(dtype=None) -> InputLimits:
+    """Section 6's limits, the default (note 7)."""
+    dtype = dtype or default_dtype()
+    return InputLimits(
+        u_max=jnp.asarray([1.182, 1.182, 0.131], dtype),
+        du_max=jnp.asarray([0.709, 0.709, 0.709], dtype),
+    )
+
+
+def mixer_matrix(params: QuadParams, frame: Frame = "x") -> Array:
+    """Map from squared rotor speeds (4,) to body torques (3,).
+
+    ``"plus"`` is the matrix printed in Section 2 (arms along the body axes).
+    ``"x"`` puts the arms at 45 degrees to the body axes, each contributing
+    ``l / sqrt(2)`` to both roll and pitch; it is the layout under which
+    Section 6's roll/pitch limit 1.182 N m follows from Table 1.
+
+    Returns:
+        (3, 4) matrix M with u = M @ omega**2.
+    """
+    kt_l = params.k_thrust * params.arm_length
+    kd = params.k_drag
+    zero = jnp.zeros_like(kt_l)
+    if frame == "plus":
+        rows = [
+            [zero, kt_l, zero, -kt_l],
+            [-kt_l, zero, kt_l, zero],
+            [kd, -kd, kd, -kd],
+        ]
+    elif frame == "x":
+        c = kt_l / jnp.sqrt(jnp.asarray(2.0, kt_l.dtype))
+        # Rotors 1..4 at 45, 135, 225, 315 degrees, spinning alternately.
+        rows = [
+            [-c, -c, c, c],
+            [c, -c, -c, c],
+            [kd, -kd, kd, -kd],
+        ]
+    else:  # validated eagerly: this runs in Python, never under trace
+        raise ValueError(f"frame must be 'x' or 'plus', got {frame!r}")
+    return jnp.stack([jnp.stack(r) for r in rows])
+
+
+def torques_from_rotor_speeds(params: QuadParams, omega: Array, frame: Frame = "x") -> Array:
+    """Body torques (3,) N m produced by rotor speeds ``omega`` (4,) rad/s."""
+    return mixer_matrix(params, frame) @ omega**2
+
+
+def motor_limits(params: QuadParams, frame: Frame = "x", du_max=None) -> InputLimits:
+    """Amplitude limits implied by the rotor-speed range through the mixer.
+
+    Each torque is linear in the squared speeds, each of which ranges over
+    [omega_min^2, omega_max^2], so the largest torque puts every rotor with a
+    positive coefficient at full speed and the rest at minimum. Rows of the
+    mixer sum to zero, which makes the range symmetric.
+
+    Args:
+        params: the quadrotor.
+        frame: ``"x"`` (gives Section 6's 1.1835 / 0.1313 N m) or ``"plus"``
+            (Section 2's formula, 0.837 / 0.1313 N m).
+        du_max: (3,) rate limit; Section 6's 0.709 N m per sample by default.
+    """
+    m = mixer_matrix(params, frame)
+    lo, hi = params.omega_min**2, params.omega_max**2
+    u_max = jnp.sum(jnp.where(m > 0, m * hi, m * lo), axis=1)
+    if du_max is None:
+        du_max = paper_limits(m.dtype).du_max
+    return InputLimits(u_max=u_max, du_max=jnp.asarray(du_max, m.dtype))
+
+
+def saturate(u: Array, u_prev: Array, limits: InputLimits) -> Array:
+    """Project ``u`` onto the inputs allowed after ``u_prev``.
+
+    Both limits are boxes on the first move, so their intersection is a box and
+    clipping is the exact projection. It is non-empty whenever ``u_prev`` obeys
+    the amplitude limit, which holds inductively from ``u_prev = 0``.
+    """
+    lo = jnp.maximum(-limits.u_max, u_prev - limits.du_max)
+    hi = jnp.minimum(limits.u_max, u_prev + limits.du_max)
+    return jnp.clip(u, lo, hi)

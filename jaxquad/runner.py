@@ -1,0 +1,99 @@
+"""One closed loop from named options: what ``jaxquad simulate`` runs.
+
+Host side (it converts results to Python values); the loop itself is the pure
+:func:`jaxquad.simulate.simulate`, jitted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import numpy as np
+
+from jaxquad.controllers import make_controller
+from jaxquad.params import InputLimits, motor_limits, nominal_params, paper_limits, scale_inertia
+from jaxquad.scenario import paper_scenario
+from jaxquad.simulate import Trajectory, plant, simulate
+
+LIMITS = ("paper", "motor-x", "motor-plus")
+AXES = ("roll", "pitch", "yaw")
+
+
+def make_limits(name: str, dtype) -> InputLimits:
+    if name == "paper":
+        return paper_limits(dtype)
+    if name in ("motor-x", "motor-plus"):
+        return motor_limits(nominal_params(dtype), name.removeprefix("motor-"))
+    raise ValueError(f"limits must be one of {', '.join(LIMITS)}; got {name!r}")
+
+
+def _py(v: Any) -> Any:
+    """Array -> JSON-ready Python value, NaN -> None."""
+    a = np.asarray(v)
+    if a.dtype == bool:
+        return a.tolist()
+    if np.issubdtype(a.dtype, np.integer):
+        return a.tolist()
+    out = a.astype(float).tolist()
+    if isinstance(out, list):
+        return [None if not math.isfinite(x) else x for x in out]
+    return None if not math.isfinite(out) else out
+
+
+@dataclasses.dataclass(frozen=True)
+class SingleRun:
+    trajectory: Trajectory
+    limits: InputLimits
+    summary: dict
+    title: str
+
+    def table(self) -> str:
+        s = self.summary
+        lines = [self.title, f"{'metric':<28}{'roll':>12}{'pitch':>12}{'yaw':>12}"]
+        for key in ("rmse_rad", "rmse_steady_rad", "max_abs_error_rad", "time_at_limit_fraction"):
+            vals = ["-" if v is None else f"{v:.5f}" for v in s[key]]
+            lines.append(f"{key:<28}" + "".join(f"{v:>12}" for v in vals))
+        for key in ("settling_time_s", "control_effort", "qp_max_primal_residual",
+                    "qp_nonconverged_fraction", "mean_horizon", "diverged"):
+            lines.append(f"{key:<28}{s[key]!s:>12}")
+        return "\n".join(lines)
+
+
+def run_single(
+    *,
+    controller: str = "do-afmpc",
+    scenario: str = "tracking",
+    inertia_scale: float = 1.0,
+    disturbance: float | None = None,
+    steps: int = 150,
+    limits: str = "paper",
+    precision: str = "float64",
+) -> SingleRun:
+    """Simulate one closed loop; the plant's inertias are scaled, the controller's model is nominal."""
+    jax.config.update("jax_enable_x64", precision == "float64")
+    dtype = np.float64 if precision == "float64" else np.float32
+    lim = make_limits(limits, dtype)
+    ctrl = make_controller(controller, limits=lim, dtype=dtype)
+    scen = paper_scenario(scenario, disturbance_amplitude=disturbance, steps=steps, dtype=dtype)
+    true = scale_inertia(nominal_params(dtype), inertia_scale)
+    result = jax.jit(simulate)(ctrl, scen, plant(true.inertia, dtype=dtype))
+    metrics = {f.name: _py(getattr(result.metrics, f.name)) for f in dataclasses.fields(result.metrics)}
+    metrics["rmse_deg"] = [None if v is None else math.degrees(v) for v in metrics["rmse_rad"]]
+    amp = float(np.max(np.asarray(scen.disturbance.amplitude)))
+    summary = {
+        "controller": controller,
+        "scenario": scenario,
+        "inertia_scale": inertia_scale,
+        "disturbance_amplitude": amp,
+        "steps": steps,
+        "dt": float(scen.dt),
+        "limits": limits,
+        "precision": precision,
+        **metrics,
+    }
+    title = (f"{controller} on {scenario}: inertia x{inertia_scale:g}, disturbance {amp:g} N m, "
+             f"{steps} samples, {limits} limits")
+    return SingleRun(trajectory=result.trajectory, limits=lim, summary=summary, title=title)

@@ -1,0 +1,147 @@
+"""Reference and disturbance signals, and the paper's scenarios (Section 6).
+
+Signals are sums of an offset and a sinusoid per axis, evaluated analytically,
+so a controller can preview the reference ``Np_max`` samples ahead and the
+plant integrator can evaluate the disturbance at every RK4 stage.
+
+The paper's tracking references (note 15), with k the sample index and
+t = k dt (dt = 0.2 s):
+
+    r1 = cos(0.2 k - 0.1),  r2 = sin(0.05 pi k),  r3 = cos(0.2 k - 0.1)  [rad]
+
+are sinusoids in continuous time with angular frequencies 0.2/dt and
+0.05 pi/dt rad/s. The disturbance scenario (note 17) is hover with
+d(t) = 0.1 sin(2 pi 0.0318 t) N m on all three axes.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jaxquad._pytree import pytree_dataclass, static_field
+from jaxquad.params import default_dtype
+
+SCENARIOS = ("tracking", "hover-disturbance")
+PAPER_DT = 0.2
+PAPER_STEPS = 150
+#: Paper 6.2: disturbance amplitude (N m) and frequency (Hz).
+PAPER_DISTURBANCE_AMPLITUDE = 0.1
+PAPER_DISTURBANCE_FREQUENCY_HZ = 0.0318
+
+
+@pytree_dataclass
+class Sinusoid:
+    """s_i(t) = offset_i + amplitude_i sin(omega_i t + phase_i), per axis.
+
+    Attributes:
+        offset: (3,).
+        amplitude: (3,).
+        omega: (3,) angular frequency, rad/s.
+        phase: (3,) rad.
+    """
+
+    offset: Array
+    amplitude: Array
+    omega: Array
+    phase: Array
+
+    def __call__(self, t: Array) -> Array:
+        """Value at time(s) ``t``: shape ``t.shape + (3,)``."""
+        t = jnp.asarray(t, self.offset.dtype)[..., None]
+        return self.offset + self.amplitude * jnp.sin(self.omega * t + self.phase)
+
+
+def constant(value=0.0, dtype=None) -> Sinusoid:
+    dtype = dtype or default_dtype()
+    v = jnp.broadcast_to(jnp.asarray(value, dtype), (3,))
+    z = jnp.zeros(3, dtype)
+    return Sinusoid(offset=v, amplitude=z, omega=z, phase=z)
+
+
+@pytree_dataclass
+class Scenario:
+    """What the closed loop is asked to do.
+
+    Attributes:
+        reference: r(t), rad, for y = [phi, theta, psi].
+        disturbance: d(t), additive body torque, N m.
+        x0: (6,) initial state.
+        dt: sample time, s.
+        steps: static number of control samples N.
+    """
+
+    reference: Sinusoid
+    disturbance: Sinusoid
+    x0: Array
+    dt: Array
+    steps: int = static_field(default=PAPER_STEPS)
+
+
+def paper_reference(dt=PAPER_DT, dtype=None) -> Sinusoid:
+    """Note 15's references as continuous-time sinusoids (rad)."""
+    dtype = dtype or default_dtype()
+    w1, w2 = 0.2 / dt, 0.05 * np.pi / dt
+    return Sinusoid(
+        offset=jnp.zeros(3, dtype),
+        amplitude=jnp.ones(3, dtype),
+        omega=jnp.asarray([w1, w2, w1], dtype),
+        # cos(a) = sin(a + pi/2): r1 = cos(0.2k - 0.1) = sin(w1 t - 0.1 + pi/2).
+        phase=jnp.asarray([np.pi / 2 - 0.1, 0.0, np.pi / 2 - 0.1], dtype),
+    )
+
+
+def sine_disturbance(
+    amplitude=PAPER_DISTURBANCE_AMPLITUDE,
+    frequency_hz=PAPER_DISTURBANCE_FREQUENCY_HZ,
+    phase=0.0,
+    dtype=None,
+) -> Sinusoid:
+    """d(t) = amplitude sin(2 pi f t + phase) on each axis (scalars or (3,))."""
+    dtype = dtype or default_dtype()
+    b = lambda v: jnp.broadcast_to(jnp.asarray(v, dtype), (3,))  # noqa: E731
+    return Sinusoid(
+        offset=jnp.zeros(3, dtype),
+        amplitude=b(amplitude),
+        omega=2 * jnp.pi * b(frequency_hz),
+        phase=b(phase),
+    )
+
+
+def paper_scenario(
+    name: str,
+    *,
+    disturbance_amplitude: float | None = None,
+    steps: int = PAPER_STEPS,
+    dt: float = PAPER_DT,
+    dtype=None,
+) -> Scenario:
+    """One of the paper's scenarios.
+
+    Args:
+        name: ``"tracking"`` (note 15, no disturbance by default) or
+            ``"hover-disturbance"`` (note 17, r = 0, 0.1 N m sine by default).
+        disturbance_amplitude: N m, overrides the scenario's default amplitude
+            (the paper's 0.0318 Hz sine on all three axes).
+        steps: number of samples.
+        dt: sample time, s.
+    """
+    dtype = dtype or default_dtype()
+    if name == "tracking":
+        reference = paper_reference(dt, dtype)
+        amplitude = 0.0 if disturbance_amplitude is None else disturbance_amplitude
+    elif name == "hover-disturbance":
+        reference = constant(0.0, dtype)
+        amplitude = (
+            PAPER_DISTURBANCE_AMPLITUDE if disturbance_amplitude is None else disturbance_amplitude
+        )
+    else:
+        raise ValueError(f"scenario must be one of {', '.join(SCENARIOS)}; got {name!r}")
+    return Scenario(
+        reference=reference,
+        disturbance=sine_disturbance(amplitude, dtype=dtype),
+        x0=jnp.zeros(6, dtype),
+        dt=jnp.asarray(dt, dtype),
+        steps=steps,
+    )

@@ -1,0 +1,152 @@
+"""The closed loop: observe -> control -> plant, as one ``lax.scan``.
+
+Per sample k: the controller reads the state x(k) and the reference preview
+r(k..k+preview) and returns the applied input u(k); the plant is integrated
+over [k dt, (k+1) dt] with RK4 substeps, u held and the disturbance
+evaluated in continuous time.
+
+A run that diverges (a non-finite state, or |phi|, |theta| or |psi| beyond
+``attitude_bound``) stops cleanly: from then on the state is frozen at its
+last finite value, the input is zero, the samples are marked invalid and
+the run is flagged. Nothing non-finite reaches the controller, so one bad
+sample of a batch never poisons the others.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from jaxquad._pytree import pytree_dataclass, static_field
+from jaxquad.controllers.base import Controller
+from jaxquad.dynamics import OUTPUT_INDEX, rk4_step
+from jaxquad.metrics import Metrics, compute_metrics
+from jaxquad.params import default_dtype
+from jaxquad.scenario import Scenario
+
+DEFAULT_ATTITUDE_BOUND = 1.5  # rad (86 deg): the Euler model is singular at 90 deg pitch
+
+
+@pytree_dataclass
+class Plant:
+    """The true plant.
+
+    Attributes:
+        inertia: (3,) true inertias, kg m^2.
+        attitude_bound: |angle| beyond which a run counts as diverged, rad.
+        substeps: static number of RK4 substeps per sample.
+    """
+
+    inertia: Array
+    attitude_bound: Array
+    substeps: int = static_field(default=10)
+
+
+def plant(inertia=(0.029, 0.029, 0.055), *, attitude_bound=DEFAULT_ATTITUDE_BOUND, substeps=10, dtype=None) -> Plant:
+    dtype = dtype or default_dtype()
+    return Plant(
+        inertia=jnp.asarray(inertia, dtype),
+        attitude_bound=jnp.asarray(attitude_bound, dtype),
+        substeps=substeps,
+    )
+
+
+@pytree_dataclass
+class Trajectory:
+    """Per-sample time series of one closed loop (N samples).
+
+    Attributes:
+        t: (N+1,) times, s.
+        x: (N+1, 6) states x(0..N).
+        reference: (N+1, 3) r(0..N), rad.
+        u: (N, 3) applied inputs, N m.
+        u_c: (N, 3) feedback part of the inputs, N m.
+        d: (N, 3) true disturbance at the sample times, N m.
+        d_hat: (N, 3) disturbance estimates, N m.
+        horizon: (N,) prediction horizon used.
+        qp_primal_residual, qp_dual_residual: (N,).
+        qp_iterations: (N,) int.
+        qp_converged: (N,) bool.
+        valid: (N+1,) bool, False from the first diverged sample on.
+    """
+
+    t: Array
+    x: Array
+    reference: Array
+    u: Array
+    u_c: Array
+    d: Array
+    d_hat: Array
+    horizon: Array
+    qp_primal_residual: Array
+    qp_dual_residual: Array
+    qp_iterations: Array
+    qp_converged: Array
+    valid: Array
+
+
+@pytree_dataclass
+class SimResult:
+    trajectory: Trajectory
+    metrics: Metrics
+
+
+def _is_diverged(x: Array, bound: Array) -> Array:
+    angles = x[jnp.array(OUTPUT_INDEX)]
+    return jnp.logical_not(jnp.all(jnp.isfinite(x))) | jnp.any(jnp.abs(angles) > bound)
+
+
+def simulate(controller: Controller, scenario: Scenario, plant: Plant) -> SimResult:
+    """Run one closed loop; jit and vmap it from outside.
+
+    Args:
+        controller: any controller of :mod:`jaxquad.controllers`.
+        scenario: reference, disturbance, x0, dt and the number of samples.
+        plant: the true plant.
+
+    Returns:
+        SimResult with the trajectory and its metrics.
+    """
+    dt = scenario.dt
+    steps = scenario.steps
+    preview_offsets = jnp.arange(controller.preview + 1)
+    x0 = scenario.x0
+
+    def body(carry, k):
+        x, ctrl_state, alive = carry
+        t = k * dt
+        preview = scenario.reference((k + preview_offsets) * dt)
+        ctrl_state_new, out = controller.step(ctrl_state, x, preview)
+        x_next = rk4_step(x, out.u, plant.inertia, t, dt, scenario.disturbance, substeps=plant.substeps)
+        alive_next = alive & ~_is_diverged(x_next, plant.attitude_bound)
+        # Freeze a diverged run at its last good state, with zero input, so no
+        # non-finite value is ever fed back into the controller.
+        x_next = jnp.where(alive_next, x_next, x)
+        out = jax.tree_util.tree_map(lambda v: jnp.where(alive, v, jnp.zeros_like(v)), out)
+        ctrl_state = jax.tree_util.tree_map(
+            lambda new, old: jnp.where(alive_next, new, old), ctrl_state_new, ctrl_state
+        )
+        record = (x_next, out, scenario.disturbance(t), alive_next)
+        return (x_next, ctrl_state, alive_next), record
+
+    alive0 = ~_is_diverged(x0, plant.attitude_bound)
+    carry0 = (x0, controller.init(x0), alive0)
+    _, (xs, outs, ds, alive) = jax.lax.scan(body, carry0, jnp.arange(steps))
+    t = jnp.arange(steps + 1, dtype=dt.dtype) * dt
+    traj = Trajectory(
+        t=t,
+        x=jnp.concatenate([x0[None], xs]),
+        reference=scenario.reference(t),
+        u=outs.u,
+        u_c=outs.u_c,
+        d=ds,
+        d_hat=outs.d_hat,
+        horizon=outs.horizon,
+        qp_primal_residual=outs.qp_primal_residual,
+        qp_dual_residual=outs.qp_dual_residual,
+        qp_iterations=outs.qp_iterations,
+        qp_converged=outs.qp_converged,
+        valid=jnp.concatenate([alive0[None], alive]),
+    )
+    return SimResult(trajectory=traj, metrics=compute_metrics(traj, controller.limits))

@@ -1,0 +1,21 @@
+"""Shared fixtures: float64 on for numerical tests, a PRNG key."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+# Numerical tests compare against scipy / daqp in float64; tests that exercise
+# float32 ask for it explicitly with dtype arguments.
+jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture
+def key():
+    return jax.random.PRNGKey(0)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
