@@ -16,6 +16,7 @@ d(t) = 0.1 sin(2 pi 0.0318 t) N m on all three axes.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -69,14 +70,30 @@ class Scenario:
         disturbance: d(t), additive body torque, N m.
         x0: (6,) initial state.
         dt: sample time, s.
+        noise_std: (6,) standard deviation of white Gaussian sensor noise on
+            the measured state (rad, rad/s); used only when ``noisy``.
+        noise_key: PRNG key of the noise (``jax.random.PRNGKey``); sample k's
+            noise is drawn from ``fold_in(noise_key, k)``, so it depends on the
+            sample's key and k only, never on batching.
         steps: static number of control samples N.
+        noisy: static; False skips the noise generation altogether.
     """
 
     reference: Sinusoid
     disturbance: Sinusoid
     x0: Array
     dt: Array
+    noise_std: Array = None
+    noise_key: Array = None
     steps: int = static_field(default=PAPER_STEPS)
+    noisy: bool = static_field(default=False)
+
+    def measure(self, x: Array, k: Array) -> Array:
+        """What the controller sees at sample k: the state, plus noise if ``noisy``."""
+        if not self.noisy:
+            return x
+        noise = jax.random.normal(jax.random.fold_in(self.noise_key, k), x.shape, x.dtype)
+        return x + self.noise_std * noise
 
 
 def paper_reference(dt=PAPER_DT, dtype=None) -> Sinusoid:
@@ -143,5 +160,7 @@ def paper_scenario(
         disturbance=sine_disturbance(amplitude, dtype=dtype),
         x0=jnp.zeros(6, dtype),
         dt=jnp.asarray(dt, dtype),
+        noise_std=jnp.zeros(6, dtype),
+        noise_key=jax.random.PRNGKey(0),
         steps=steps,
     )

@@ -1,6 +1,7 @@
 """The closed loop: observe -> control -> plant, as one ``lax.scan``.
 
-Per sample k: the controller reads the state x(k) and the reference preview
+Per sample k: the controller reads the measured state x(k) (plus sensor
+noise when the scenario has it) and the reference preview
 r(k..k+preview) and returns the applied input u(k); the plant is integrated
 over [k dt, (k+1) dt] with RK4 substeps, u held and the disturbance
 evaluated in continuous time.
@@ -13,6 +14,8 @@ sample of a batch never poisons the others.
 """
 
 from __future__ import annotations
+
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -88,8 +91,12 @@ class Trajectory:
 
 @pytree_dataclass
 class SimResult:
+    """Attributes: trajectory; metrics; probe: whatever ``probe`` returned at
+    each sample, stacked along a leading time axis (None without a probe)."""
+
     trajectory: Trajectory
     metrics: Metrics
+    probe: Any = None
 
 
 def _is_diverged(x: Array, bound: Array) -> Array:
@@ -97,13 +104,22 @@ def _is_diverged(x: Array, bound: Array) -> Array:
     return jnp.logical_not(jnp.all(jnp.isfinite(x))) | jnp.any(jnp.abs(angles) > bound)
 
 
-def simulate(controller: Controller, scenario: Scenario, plant: Plant) -> SimResult:
+def simulate(
+    controller: Controller,
+    scenario: Scenario,
+    plant: Plant,
+    *,
+    probe: Callable[[Any, Array, Array], Any] | None = None,
+) -> SimResult:
     """Run one closed loop; jit and vmap it from outside.
 
     Args:
         controller: any controller of :mod:`jaxquad.controllers`.
         scenario: reference, disturbance, x0, dt and the number of samples.
         plant: the true plant.
+        probe: optional ``(controller_state, x, reference_preview) -> pytree``
+            evaluated before each control step and returned stacked, e.g. the
+            MPC's QP (``controller.qp_problem``) for offline checks. Static.
 
     Returns:
         SimResult with the trajectory and its metrics.
@@ -117,7 +133,9 @@ def simulate(controller: Controller, scenario: Scenario, plant: Plant) -> SimRes
         x, ctrl_state, alive = carry
         t = k * dt
         preview = scenario.reference((k + preview_offsets) * dt)
-        ctrl_state_new, out = controller.step(ctrl_state, x, preview)
+        measured = scenario.measure(x, k)
+        probed = None if probe is None else probe(ctrl_state, measured, preview)
+        ctrl_state_new, out = controller.step(ctrl_state, measured, preview)
         x_next = rk4_step(x, out.u, plant.inertia, t, dt, scenario.disturbance, substeps=plant.substeps)
         alive_next = alive & ~_is_diverged(x_next, plant.attitude_bound)
         # Freeze a diverged run at its last good state, with zero input, so no
@@ -127,12 +145,12 @@ def simulate(controller: Controller, scenario: Scenario, plant: Plant) -> SimRes
         ctrl_state = jax.tree_util.tree_map(
             lambda new, old: jnp.where(alive_next, new, old), ctrl_state_new, ctrl_state
         )
-        record = (x_next, out, scenario.disturbance(t), alive_next)
+        record = (x_next, out, scenario.disturbance(t), alive_next, probed)
         return (x_next, ctrl_state, alive_next), record
 
     alive0 = ~_is_diverged(x0, plant.attitude_bound)
-    carry0 = (x0, controller.init(x0), alive0)
-    _, (xs, outs, ds, alive) = jax.lax.scan(body, carry0, jnp.arange(steps))
+    carry0 = (x0, controller.init(scenario.measure(x0, 0)), alive0)
+    _, (xs, outs, ds, alive, probed) = jax.lax.scan(body, carry0, jnp.arange(steps))
     t = jnp.arange(steps + 1, dtype=dt.dtype) * dt
     traj = Trajectory(
         t=t,
@@ -149,4 +167,4 @@ def simulate(controller: Controller, scenario: Scenario, plant: Plant) -> SimRes
         qp_converged=outs.qp_converged,
         valid=jnp.concatenate([alive0[None], alive]),
     )
-    return SimResult(trajectory=traj, metrics=compute_metrics(traj, controller.limits))
+    return SimResult(trajectory=traj, metrics=compute_metrics(traj, controller.limits), probe=probed)

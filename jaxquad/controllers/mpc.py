@@ -82,6 +82,7 @@ class MPCProblem:
     upper: Array
     warm_start: Array
     model: LinearModel
+    K: Array
     d_hat: Array
     horizon: Array
 
@@ -182,8 +183,7 @@ class MPC:
         u = saturate(command, state.u_prev, self.limits)
         observer = state.observer
         if self.observer:
-            K = observer_gain(problem.model.B, self.observer_lambda)
-            observer = observer_update(state.observer, K, problem.model, x, u, problem.d_hat)
+            observer = observer_update(state.observer, problem.K, problem.model, x, u, problem.d_hat)
         new_state = MPCState(
             model=state.model, u_prev=u, horizon=problem.horizon, observer=observer,
             multipliers=jnp.where(jnp.isfinite(sol.multipliers), sol.multipliers, 0.0),
@@ -198,10 +198,8 @@ class MPC:
     def qp_problem(self, state: MPCState, x: Array, reference_preview: Array) -> MPCProblem:
         """Everything ``step`` decides before the QP: model, d_hat, Np, and the QP itself."""
         lin = model_at(state.model, x)
-        if self.observer:
-            d_hat = estimate(state.observer, observer_gain(lin.B, self.observer_lambda), x)
-        else:
-            d_hat = jnp.zeros(3, x.dtype)
+        K = observer_gain(lin.B, self.observer_lambda)
+        d_hat = estimate(state.observer, K, x) if self.observer else jnp.zeros(3, x.dtype)
         if self.adaptive:
             error = jnp.linalg.norm(x[jnp.array(OUTPUT_INDEX)] - reference_preview[0])
             horizon = adapt_horizon(
@@ -215,7 +213,7 @@ class MPC:
         return MPCProblem(
             H=cost.H, g=cost.g, C=box_and_rate_constraints(3, self.n_c, dtype=x.dtype),
             lower=lower, upper=upper, warm_start=shift_multipliers(state.multipliers, self.n_c),
-            model=lin, d_hat=d_hat, horizon=horizon,
+            model=lin, K=K, d_hat=d_hat, horizon=horizon,
         )
 
     def _bounds(self, u_prev: Array, u_d: Array) -> tuple[Array, Array]:

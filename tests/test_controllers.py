@@ -1,0 +1,162 @@
+"""Every controller, parametrised over the registry: limits, vmap, jit, recompilation, LQR limit."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+from jaxquad.controllers import CONTROLLER_NAMES, afmpc, do_afmpc, linear_mpc, make_controller
+from jaxquad.params import InputLimits, paper_limits
+from jaxquad.scenario import Scenario, constant, paper_scenario, sine_disturbance
+from jaxquad.simulate import plant, simulate
+
+NOMINAL = np.array([0.029, 0.029, 0.055])
+# Batched and unbatched XLA kernels may sum in a different order (last-bit
+# differences). That can move the QP's tolerance-based stop by an iteration,
+# which changes its answer by at most its tolerance (qp_tol = 1e-6 relative):
+# states then agree to ~1e-7 relative, not to machine precision.
+VMAP_RTOL, VMAP_ATOL = 1e-6, 1e-8
+
+
+def stack(trees):
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
+
+
+def run(controller, scenario, p):
+    return jax.jit(simulate)(controller, scenario, p)
+
+
+def assert_limits_respected(u, limits):
+    """|u| <= u_max and |u(k) - u(k-1)| <= du_max on every step (u(-1) = 0).
+
+    saturate() clips to [max(-u_max, u_prev - du), min(u_max, u_prev + du)],
+    so the amplitude holds exactly; the difference u - u_prev is recomputed
+    here in floating point and may exceed du_max by a rounding of u_prev (a
+    few ulp of 1 N m), never more.
+    """
+    u = np.asarray(u)
+    u_max, du_max = np.asarray(limits.u_max), np.asarray(limits.du_max)
+    assert np.all(np.abs(u) <= u_max)
+    du = np.diff(np.concatenate([np.zeros((1, 3)), u]), axis=0)
+    assert np.all(np.abs(du) <= du_max + 8 * np.finfo(u.dtype).eps)
+    at_limit = (np.abs(u) >= u_max * (1 - 1e-9)) | (np.abs(du) >= du_max * (1 - 1e-9))
+    return at_limit.mean()
+
+
+@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+def test_applied_input_respects_limits_on_every_step(name):
+    ctrl = make_controller(name)
+    cases = [
+        (paper_scenario("tracking", steps=60), NOMINAL),
+        (paper_scenario("hover-disturbance", disturbance_amplitude=0.3, steps=60), NOMINAL * 0.9),
+        # An aggressive reference (2 rad steps) drives every controller into its limits.
+        (Scenario(reference=constant([0.6, -0.6, 1.0]), disturbance=sine_disturbance(0.05),
+                  x0=jnp.zeros(6), dt=jnp.asarray(0.2), steps=40), NOMINAL * 1.1),
+    ]
+    hit = []
+    for scenario, inertia in cases:
+        traj = run(ctrl, scenario, plant(inertia)).trajectory
+        hit.append(assert_limits_respected(traj.u, ctrl.limits))
+    assert max(hit) > 0.05, "the limit test never reached a limit"
+
+
+@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+def test_vmap_equals_python_loop(name, rng):
+    ctrl = make_controller(name)
+    scenario = paper_scenario("tracking", disturbance_amplitude=0.05, steps=40)
+    inertias = NOMINAL * rng.uniform(0.85, 1.15, (4, 3))
+    plants = [plant(j) for j in inertias]
+    batched = jax.jit(jax.vmap(simulate, in_axes=(None, None, 0)))(ctrl, scenario, stack(plants))
+    for i, p in enumerate(plants):
+        single = run(ctrl, scenario, p)
+        for a, b in zip(jax.tree_util.tree_leaves(single), jax.tree_util.tree_leaves(batched)):
+            np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=VMAP_RTOL, atol=VMAP_ATOL)
+
+
+@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+def test_jit_equals_no_jit(name):
+    ctrl = make_controller(name)
+    scenario = paper_scenario("hover-disturbance", steps=3)
+    p = plant(NOMINAL * 1.05)
+    jitted = run(ctrl, scenario, p)
+    with jax.disable_jit():
+        eager = simulate(ctrl, scenario, p)
+    for a, b in zip(jax.tree_util.tree_leaves(jitted), jax.tree_util.tree_leaves(eager)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+def test_second_call_with_new_values_does_not_recompile(name):
+    traces = []
+
+    def counted(ctrl, scenario, p):
+        traces.append(1)
+        return simulate(ctrl, scenario, p)
+
+    f = jax.jit(counted)
+    scenario = paper_scenario("tracking", steps=10)
+    f(make_controller(name), scenario, plant(NOMINAL)).metrics.rmse_rad.block_until_ready()
+    # New gains, limits, inertias and disturbance values: leaves only, same shapes.
+    other = jax.tree_util.tree_map(lambda v: v * 1.01 if jnp.issubdtype(v.dtype, jnp.floating) else v,
+                                   make_controller(name))
+    f(other, paper_scenario("hover-disturbance", steps=10), plant(NOMINAL * 0.9))
+    assert len(traces) == 1
+
+
+def test_unconstrained_long_horizon_mpc_equals_discrete_lqr(rng):
+    # With Nc = Np long and no limits, the first move of the finite-horizon LQ
+    # problem converges to the infinite-horizon LQR feedback u = -K x on the
+    # same (hover) model; the gap decays like the closed-loop spectral radius
+    # to the power N (about 0.9^60 ~ 2e-3 relative here, well inside 1e-2... and
+    # in practice much smaller; we assert 1e-6 relative at N = 120).
+    n = 120
+    inf = jnp.full(3, jnp.inf)
+    ctrl = linear_mpc(np_horizon=n, n_c=n, limits=InputLimits(u_max=inf, du_max=inf), qp_max_iter=5)
+    x0 = jnp.zeros(6)
+    state = ctrl.init(x0)
+    lin = jax.tree_util.tree_map(lambda m: m[0], state.model.local)
+    A, B = np.asarray(lin.A), np.asarray(lin.B)
+    Cy = np.eye(6)[[0, 2, 4]]
+    Q = Cy.T @ np.diag(np.asarray(ctrl.q)) @ Cy
+    R = np.diag(np.asarray(ctrl.w))
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    step = jax.jit(ctrl.step)
+    for x in rng.normal(0, 0.3, (5, 6)):
+        _, out = step(state, jnp.asarray(x), jnp.zeros((n + 1, 3)))
+        np.testing.assert_allclose(np.asarray(out.u), -K @ x, rtol=1e-6, atol=1e-9)
+
+
+def test_observer_removes_a_constant_matched_disturbance():
+    scenario = Scenario(reference=constant(0.0), disturbance=constant([0.05, -0.04, 0.02]),
+                        x0=jnp.zeros(6), dt=jnp.asarray(0.2), steps=100)
+    p = plant(NOMINAL)
+    with_obs = run(do_afmpc(), scenario, p).metrics.rmse_steady_rad
+    without = run(afmpc(), scenario, p).metrics.rmse_steady_rad
+    # Without integral action an MPC holds a steady offset d / (its stiffness);
+    # the observer's estimate converges (error x Lambda per step) and cancels it.
+    assert np.all(np.asarray(without) > 1e-2)
+    assert np.all(np.asarray(with_obs) < 1e-3)
+
+
+def test_adaptive_horizon_stays_in_bounds_and_moves():
+    traj = run(do_afmpc(), paper_scenario("hover-disturbance", steps=80), plant(NOMINAL)).trajectory
+    h = np.asarray(traj.horizon)
+    assert h.min() >= 6 and h.max() <= 20 and len(np.unique(h)) > 3
+    assert np.all(np.abs(np.diff(h)) <= 1)
+
+
+@pytest.mark.parametrize(
+    "options, field",
+    [({"np_min": 25}, "np_min"), ({"np_init": 3}, "np_init"), ({"w": (0.1, 0.0, 0.1)}, "w"),
+     ({"observer_lambda": (0.5, 1.0, 0.5)}, "observer_lambda"), ({"inertia": (0.029, -1, 0.05)}, "model_inertia")],
+)
+def test_bad_options_are_rejected_by_name(options, field):
+    with pytest.raises(ValueError, match=field):
+        make_controller("do-afmpc", **options)
+
+
+def test_paper_limits_are_the_default():
+    lim = make_controller("do-afmpc").limits
+    np.testing.assert_array_equal(lim.u_max, paper_limits().u_max)
