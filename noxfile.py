@@ -26,3 +26,4 @@ def bench(session: nox.Session) -> None:
     """Benchmarks; results land in reports/."""
     session.install("-e", ".[bench]")
     session.run("python", "benchmarks/bench_closed_loop.py", *session.posargs)
+    session.run("python", "benchmarks/bench_sweep.py")

@@ -100,6 +100,52 @@ def simulate(
         typer.echo(result.table())
 
 
+@app.command()
+def sweep(
+    study: Annotated[Path, typer.Argument(help="Study file (TOML), e.g. studies/paper-inertia.toml.",
+                                          show_default=False)],
+    samples: Annotated[int | None, typer.Option(help="Override the study's sampler.samples.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Override the study's sampler.seed.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Run folder. Default: runs/<study name>.")] = None,
+    chunk_size: Annotated[int, typer.Option(
+        help="Samples per compiled batch: bounds memory; results do not depend on it.")] = 256,
+    resume: Annotated[bool, typer.Option(
+        help="Continue an interrupted sweep in --out (same study and settings); "
+             "finished chunks are kept.")] = False,
+    controllers: Annotated[list[str] | None, typer.Option(
+        "--controllers", help="Run only these of the study's controllers (repeat the option).")] = None,
+    save_traces: Annotated[int, typer.Option(
+        help="Keep the time series of the N worst samples per controller in traces.parquet.")] = 0,
+    workers: Annotated[int | None, typer.Option(
+        help="Processes running chunks (default 1). 2 keeps both cores busy, but see the README: "
+             "not bit-identical to 1.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Run a Monte Carlo study: every sample through every controller, vmapped and chunked.
+
+    Writes OUT/results.parquet (one row per controller and sample: the sampled parameters, every
+    metric, the divergence flag, QP residuals and the stability certificate), OUT/summary.csv,
+    OUT/manifest.json and the study file, then prints a summary table. Ctrl-C or kill loses no
+    finished chunk: rerun with --resume. A bad study file exits with code 2 and writes nothing.
+    """
+    from jaxquad.study import StudyError
+    from jaxquad.summary import summarise, table
+    from jaxquad.sweep import run_sweep
+
+    try:
+        results = run_sweep(study, samples=samples, seed=seed, out=out, chunk_size=chunk_size, resume=resume,
+                            controllers=controllers, save_traces=save_traces, workers=workers,
+                            progress=progress)
+    except StudyError as e:
+        typer.echo(f"Error: {e}", err=True)
+        raise typer.Exit(2) from None
+    except KeyboardInterrupt:
+        typer.echo("Interrupted: finished chunks are kept; rerun with --resume to continue.", err=True)
+        raise typer.Exit(130) from None
+    typer.echo(table(summarise(results)))
+    typer.echo(f"results: {results.attrs['out']}")
+
+
 def main() -> None:
     app()
 

@@ -6,8 +6,9 @@ r(k..k+preview) and returns the applied input u(k); the plant is integrated
 over [k dt, (k+1) dt] with RK4 substeps, u held and the disturbance
 evaluated in continuous time.
 
-A run that diverges (a non-finite state, or |phi|, |theta| or |psi| beyond
-``attitude_bound``) stops cleanly: from then on the state is frozen at its
+A run that diverges (a non-finite state, |phi| or |theta| beyond
+``attitude_bound``, where the Euler-angle model nears its singularity, or a
+yaw error beyond ``yaw_error_bound``) stops cleanly: from then on the state is frozen at its
 last finite value, the input is zero, the samples are marked invalid and
 the run is flagged. Nothing non-finite reaches the controller, so one bad
 sample of a batch never poisons the others.
@@ -19,6 +20,7 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from jaxquad._pytree import pytree_dataclass, static_field
@@ -29,6 +31,7 @@ from jaxquad.params import default_dtype
 from jaxquad.scenario import Scenario
 
 DEFAULT_ATTITUDE_BOUND = 1.5  # rad (86 deg): the Euler model is singular at 90 deg pitch
+DEFAULT_YAW_ERROR_BOUND = float(np.pi)  # rad: half a turn off the yaw reference
 
 
 @pytree_dataclass
@@ -37,20 +40,31 @@ class Plant:
 
     Attributes:
         inertia: (3,) true inertias, kg m^2.
-        attitude_bound: |angle| beyond which a run counts as diverged, rad.
+        attitude_bound: |phi| or |theta| beyond which a run counts as diverged, rad.
+        yaw_error_bound: |psi - r_psi| beyond which a run counts as diverged, rad
+            (yaw has no singularity; losing it by half a turn is a failure).
         substeps: static number of RK4 substeps per sample.
     """
 
     inertia: Array
     attitude_bound: Array
+    yaw_error_bound: Array
     substeps: int = static_field(default=10)
 
 
-def plant(inertia=(0.029, 0.029, 0.055), *, attitude_bound=DEFAULT_ATTITUDE_BOUND, substeps=10, dtype=None) -> Plant:
+def plant(
+    inertia=(0.029, 0.029, 0.055),
+    *,
+    attitude_bound=DEFAULT_ATTITUDE_BOUND,
+    yaw_error_bound=DEFAULT_YAW_ERROR_BOUND,
+    substeps=10,
+    dtype=None,
+) -> Plant:
     dtype = dtype or default_dtype()
     return Plant(
         inertia=jnp.asarray(inertia, dtype),
         attitude_bound=jnp.asarray(attitude_bound, dtype),
+        yaw_error_bound=jnp.asarray(yaw_error_bound, dtype),
         substeps=substeps,
     )
 
@@ -99,9 +113,12 @@ class SimResult:
     probe: Any = None
 
 
-def _is_diverged(x: Array, bound: Array) -> Array:
-    angles = x[jnp.array(OUTPUT_INDEX)]
-    return jnp.logical_not(jnp.all(jnp.isfinite(x))) | jnp.any(jnp.abs(angles) > bound)
+def _is_diverged(x: Array, r: Array, plant: Plant) -> Array:
+    """Non-finite state, roll/pitch near the singularity, or yaw lost."""
+    tilt = jnp.maximum(jnp.abs(x[0]), jnp.abs(x[2]))
+    yaw_error = jnp.abs(x[4] - r[2])
+    bad = (tilt > plant.attitude_bound) | (yaw_error > plant.yaw_error_bound)
+    return ~jnp.all(jnp.isfinite(x)) | bad
 
 
 def simulate(
@@ -137,7 +154,7 @@ def simulate(
         probed = None if probe is None else probe(ctrl_state, measured, preview)
         ctrl_state_new, out = controller.step(ctrl_state, measured, preview)
         x_next = rk4_step(x, out.u, plant.inertia, t, dt, scenario.disturbance, substeps=plant.substeps)
-        alive_next = alive & ~_is_diverged(x_next, plant.attitude_bound)
+        alive_next = alive & ~_is_diverged(x_next, scenario.reference(t + dt), plant)
         # Freeze a diverged run at its last good state, with zero input, so no
         # non-finite value is ever fed back into the controller.
         x_next = jnp.where(alive_next, x_next, x)
@@ -148,7 +165,7 @@ def simulate(
         record = (x_next, out, scenario.disturbance(t), alive_next, probed)
         return (x_next, ctrl_state, alive_next), record
 
-    alive0 = ~_is_diverged(x0, plant.attitude_bound)
+    alive0 = ~_is_diverged(x0, scenario.reference(jnp.zeros_like(dt)), plant)
     carry0 = (x0, controller.init(scenario.measure(x0, 0)), alive0)
     _, (xs, outs, ds, alive, probed) = jax.lax.scan(body, carry0, jnp.arange(steps))
     t = jnp.arange(steps + 1, dtype=dt.dtype) * dt

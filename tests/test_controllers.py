@@ -6,25 +6,36 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from jaxquad._pytree import replace
 from jaxquad.controllers import CONTROLLER_NAMES, afmpc, do_afmpc, linear_mpc, make_controller
 from jaxquad.params import InputLimits, paper_limits
-from jaxquad.scenario import Scenario, constant, paper_scenario, sine_disturbance
+from jaxquad.scenario import constant, paper_scenario
 from jaxquad.simulate import plant, simulate
 
 NOMINAL = np.array([0.029, 0.029, 0.055])
-# Batched and unbatched XLA kernels may sum in a different order (last-bit
-# differences). That can move the QP's tolerance-based stop by an iteration,
-# which changes its answer by at most its tolerance (qp_tol = 1e-6 relative):
-# states then agree to ~1e-7 relative, not to machine precision.
-VMAP_RTOL, VMAP_ATOL = 1e-6, 1e-8
+# Batched and unbatched XLA kernels may round differently in the last bit.
+# The closed loop itself is well conditioned (a 1e-13 change of inertia moves
+# the states by ~5e-13), but the QP's stopping test and restarts are discrete
+# decisions: a last-bit difference can stop it an iteration earlier or later,
+# which moves its solution within its tolerance (1e-6 relative, ~2e-6 N m).
+# One sample of a 2e-6 N m torque difference moves a body rate by
+# 2e-6 * 0.2 / 0.029 ~ 1.4e-5 rad/s, hence the state tolerance below.
+# Integer and boolean outputs must agree exactly, except the QP's iteration
+# count, which is exactly the quantity that may differ.
+VMAP_ATOL = 2e-5
 
 
 def stack(trees):
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
 
 
+# One jitted function for the module: cases with equal structure share a compilation.
+SIM = jax.jit(simulate)
+STEPS = 40
+
+
 def run(controller, scenario, p):
-    return jax.jit(simulate)(controller, scenario, p)
+    return SIM(controller, scenario, p)
 
 
 def assert_limits_respected(u, limits):
@@ -48,11 +59,11 @@ def assert_limits_respected(u, limits):
 def test_applied_input_respects_limits_on_every_step(name):
     ctrl = make_controller(name)
     cases = [
-        (paper_scenario("tracking", steps=60), NOMINAL),
-        (paper_scenario("hover-disturbance", disturbance_amplitude=0.3, steps=60), NOMINAL * 0.9),
-        # An aggressive reference (2 rad steps) drives every controller into its limits.
-        (Scenario(reference=constant([0.6, -0.6, 1.0]), disturbance=sine_disturbance(0.05),
-                  x0=jnp.zeros(6), dt=jnp.asarray(0.2), steps=40), NOMINAL * 1.1),
+        (paper_scenario("tracking", steps=STEPS), NOMINAL),
+        (paper_scenario("hover-disturbance", disturbance_amplitude=0.3, steps=STEPS), NOMINAL * 0.9),
+        # Attitude steps from rest drive every controller into its limits.
+        (replace(paper_scenario("hover-disturbance", disturbance_amplitude=0.05, steps=STEPS),
+                 reference=constant([0.6, -0.6, 1.0])), NOMINAL * 1.1),
     ]
     hit = []
     for scenario, inertia in cases:
@@ -64,14 +75,21 @@ def test_applied_input_respects_limits_on_every_step(name):
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)
 def test_vmap_equals_python_loop(name, rng):
     ctrl = make_controller(name)
-    scenario = paper_scenario("tracking", disturbance_amplitude=0.05, steps=40)
+    scenario = paper_scenario("tracking", disturbance_amplitude=0.05, steps=STEPS)
     inertias = NOMINAL * rng.uniform(0.85, 1.15, (4, 3))
     plants = [plant(j) for j in inertias]
     batched = jax.jit(jax.vmap(simulate, in_axes=(None, None, 0)))(ctrl, scenario, stack(plants))
     for i, p in enumerate(plants):
         single = run(ctrl, scenario, p)
-        for a, b in zip(jax.tree_util.tree_leaves(single), jax.tree_util.tree_leaves(batched)):
-            np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=VMAP_RTOL, atol=VMAP_ATOL)
+        leaves = jax.tree_util.tree_leaves_with_path(single)
+        for (path, a), b in zip(leaves, jax.tree_util.tree_leaves(batched)):
+            a, b = np.asarray(a), np.asarray(b[i])
+            if "qp_iterations" in jax.tree_util.keystr(path):
+                continue
+            if np.issubdtype(a.dtype, np.floating):
+                np.testing.assert_allclose(b, a, rtol=0, atol=VMAP_ATOL, err_msg=jax.tree_util.keystr(path))
+            else:
+                np.testing.assert_array_equal(b, a, err_msg=jax.tree_util.keystr(path))
 
 
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)
@@ -107,10 +125,10 @@ def test_second_call_with_new_values_does_not_recompile(name):
 def test_unconstrained_long_horizon_mpc_equals_discrete_lqr(rng):
     # With Nc = Np long and no limits, the first move of the finite-horizon LQ
     # problem converges to the infinite-horizon LQR feedback u = -K x on the
-    # same (hover) model; the gap decays like the closed-loop spectral radius
-    # to the power N (about 0.9^60 ~ 2e-3 relative here, well inside 1e-2... and
-    # in practice much smaller; we assert 1e-6 relative at N = 120).
-    n = 120
+    # same (hover) model. The gap decays like rho^(2N) with rho = 0.24 the LQR
+    # closed loop's spectral radius: at N = 40 it is far below round-off, so
+    # 1e-6 relative leaves room only for the QP's accuracy.
+    n = 40
     inf = jnp.full(3, jnp.inf)
     ctrl = linear_mpc(np_horizon=n, n_c=n, limits=InputLimits(u_max=inf, du_max=inf), qp_max_iter=5)
     x0 = jnp.zeros(6)
@@ -129,8 +147,7 @@ def test_unconstrained_long_horizon_mpc_equals_discrete_lqr(rng):
 
 
 def test_observer_removes_a_constant_matched_disturbance():
-    scenario = Scenario(reference=constant(0.0), disturbance=constant([0.05, -0.04, 0.02]),
-                        x0=jnp.zeros(6), dt=jnp.asarray(0.2), steps=100)
+    scenario = replace(paper_scenario("hover-disturbance", steps=100), disturbance=constant([0.05, -0.04, 0.02]))
     p = plant(NOMINAL)
     with_obs = run(do_afmpc(), scenario, p).metrics.rmse_steady_rad
     without = run(afmpc(), scenario, p).metrics.rmse_steady_rad
@@ -141,7 +158,7 @@ def test_observer_removes_a_constant_matched_disturbance():
 
 
 def test_adaptive_horizon_stays_in_bounds_and_moves():
-    traj = run(do_afmpc(), paper_scenario("hover-disturbance", steps=80), plant(NOMINAL)).trajectory
+    traj = run(do_afmpc(), paper_scenario("hover-disturbance", steps=100), plant(NOMINAL)).trajectory
     h = np.asarray(traj.horizon)
     assert h.min() >= 6 and h.max() <= 20 and len(np.unique(h)) > 3
     assert np.all(np.abs(np.diff(h)) <= 1)

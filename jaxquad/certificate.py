@@ -1,0 +1,117 @@
+"""Per-sample numerical stability certificate (note 21; paper Section 5).
+
+The paper's proof mixes symbols, so jaxquad reports numbers instead. At each
+of the 9 operating points x_i of Table 2 (rates 0, yaw 0):
+
+- the controller's prediction model there, ``model_at(rule_base, x_i)`` (what
+  the controller itself would use at that state, built from its *model*
+  inertia), gives the unconstrained MPC feedback: with r = 0 the condensed
+  cost is 1/2 U'HU + g(x)'U, U* = -H^-1 g(x), and the applied first move is
+  u = K x with K = -[H^-1 dg/dx]_(first 3 rows);
+- the sample's *true* plant there is the Euler-discretised linearisation
+  x+ = A_p x + B_p u built from the plant's inertia;
+- the local closed loop is A_cl = A_p + B_p K, for Np in {Np_min, Np_init,
+  Np_max} (every horizon the adaptive rule can settle at lies between these;
+  a fixed-horizon controller has them all equal).
+
+Reported per sample: ``spectral_radius`` = max rho(A_cl) over points and
+horizons; ``lyapunov_min_eig`` = min over them of lambda_min(P) for P solving
+the discrete Lyapunov equation A_cl' P A_cl - P = -I (a P > 0 exists iff
+rho(A_cl) < 1); ``lyapunov_ok`` = every P is finite and > 0;
+``observer_contraction`` = rho(I - K_obs B_p) at hover, the factor by which
+the disturbance-estimate error shrinks per sample with the compensation in
+the loop (K_obs = (I - Lambda) pinv(B_model); it equals max|lambda| when the
+model inertia is the plant's), NaN without an observer. Input limits are
+ignored: this certifies the local, unconstrained loops only.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from jaxquad._pytree import pytree_dataclass
+from jaxquad.controllers.mpc import MPC
+from jaxquad.fuzzy import PAPER_OPERATING_POINTS_DEG, fuzzy_model, linearise, model_at, operating_state
+from jaxquad.observer import observer_gain
+from jaxquad.prediction import condense
+
+
+@pytree_dataclass
+class Certificate:
+    """Attributes (scalars per sample): spectral_radius, lyapunov_min_eig,
+    lyapunov_ok (bool), observer_contraction (NaN without an observer)."""
+
+    spectral_radius: Array
+    lyapunov_min_eig: Array
+    lyapunov_ok: Array
+    observer_contraction: Array
+
+
+def mpc_feedback(controller: MPC, lin, horizon: Array) -> Array:
+    """K (3, 6): the unconstrained MPC's first move u = K x for the model ``lin``, r = 0."""
+    n_x = lin.A.shape[0]
+    r0 = jnp.zeros((controller.np_max, 3), lin.A.dtype)
+
+    def g_of(x):
+        return condense(lin, x, r0, controller.q, controller.w, horizon, n_c=controller.n_c).g
+
+    x0 = jnp.zeros(n_x, lin.A.dtype)
+    H = condense(lin, x0, r0, controller.q, controller.w, horizon, n_c=controller.n_c).H
+    dg_dx = jax.jacfwd(g_of)(x0)  # g is affine in x
+    return -jnp.linalg.solve(H, dg_dx)[:3]
+
+
+def lyapunov(A: Array) -> Array:
+    """P solving A' P A - P = -I, through the Kronecker form (n^2 x n^2 solve)."""
+    n = A.shape[0]
+    eye = jnp.eye(n * n, dtype=A.dtype)
+    # vec(A' P A) = kron(A', A') vec(P) for row-major vec as well (A' P A is symmetric in form).
+    p = jnp.linalg.solve(eye - jnp.kron(A.T, A.T), jnp.eye(n, dtype=A.dtype).ravel())
+    return p.reshape(n, n)
+
+
+def mpc_certificate(controller: MPC, plant_inertia: Array) -> Certificate:
+    """The certificate of one sample (see the module docstring)."""
+    dtype = plant_inertia.dtype
+    dt = controller.dt
+    rules = fuzzy_model(controller.model_inertia, dt, centers_deg=controller.centers_deg,
+                        sigma_deg=controller.sigma_deg)
+    points = jax.vmap(operating_state)(jnp.deg2rad(jnp.asarray(PAPER_OPERATING_POINTS_DEG, dtype)))
+    horizons = jnp.stack([controller.np_min, controller.np_init,
+                          jnp.asarray(controller.np_max, jnp.int32)]).astype(jnp.int32)
+
+    def at_point(x_op, horizon):
+        model = model_at(rules, x_op)
+        K = mpc_feedback(controller, model, horizon)
+        true = linearise(x_op, plant_inertia, dt)
+        A_cl = true.A + true.B @ K
+        rho = jnp.max(jnp.abs(jnp.linalg.eigvals(A_cl)))
+        P = lyapunov(A_cl)
+        min_eig = jnp.min(jnp.linalg.eigvalsh(0.5 * (P + P.T)))
+        ok = jnp.all(jnp.isfinite(P)) & (min_eig > 0)
+        return rho, jnp.where(jnp.isfinite(min_eig), min_eig, -jnp.inf), ok
+
+    over_h = jax.vmap(at_point, in_axes=(None, 0))
+    rho, min_eig, ok = jax.vmap(over_h, in_axes=(0, None))(points, horizons)
+
+    hover = operating_state(jnp.zeros(2, dtype))
+    K_obs = observer_gain(model_at(rules, hover).B, controller.observer_lambda)
+    B_p = linearise(hover, plant_inertia, dt).B
+    contraction = jnp.max(jnp.abs(jnp.linalg.eigvals(jnp.eye(3, dtype=dtype) - K_obs @ B_p)))
+    if not controller.observer:
+        contraction = jnp.full((), jnp.nan, dtype)
+    return Certificate(
+        spectral_radius=jnp.max(rho).astype(dtype),
+        lyapunov_min_eig=jnp.min(min_eig).astype(dtype),
+        lyapunov_ok=jnp.all(ok),
+        observer_contraction=contraction.astype(dtype),
+    )
+
+
+def no_certificate(dtype) -> Certificate:
+    """For controllers without an MPC feedback (PID): NaN, and lyapunov_ok False."""
+    nan = jnp.full((), jnp.nan, dtype)
+    return Certificate(spectral_radius=nan, lyapunov_min_eig=nan, lyapunov_ok=jnp.zeros((), bool),
+                       observer_contraction=nan)

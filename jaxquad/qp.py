@@ -1,0 +1,595 @@
+r"""Dense QP solver in pure JAX: accelerated projected gradient on the dual.
+
+Problem and notation
+--------------------
+For ``H`` (n x n) symmetric positive definite, ``g`` (n,), ``C`` (m x n) and
+bounds ``lower``, ``upper`` (m,) whose entries may be ``-inf`` / ``+inf``::
+
+    minimise    1/2 x' H x + g' x
+    subject to  lower <= C x <= upper.
+
+The multipliers ``y`` (m,) use one signed number per two-sided row:
+``y_i > 0`` means the upper bound of row ``i`` is active, ``y_i < 0`` the
+lower one, and the KKT conditions read ``H x + g + C' y = 0``, ``lower <= C x
+<= upper``, ``y_i (C x - upper)_i = 0`` for ``y_i > 0`` and ``y_i (C x -
+lower)_i = 0`` for ``y_i < 0``. This is the convention of DAQP's ``lam``.
+
+Method
+------
+GPAD (Patrinos & Bemporad, "An accelerated dual gradient-projection algorithm
+for embedded linear model predictive control", IEEE TAC 59(1), 2014), i.e.
+FISTA (Beck & Teboulle, SIAM J. Imaging Sci. 2009) applied to the dual. With
+``x(y) = -H^{-1}(g + C' y)`` the negated dual function is::
+
+    phi(y) = 1/2 (g + C'y)' H^{-1} (g + C'y) + sigma(y),
+    sigma(y) = sum_i upper_i max(y_i, 0) + lower_i min(y_i, 0),
+
+a smooth part with gradient ``-C x(y)`` and Lipschitz constant
+``L = lambda_max(M)``, ``M = C H^{-1} C'``, plus the support function of the box
+``[lower, upper]``, whose prox is a clip (Moreau). One step from the
+extrapolated point ``w`` is::
+
+    y+ = (L w + C x(w) - clip(L w + C x(w), lower, upper)) / L.
+
+Why the dual: the rate rows of the MPC's ``C`` make the primal feasible set a
+general polytope, not a box, so clipping the primal is not a projection and
+projected gradient on the primal would need an inner QP per step. The dual
+feasible set is the whole space here (two-sided rows, signed ``y``; an
+orthant for one-sided multipliers), so its "projection" is a closed-form clip
+and each iteration costs one ``m x m`` matrix-vector product.
+
+Ingredients (each measured; see ``docs/qp.md``):
+
+1. Jacobi scaling of the dual: row ``i`` of ``C`` and its bounds are scaled by
+   ``1 / sqrt(M_ii)`` so the scaled ``M`` has a unit diagonal. The primal
+   problem is unchanged; multipliers are unscaled at the end. Zero (or
+   numerically zero) rows keep scale 1.
+2. A safe upper bound on ``L``: the minimum of the Gershgorin row-sum bound and
+   ``||N^p||_F^(1/p)`` for ``N = H^{-1/2} C' C H^{-1/2}`` (same non-zero
+   spectrum as ``M``), ``p = 2**k`` by repeated squaring. For PSD ``N`` this is
+   ``(sum_i lambda_i^(2p))^(1/(2p)) >= lambda_max``: a guaranteed upper bound
+   (never an underestimate, unlike a few power iterations) that is within a
+   factor ``rank^(1/(2p))`` of ``lambda_max``.
+3. Adaptive restart of the momentum on the gradient criterion of O'Donoghue &
+   Candes ("Adaptive restart for accelerated gradient schemes", Found. Comput.
+   Math. 2015): restart when ``(w - y+)' (y+ - y) > 0``.
+4. Stopping on the fixed-point (prox-gradient) residual at the current
+   iterate, see :func:`solve_qp`.
+5. Active-set polishing (as in OSQP, Stellato et al., Math. Prog. Comp. 2020):
+   the rows with non-zero final multipliers are taken as active at the side
+   given by the sign, the equality-constrained QP is solved exactly through the
+   masked dual Schur complement, and the result is accepted only if it meets
+   the same stopping criterion as the iterations. A second pass corrects the
+   guess once, primal-dual active-set style (Hintermueller, Ito & Kunisch,
+   SIAM J. Optim. 2002). With a warm start the polish is also tried before
+   any iteration: the previous active set is usually still right.
+
+Everything has fixed shapes and uses ``jnp.where`` / ``lax.while_loop``, so the
+solver is jit- and vmap-compatible and never raises inside traced code; the
+dtype (float32 or float64) follows the inputs. The small factorisations are
+written in plain jnp (no LAPACK custom calls), see ``_cholesky``.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxquad._pytree import pytree_dataclass
+
+Array = jax.Array
+
+__all__ = ["QPSolution", "box_and_rate_constraints", "solve_qp"]
+
+
+@pytree_dataclass
+class QPSolution:
+    """Result of :func:`solve_qp` (all fields are arrays, batched under vmap).
+
+    Attributes:
+        x: ``(n,)`` primal solution.
+        multipliers: ``(m,)`` signed multipliers ``y``: ``y_i > 0`` upper bound
+            of row ``i`` active, ``y_i < 0`` lower bound active; the KKT
+            stationarity condition is ``H x + g + C' y = 0``.
+        primal_residual: scalar ``max_i max((C x - upper)_i, (lower - C x)_i, 0)``.
+        dual_residual: scalar ``||H x + g + C' y||_inf``.
+        gap: scalar ``|sum_i y_i (C x)_i - upper_i max(y_i, 0) - lower_i
+            min(y_i, 0)|``, the duality gap (rows with ``y_i = 0`` contribute 0
+            even where their bound is infinite).
+        iterations: int32 scalar, GPAD iterations used.
+        converged: bool scalar, the stopping criterion was met (by the
+            iterations or by an accepted polish).
+    """
+
+    x: Array
+    multipliers: Array
+    primal_residual: Array
+    dual_residual: Array
+    gap: Array
+    iterations: Array
+    converged: Array
+
+
+def box_and_rate_constraints(n_inputs: int, n_moves: int, dtype: Any = None) -> Array:
+    """Constraint matrix of amplitude and rate limits on a stacked input sequence.
+
+    The decision vector is ``x = [u_0, u_1, ..., u_{n_moves-1}]`` (each ``u_k``
+    of length ``n_inputs``, stacked move by move). The rows are, in order:
+
+    * ``n_inputs * n_moves`` amplitude rows: the identity (``u_k``);
+    * ``n_inputs * n_moves`` rate rows: ``u_0`` (to be compared by the caller
+      against the previous applied input, i.e. bounds ``u_prev +- du_max``),
+      then ``u_1 - u_0``, ``u_2 - u_1``, ...
+
+    Args:
+        n_inputs: number of inputs per move.
+        n_moves: number of moves (control horizon).
+        dtype: floating dtype; default is JAX's default float (float64 when
+            x64 is enabled, else float32).
+
+    Returns:
+        ``C`` of shape ``(2 * n_inputs * n_moves, n_inputs * n_moves)``.
+    """
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    nu = n_inputs * n_moves
+    eye_in = jnp.eye(n_inputs, dtype=dtype)
+    diff = jnp.eye(n_moves, dtype=dtype) - jnp.eye(n_moves, k=-1, dtype=dtype)
+    return jnp.concatenate([jnp.eye(nu, dtype=dtype), jnp.kron(diff, eye_in)], axis=0)
+
+
+# --------------------------------------------------------------------------
+# Small dense linear algebra in plain jnp
+# --------------------------------------------------------------------------
+# The matrices are tiny (9 x 9 and 18 x 18) and always batched. LAPACK custom
+# calls (jnp.linalg.cholesky, jax.scipy.linalg.solve_triangular) deadlocked
+# here intermittently under vmap: jaxlib 0.10.2's batched LAPACK kernels park
+# XLA:CPU's intra-op pool threads waiting for sub-tasks queued on that same
+# pool (gdb on 2 cores: both pool threads in ParallelBatchMap -> BlockingCounter
+# ::Wait inside two concurrent dtrsm thunks). These loops have no custom calls.
+# They are rolled (fori_loop) on purpose: a Python-unrolled 18 x 18 Cholesky
+# and solves ran ~2x faster but added ~7 s of XLA compile time per call site.
+
+
+def _cholesky(a: Array, floor: Array | float = 0.0) -> Array:
+    """Lower Cholesky factor ``R`` of ``a = R R'`` (left-looking, rolled).
+
+    Each pivot is clamped to ``>= floor``; with ``floor = 0`` a matrix that is
+    not positive definite gives inf/NaN, which the callers detect.
+    """
+    n = a.shape[-1]
+    idx = jnp.arange(n)
+
+    def column(j, r):
+        v = a[:, j] - r @ r[j]  # r's columns >= j are still zero
+        d = jnp.sqrt(jnp.maximum(v[j], floor))
+        return r.at[:, j].set(jnp.where(idx >= j, v / d, 0))
+
+    return lax.fori_loop(0, n, column, jnp.zeros_like(a))
+
+
+def _solve_lower(r: Array, b: Array) -> Array:
+    """Solve ``R w = b`` for lower triangular ``R``; ``b`` is (n,) or (n, k)."""
+    n = r.shape[-1]
+    return lax.fori_loop(0, n, lambda j, w: w.at[j].set((b[j] - r[j] @ w) / r[j, j]), jnp.zeros_like(b))
+
+
+def _solve_upper_t(r: Array, w: Array) -> Array:
+    """Solve ``R' x = w`` for lower triangular ``R``; ``w`` is (n,)."""
+    n = r.shape[-1]
+
+    def row(i, x):
+        j = n - 1 - i
+        return x.at[j].set((w[j] - r[:, j] @ x) / r[j, j])
+
+    return lax.fori_loop(0, n, row, jnp.zeros_like(w))
+
+
+# --------------------------------------------------------------------------
+# Solver internals
+# --------------------------------------------------------------------------
+
+
+def _lipschitz_bound(ms: Array, n_mat: Array, method: str, squarings: int) -> Array:
+    """Guaranteed upper bound on ``lambda_max(ms)`` (``ms``, ``n_mat`` PSD).
+
+    ``ms`` (m x m) and ``n_mat`` (n x n) share their non-zero spectrum.
+    ``method`` is ``"gershgorin"``, ``"frobenius"``, ``"power"`` (the
+    Frobenius norm of a power, see module docstring), ``"safe"`` (minimum of all
+    of these) or ``"exact"`` (eigvalsh: a LAPACK call, for measurements only).
+    """
+    dtype = ms.dtype
+    gersh = jnp.minimum(jnp.max(jnp.sum(jnp.abs(ms), axis=1)), jnp.max(jnp.sum(jnp.abs(n_mat), axis=1)))
+    if method == "gershgorin":
+        return gersh
+    if method == "exact":
+        return jnp.linalg.eigvalsh(n_mat)[-1]
+    frob = jnp.sqrt(jnp.sum(n_mat * n_mat))
+    if method == "frobenius":
+        return frob
+    # lambda_max(N) <= ||N^(2^k)||_F^(1 / 2^k). Renormalise after each squaring
+    # so nothing under- or overflows in float32: with B_0 = N / c_0 and
+    # B_j = B_{j-1}^2 / c_j (c_j the Frobenius norm of the square),
+    # lambda(B_{j-1}) = sqrt(c_j lambda(B_j)) and lambda(B_k) <= ||B_k||_F = 1.
+    tiny = jnp.finfo(dtype).tiny
+    b = n_mat / jnp.maximum(frob, tiny)
+    cs = []
+    for _ in range(squarings):
+        b2 = b @ b
+        c = jnp.sqrt(jnp.sum(b2 * b2))
+        cs.append(c)
+        b = b2 / jnp.maximum(c, tiny)
+    bound = jnp.ones((), dtype)
+    for c in reversed(cs):
+        bound = jnp.sqrt(c * bound)
+    # Rounding in the squarings is relative to the largest eigenvalue (the
+    # matrix is symmetric PSD), so a small relative margin keeps it an upper
+    # bound in float32 too.
+    power = frob * bound * (1 + 64 * jnp.finfo(dtype).eps)
+    if method == "power":
+        return power
+    return jnp.minimum(jnp.minimum(gersh, frob), power)
+
+
+def _fixed_point_residual(y, z, lo, up, lip, inv_d):
+    """Unscaled ``||clip(z + L y, lo, up) - z||_inf`` (prox-gradient residual).
+
+    For ``y_i = 0`` it is the violation of row ``i``; for ``y_i != 0`` it is
+    ``|bound_i - z_i|`` (the active bound is met) or ``L |y_i|`` (the
+    multiplier is small), whichever applies; it bounds the primal residual.
+    """
+    r = jnp.clip(z + lip * y, lo, up) - z
+    return jnp.max(jnp.abs(r) * inv_d)
+
+
+class _Scaled(NamedTuple):
+    """Per-QP data in the scaled dual space (rows of C scaled by ``dscale``)."""
+
+    ms: Array  # (m, m) scaled M = C_s H^{-1} C_s'
+    q: Array  # (m,) C_s x(0)
+    lo: Array  # (m,) scaled lower bounds
+    up: Array  # (m,) scaled upper bounds
+    lip: Array  # scalar, upper bound on lambda_max(ms)
+    dscale: Array  # (m,) row scaling
+    inv_d: Array  # (m,) 1 / dscale
+    inv_d_bounded: Array  # (m,) 1 / dscale on rows with a finite bound, else 0
+    x0: Array  # (n,) unconstrained minimiser
+    hinv_ct: Array  # (n, m) H^{-1} C_s'
+
+
+class _State(NamedTuple):
+    rounds: Array  # outer rounds (GPAD chunk + polish attempt) done
+    k: Array  # GPAD iterations done
+    y: Array  # scaled multipliers
+    y_prev: Array
+    z: Array  # C_s x(y)
+    z_prev: Array
+    t: Array  # FISTA momentum parameter
+    done: Array
+    polished: Array
+
+
+def _prepare(H, g, C, lower, upper, *, scaling: bool, lipschitz: str, squarings: int) -> _Scaled:
+    m, n = C.shape
+    dtype = H.dtype
+    eps = jnp.finfo(dtype).eps
+    H = 0.5 * (H + H.T)
+    rinv = _solve_lower(_cholesky(H), jnp.eye(n, dtype=dtype))  # R^{-1}, H = R R'
+    x0 = -(rinv.T @ (rinv @ g))
+    # B = C R^{-T} gives M = B B' (PSD by construction, better conditioned
+    # than forming H^{-1} and then C H^{-1} C').
+    bt = rinv @ C.T  # (n, m) = B'
+    dm = jnp.sum(bt * bt, axis=0)  # diag(M)
+    if scaling:
+        ok = dm > eps * jnp.max(dm)
+        dscale = jnp.where(ok, lax.rsqrt(jnp.where(ok, dm, 1)), 1)
+    else:
+        dscale = jnp.ones((m,), dtype)
+    bt = bt * dscale[None, :]
+    ms = bt.T @ bt
+    n_mat = bt @ bt.T  # (n x n), same non-zero spectrum as ms
+    lip = _lipschitz_bound(ms, n_mat, lipschitz, squarings)
+    lip = jnp.maximum(lip, jnp.sqrt(jnp.finfo(dtype).tiny))  # C = 0
+    return _Scaled(
+        ms=ms,
+        q=dscale * (C @ x0),
+        lo=dscale * lower,  # +-inf stay +-inf: dscale is positive and finite
+        up=dscale * upper,
+        lip=lip,
+        dscale=dscale,
+        inv_d=1 / dscale,
+        inv_d_bounded=jnp.where(jnp.isfinite(lower) | jnp.isfinite(upper), 1 / dscale, 0),
+        x0=x0,
+        hinv_ct=rinv.T @ bt,
+    )
+
+
+def _criterion(d: _Scaled, y, z, tol):
+    """The stopping rule (see :func:`solve_qp`), on scaled quantities."""
+    res = _fixed_point_residual(y, z, d.lo, d.up, d.lip, d.inv_d)
+    # Rows without any finite bound do not constrain anything; their |Cx|
+    # must not inflate the scale.
+    return res <= tol * (1 + jnp.max(jnp.abs(z) * d.inv_d_bounded))
+
+
+def _polish(d: _Scaled, y, tol, passes: int):
+    """Active-set polish from the support of ``y``; returns (y, accepted).
+
+    Each pass solves the equality-constrained QP on the current guess of the
+    active set A (rows at their bound, side from the sign), then, as in a
+    primal-dual active-set step, drops rows of A whose multiplier came out
+    with the wrong sign and adds inactive rows that came out violated. The
+    first pass whose result meets the stopping criterion is kept.
+    """
+    dtype = y.dtype
+    # Dependent active rows (e.g. an amplitude row and the first rate row of
+    # the same input, both e_j) make M_AA singular; a pivot floor keeps the
+    # Cholesky finite (ms has a unit diagonal when scaled, so the floor is
+    # relative). It only acts on (near-)dependent rows, so there is no
+    # refinement step: measured, one step changed nothing in float64 and
+    # solved 0.2% more ill-conditioned instances in float32.
+    floor = 1e-10 if dtype == jnp.float64 else 16 * jnp.finfo(dtype).eps
+
+    def one_pass(_, carry):
+        act_up, act_lo, best, accepted = carry
+        act = act_up | act_lo
+        af = act.astype(dtype)
+        bnd = jnp.where(act_up, d.up, jnp.where(act_lo, d.lo, 0))
+        # M_AA y_A = q_A - b_A and y = 0 off A, embedded in fixed shape as
+        # K = diag(a) M diag(a) + diag(1 - a).
+        kmat = af[:, None] * d.ms * af[None, :] + jnp.diag(1 - af)
+        r = _cholesky(kmat, floor)
+        yp = _solve_upper_t(r, _solve_lower(r, af * (d.q - bnd)))
+        zp = d.q - d.ms @ yp
+        # Wrong-signed multipliers are zeroed; if they were significant the
+        # criterion below rejects the result.
+        yc = jnp.where(act_up, jnp.maximum(yp, 0), jnp.where(act_lo, jnp.minimum(yp, 0), 0))
+        zc = d.q - d.ms @ yc
+        ok = jnp.all(jnp.isfinite(yc)) & _criterion(d, yc, zc, tol) & ~accepted
+        free = ~act
+        return (
+            (act_up & (yp > 0)) | (free & (zp > d.up)),
+            (act_lo & (yp < 0)) | (free & (zp < d.lo)),
+            jnp.where(ok, yc, best),
+            accepted | ok,
+        )
+
+    carry = ((y > 0) & jnp.isfinite(d.up), (y < 0) & jnp.isfinite(d.lo), y, jnp.zeros((), bool))
+    _, _, best, accepted = lax.fori_loop(0, passes, one_pass, carry)
+    return best, accepted
+
+
+def _solve(
+    H,
+    g,
+    C,
+    lower,
+    upper,
+    warm_start,
+    tol,
+    *,
+    max_iter: int,
+    polish: bool,
+    polish_passes: int,
+    polish_every: int,
+    check_every: int,
+    scaling: bool,
+    restart: bool,
+    lipschitz: str,
+    squarings: int,
+) -> QPSolution:
+    dtype = jnp.result_type(H, g, C, lower, upper, 1.0)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    H, g, C, lower, upper = (jnp.asarray(a, dtype) for a in (H, g, C, lower, upper))
+    m = C.shape[0]
+    # Below ~64 eps the fixed-point residual of ill-conditioned instances sits
+    # on its round-off floor (measured in float32: it stagnates at 2e-6 to
+    # 3e-5 relative), so a smaller tolerance would only burn max_iter.
+    tol = jnp.maximum(jnp.asarray(tol, dtype), 64 * jnp.finfo(dtype).eps)
+    d = _prepare(H, g, C, lower, upper, scaling=scaling, lipschitz=lipschitz, squarings=squarings)
+    inv_l = 1 / d.lip
+    lo_l, up_l = d.lo * inv_l, d.up * inv_l
+
+    if warm_start is None:
+        y0 = jnp.zeros((m,), dtype)
+    else:
+        y0 = jnp.asarray(warm_start, dtype) * d.inv_d
+        y0 = jnp.where(jnp.isfinite(y0), y0, 0)
+    z0 = d.q - d.ms @ y0
+
+    # z tracks C_s x(y) = q - M_s y; by linearity C_s x(w) is the same
+    # extrapolation of z, so one matrix-vector product per iteration gives
+    # both the gradient at w (next step) and the residual at y+ (stopping).
+    def substep(s: _State, check: bool) -> _State:
+        t_next = 0.5 * (1 + jnp.sqrt(1 + 4 * s.t * s.t))
+        beta = (s.t - 1) / t_next
+        w = s.y + beta * (s.y - s.y_prev)
+        zw = s.z + beta * (s.z - s.z_prev)
+        v = w + zw * inv_l
+        y_new = v - jnp.clip(v, lo_l, up_l)
+        z_new = d.q - d.ms @ y_new
+        if restart:
+            t_next = jnp.where(jnp.dot(w - y_new, y_new - s.y) > 0, jnp.ones_like(t_next), t_next)
+        done = _criterion(d, y_new, z_new, tol) if check else s.done
+        return s._replace(k=s.k + 1, y=y_new, y_prev=s.y, z=z_new, z_prev=s.z, t=t_next, done=done)
+
+    def block(s: _State) -> _State:
+        # The stopping test runs every check_every iterations only: under vmap
+        # each loop trip also pays a select per carried array.
+        for i in range(check_every):
+            s = substep(s, check=i == check_every - 1)
+        return s
+
+    def iterate(s: _State, stop) -> _State:
+        s = lax.while_loop(lambda s: (s.k + check_every <= stop) & ~s.done, block, s)
+        if check_every > 1:
+            s = lax.while_loop(lambda s: (s.k < stop) & ~s.done, lambda s: substep(s, True), s)
+        return s
+
+    chunk = polish_every if (polish and 0 < polish_every < max_iter) else max_iter
+    # With a warm start, round 0 is a polish of y0 alone (no iterations). One
+    # polish call site for everything keeps the compiled program small.
+    warm_round = polish and warm_start is not None
+
+    def outer_cond(s: _State):
+        # Round 0 always runs, so that lanes done at entry are polished too.
+        return ((s.k < max_iter) & ~s.done) | (s.rounds == 0)
+
+    def outer_body(s: _State) -> _State:
+        stop = jnp.minimum(s.k + chunk, max_iter)
+        if warm_round:
+            stop = jnp.where(s.rounds == 0, s.k, stop)
+        s = iterate(s, stop)
+        if polish:
+            # Also polish lanes that met the GPAD criterion: the polished
+            # point is exact where the active set is right. (The cond only
+            # saves work unbatched; under vmap both branches run.)
+            yp, acc = lax.cond(
+                s.polished,
+                lambda y: (y, jnp.zeros((), bool)),
+                lambda y: _polish(d, y, tol, polish_passes),
+                s.y,
+            )
+            s = s._replace(
+                y=jnp.where(acc, yp, s.y),
+                z=jnp.where(acc, d.q - d.ms @ yp, s.z),
+                done=s.done | acc,
+                polished=s.polished | acc,
+            )
+        return s._replace(rounds=s.rounds + 1)
+
+    zero_i = jnp.zeros((), jnp.int32)
+    done0 = _criterion(d, y0, z0, tol)
+    state0 = _State(zero_i, zero_i, y0, y0, z0, z0, jnp.ones((), dtype), done0, jnp.zeros((), bool))
+    s = lax.while_loop(outer_cond, outer_body, state0)
+
+    x = d.x0 - d.hinv_ct @ s.y
+    y = d.dscale * s.y
+    # Reported residuals, on the unscaled data.
+    cx = C @ x
+    prim = jnp.maximum(jnp.maximum(jnp.max(cx - upper), jnp.max(lower - cx)), jnp.zeros((), dtype))
+    dual = jnp.max(jnp.abs(H @ x + g + C.T @ y))
+    # Rows with y_i = 0 contribute 0 whatever their bound (0 * inf is NaN).
+    gap_terms = jnp.where(y > 0, y * (cx - jnp.where(y > 0, upper, 0)), 0) + jnp.where(
+        y < 0, y * (cx - jnp.where(y < 0, lower, 0)), 0
+    )
+    return QPSolution(
+        x=x,
+        multipliers=y,
+        primal_residual=prim,
+        dual_residual=dual,
+        gap=jnp.abs(jnp.sum(gap_terms)),
+        iterations=s.k,
+        converged=s.done,
+    )
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=(
+        "max_iter",
+        "polish",
+        "polish_passes",
+        "polish_every",
+        "check_every",
+        "scaling",
+        "restart",
+        "lipschitz",
+        "squarings",
+    ),
+)
+def solve_qp(
+    H: Array,
+    g: Array,
+    C: Array,
+    lower: Array,
+    upper: Array,
+    *,
+    warm_start: Array | None = None,
+    max_iter: int = 200,
+    tol: float | Array = 1e-6,
+    polish: bool = True,
+    polish_passes: int = 2,
+    polish_every: int = 0,
+    check_every: int = 5,
+    scaling: bool = True,
+    restart: bool = True,
+    lipschitz: str = "safe",
+    squarings: int = 3,
+) -> QPSolution:
+    """Solve ``min 1/2 x'Hx + g'x  s.t.  lower <= C x <= upper`` by GPAD.
+
+    Jit-compiled (all options but ``warm_start`` and ``tol`` are static);
+    traceable inside ``jit``/``vmap``/``scan``. To vmap, bind the options
+    first, e.g. ``jax.vmap(functools.partial(solve_qp, max_iter=100))``; to
+    vmap a warm start, wrap it in a lambda that passes it by keyword.
+
+    Stopping rule: at each check the iterate ``y`` (with ``z = C x(y)``) has
+    the fixed-point residual ``r = clip(z + L y, lower, upper) - z`` (computed
+    on scaled rows, measured in constraint units), and the loop stops when
+    ``||r||_inf <= tol * (1 + max |C x|)``, the max over rows with a finite
+    bound. ``||r||_inf`` bounds the primal residual, and a row with
+    ``y_i != 0`` has either ``C x`` within ``||r||_inf`` of its active bound or
+    a multiplier below ``||r||_inf / L`` (epsilon-complementarity);
+    stationarity holds by construction (``x = x(y)``). It stops at
+    ``max_iter`` otherwise. ``tol`` is floored at ``64 eps`` of the dtype.
+
+    Args:
+        H: ``(n, n)`` symmetric positive definite Hessian (its symmetric part
+            is used).
+        g: ``(n,)`` linear term.
+        C: ``(m, n)`` constraint matrix.
+        lower: ``(m,)`` lower bounds, ``-inf`` allowed.
+        upper: ``(m,)`` upper bounds, ``+inf`` allowed.
+        warm_start: ``(m,)`` initial multipliers (e.g. the previous solution's
+            ``multipliers``, shifted), or None for zeros. With ``polish``, the
+            active set it implies is tried first.
+        max_iter: iteration cap.
+        tol: relative tolerance of the stopping rule (may be traced).
+        polish: polish with the active set of the final iterate; accepted
+            only if it meets the stopping rule.
+        polish_passes: equality solves per polish (the second corrects the
+            active-set guess once).
+        polish_every: if > 0, also try the polish every that many iterations
+            and stop when it is accepted (fewer iterations, but each attempt
+            costs a factorisation; under vmap it did not pay off).
+        check_every: iterations between two evaluations of the stopping rule.
+        scaling: Jacobi scaling of the dual (for ablations).
+        restart: adaptive momentum restart (for ablations).
+        lipschitz: bound on ``L``: ``"safe"`` (default: min of the others),
+            ``"gershgorin"``, ``"frobenius"``, ``"power"``, or ``"exact"``
+            (LAPACK eigvalsh, for measurements only).
+        squarings: squarings in the ``"power"`` bound.
+
+    Returns:
+        :class:`QPSolution`, dtype following the inputs; ``iterations`` counts
+        GPAD iterations (in steps of ``check_every``), ``converged`` says the
+        stopping rule was met by the iterations or by an accepted polish.
+    """
+    # Static options only: these checks run once at trace time.
+    if lipschitz not in ("safe", "gershgorin", "frobenius", "power", "exact"):
+        raise ValueError(f"unknown lipschitz bound {lipschitz!r}")
+    if max_iter < 0 or check_every < 1 or polish_passes < 1 or polish_every < 0 or squarings < 0:
+        raise ValueError("need max_iter >= 0, check_every >= 1, polish_passes >= 1, polish_every >= 0")
+    return _solve(
+        H,
+        g,
+        C,
+        lower,
+        upper,
+        warm_start,
+        tol,
+        max_iter=max_iter,
+        polish=polish,
+        polish_passes=polish_passes,
+        polish_every=polish_every,
+        check_every=check_every,
+        scaling=scaling,
+        restart=restart,
+        lipschitz=lipschitz,
+        squarings=squarings,
+    )

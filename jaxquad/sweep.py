@@ -1,0 +1,428 @@
+"""The sweep engine: a study's samples through every controller, vmapped, chunked, resumable.
+
+For each controller, samples 0..n-1 run in chunks of ``chunk_size``; the last
+chunk is padded (with copies of its last sample, then dropped) so every chunk
+has the same shapes and each controller compiles once, whatever n is. A chunk
+is the pure ``jax.jit(jax.vmap(simulate + certificate))`` over per-sample
+controller, scenario and plant pytrees stacked along axis 0; static fields
+(steps, Np_max, Nc, ...) are the study's and identical across the batch.
+
+Reproducibility: the design is drawn up front from the seed
+(:mod:`jaxquad.sampling`), sample i's sensor-noise key is
+``fold_in(PRNGKey(seed), i)``, and every chunk is a pure function of its
+samples, so results do not depend on the order chunks run in, on resuming, or
+on the number of workers. With ``workers = 2`` two processes each compile and
+run whole chunks (XLA on CPU keeps only ~1.3 cores busy with one process).
+
+Host side: numpy and pandas live here and in storage/summary, never below.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import math
+import multiprocessing
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from jaxquad.sampling import draw_design
+from jaxquad.storage import RunDir, study_bytes, write_csv_atomic, write_parquet_atomic
+from jaxquad.study import NOMINAL_INERTIA, Study, load_study
+from jaxquad.summary import summarise
+
+AXES = ("roll", "pitch", "yaw")
+DEFAULT_CHUNK_SIZE = 256
+#: Counts traces of the chunk function (a test checks one per controller).
+TRACE_COUNT = {"n": 0}
+
+
+# ---------------------------------------------------------------------------
+# Per-sample inputs, built for a batch of indices (a single run is a batch of one).
+
+
+def _dtype(study: Study):
+    return np.float64 if study.precision == "float64" else np.float32
+
+
+def _limits(study: Study):
+    from jaxquad.runner import make_limits
+
+    return make_limits(study.scenario.limits, _dtype(study))
+
+
+def _noisy(study: Study) -> bool:
+    names = study.uncertain_dict
+    sampled = "noise_angle_std" in names or "noise_rate_std" in names
+    return sampled or any(v > 0 for v in study.scenario.noise_std)
+
+
+def build_inputs(study: Study, controller: str, design: dict[str, np.ndarray], indices: np.ndarray):
+    """(controller, scenario, plant) pytrees with a leading batch axis, for samples ``indices``."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxquad.scenario import Scenario, Sinusoid, constant, paper_reference
+    from jaxquad.simulate import DEFAULT_YAW_ERROR_BOUND, Plant
+    from jaxquad.study import build_controller
+
+    dtype = _dtype(study)
+    sc = study.scenario
+    n = len(indices)
+    rows = {k: v[indices] for k, v in design.items()}
+
+    def col(name, default):
+        return rows[name] if name in rows else np.full(n, default, float)
+
+    inertia = np.stack([col(f"inertia_{a}", NOMINAL_INERTIA[i]) for i, a in enumerate("xyz")], axis=1)
+    x0 = np.tile(np.asarray(sc.x0, float), (n, 1))
+    for i, a in zip((0, 2, 4), AXES, strict=True):
+        x0[:, i] = col(f"x0_{a}", sc.x0[i])
+    noise = np.tile(np.asarray(sc.noise_std, float), (n, 1))
+    if "noise_angle_std" in rows:
+        noise[:, [0, 2, 4]] = rows["noise_angle_std"][:, None]
+    if "noise_rate_std" in rows:
+        noise[:, [1, 3, 5]] = rows["noise_rate_std"][:, None]
+    amp = col("disturbance_amplitude", sc.disturbance_amplitude)
+    freq = col("disturbance_frequency_hz", sc.disturbance_frequency_hz)
+    phase = col("disturbance_phase", sc.disturbance_phase)
+
+    f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    ref = paper_reference(sc.dt, dtype) if sc.reference == "tracking" else constant(0.0, dtype)
+    ref = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n, *v.shape)), ref)
+    three = lambda v: np.repeat(v[:, None], 3, axis=1)  # noqa: E731
+    disturbance = Sinusoid(offset=f(np.zeros((n, 3))), amplitude=f(three(amp)),
+                           omega=f(three(2 * np.pi * freq)), phase=f(three(phase)))
+    base_key = jax.random.PRNGKey(study.sampler.seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base_key, i))(jnp.asarray(indices, jnp.uint32))
+    scenario = Scenario(reference=ref, disturbance=disturbance, x0=f(x0), dt=f(np.full(n, sc.dt)),
+                        noise_std=f(noise), noise_key=keys, steps=sc.steps, noisy=_noisy(study))
+    plant = Plant(inertia=f(inertia), attitude_bound=f(np.full(n, sc.attitude_bound)),
+                  yaw_error_bound=f(np.full(n, DEFAULT_YAW_ERROR_BOUND)), substeps=sc.substeps)
+
+    spec = study.controller(controller)
+    prefix = f"{controller}."
+    sampled = {k[len(prefix):]: v for k, v in rows.items() if k.startswith(prefix)}
+    limits = _limits(study)
+    if spec.model == "sampled":
+        sampled["inertia"] = inertia
+    if sampled:
+        ctrls = [build_controller(spec, dtype=dtype, limits=limits, dt=sc.dt,
+                                  **{k: (tuple(v[j]) if np.ndim(v) > 1 else float(v[j]))
+                                     for k, v in sampled.items()})
+                 for j in range(n)]
+        ctrl = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *ctrls)
+    else:
+        one = build_controller(spec, dtype=dtype, limits=limits, dt=sc.dt)
+        ctrl = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n, *jnp.shape(v))), one)
+    return ctrl, scenario, plant
+
+
+# ---------------------------------------------------------------------------
+# The pure batch function, jitted once per (treedef, chunk size).
+
+
+def _one(ctrl, scen, plant, *, with_trajectory: bool):
+    from jaxquad.certificate import mpc_certificate, no_certificate
+    from jaxquad.controllers.mpc import MPC
+    from jaxquad.simulate import simulate
+
+    res = simulate(ctrl, scen, plant)
+    if isinstance(ctrl, MPC):
+        cert = mpc_certificate(ctrl, plant.inertia)
+    else:
+        cert = no_certificate(plant.inertia.dtype)
+    return res.metrics, cert, (res.trajectory if with_trajectory else None)
+
+
+_JITTED: dict = {}
+#: Samples per vmapped block. XLA's CPU kernels round differently for
+#: different batch widths (measured in float32: widths 8 and 16 agree bit for
+#: bit, 32 and 64 differ from them in the last bits), so a chunk always runs
+#: as ``lax.map`` over blocks of this fixed width; results are then bitwise
+#: identical whatever the chunk size (tests/test_sweep.py). Wider blocks run
+#: faster (measured: 64 lanes ~0.65x the throughput of one 256-wide vmap),
+#: but pad small sweeps more; changing LANES changes results in the last bits.
+LANES = 64
+
+
+def padded_size(chunk_size: int) -> int:
+    """The batch a chunk of ``chunk_size`` samples actually runs: a multiple of LANES."""
+    return -(-chunk_size // LANES) * LANES
+
+
+def batch_function(with_trajectory: bool = False):
+    """jit(lax.map(vmap(simulate + certificate))) over blocks of LANES samples; compiled once per
+    controller pytree structure and chunk size. Inputs have a leading axis, a multiple of LANES."""
+    if with_trajectory not in _JITTED:
+        import jax
+
+        def traced(*args):
+            TRACE_COUNT["n"] += 1
+            return _one(*args, with_trajectory=with_trajectory)
+
+        def batched(*args):
+            blocks = jax.tree_util.tree_map(lambda v: v.reshape((-1, LANES, *v.shape[1:])), args)
+            out = jax.lax.map(lambda b: jax.vmap(traced)(*b), blocks)
+            return jax.tree_util.tree_map(lambda v: v.reshape((-1, *v.shape[2:])), out)
+
+        _JITTED[with_trajectory] = jax.jit(batched)
+    return _JITTED[with_trajectory]
+
+
+def _columns(metrics, cert) -> dict[str, np.ndarray]:
+    import dataclasses
+
+    out = {}
+    for field in dataclasses.fields(metrics):
+        v = np.asarray(getattr(metrics, field.name))
+        if v.ndim == 2:
+            stem, _, unit = field.name.rpartition("_")
+            for i, a in enumerate(AXES):
+                out[f"{stem}_{a}_{unit}"] = v[:, i]
+        else:
+            out[field.name] = v
+    for field in dataclasses.fields(cert):
+        out[f"cert_{field.name}"] = np.asarray(getattr(cert, field.name))
+    return out
+
+
+def run_chunk(study: Study, controller: str, design: dict[str, np.ndarray], indices: np.ndarray,
+              chunk_size: int) -> pd.DataFrame:
+    """Rows of one chunk: ``indices`` (at most chunk_size samples), padded to chunk_size and run."""
+    import jax
+
+    jax.config.update("jax_enable_x64", study.precision == "float64")
+    n = len(indices)
+    padded = np.concatenate([indices, np.full(padded_size(chunk_size) - n, indices[-1])]).astype(np.int64)
+    args = build_inputs(study, controller, design, padded)
+    metrics, cert, _ = batch_function()(*args)
+    cols = {k: v[:n] for k, v in _columns(metrics, cert).items()}
+    df = pd.DataFrame({"controller": controller, "controller_type": study.controller(controller).type,
+                       "sample": indices.astype(np.int64),
+                       **{k: v[indices] for k, v in design.items()}, **cols})
+    return df
+
+
+# ---------------------------------------------------------------------------
+# Executors.
+
+
+def _worker_init(precision: str) -> None:
+    import jax
+
+    jax.config.update("jax_enable_x64", precision == "float64")
+
+
+def _chunks(n: int, chunk_size: int) -> list[np.ndarray]:
+    return [np.arange(s, min(s + chunk_size, n)) for s in range(0, n, chunk_size)]
+
+
+def default_workers() -> int:
+    """One process. Measured on the 2-core dev machine (under load from other jobs): 2 workers were
+    not faster, and their results were not bit-identical to a single process's (see README)."""
+    return 1
+
+
+def run_sweep(
+    study: Study | str | Path,
+    *,
+    samples: int | None = None,
+    seed: int | None = None,
+    out: str | Path | None = None,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    resume: bool = False,
+    controllers: list[str] | None = None,
+    save_traces: int = 0,
+    workers: int | None = None,
+    progress: bool = True,
+) -> pd.DataFrame:
+    """Run a study; return its results (one row per (controller, sample)).
+
+    Args:
+        study: a study file, or a validated :class:`~jaxquad.study.Study`.
+        samples, seed: override the study's sampler.samples / sampler.seed.
+        out: run folder; default ``runs/<study name>``.
+        chunk_size: samples per compiled batch (bounds memory; results do not depend on it).
+        resume: continue the sweep already in ``out`` (same study and settings).
+        controllers: run only these of the study's controllers.
+        save_traces: keep the time series of this many samples per controller (the worst by RMSE norm,
+            diverged first) in ``traces.parquet``.
+        workers: processes running chunks (default 1; see :func:`default_workers`).
+        progress: show a rich progress bar.
+
+    Raises:
+        StudyError (or ResumeError): bad study or settings; nothing is written.
+    """
+    path = None
+    if not isinstance(study, Study):
+        path = Path(study)
+        study = load_study(path)
+    study = study.with_overrides(samples=samples, seed=seed, controllers=controllers)
+    from jaxquad.study import _check_int
+
+    _check_int("--chunk-size", chunk_size, 1, 1_000_000)
+    _check_int("--save-traces", save_traces, 0, study.sampler.samples)
+    workers = default_workers() if workers is None else _check_int("--workers", workers, 1, 64)
+    out = Path(out) if out is not None else Path("runs") / study.name
+    design = draw_design(study)
+    n = study.sampler.samples
+    chunk_size = min(chunk_size, n)
+    chunks = _chunks(n, chunk_size)
+    names = list(study.controller_names)
+    settings = {"study_sha256": study.digest(), "samples": n, "seed": study.sampler.seed,
+                "chunk_size": chunk_size, "controllers": names, "precision": study.precision}
+    run = RunDir(out, settings)
+    run.open(study_bytes(study, path), resume=resume)
+    run.manifest["settings_info"] = {"workers": workers, "study_name": study.name}
+
+    todo = [(c, i) for c in names for i in range(len(chunks)) if not run.done(c, i)]
+    status = "interrupted"
+    import jax
+
+    x64_before = jax.config.jax_enable_x64  # restored below: a sweep must not change the caller's JAX
+    try:
+        total = len(names) * n
+        done = total - sum(len(chunks[i]) for _, i in todo)
+        with _progress(progress, total=total, done=done, label=study.name) as bar:
+            if workers == 1 or len(todo) <= 1:
+                for c, i in todo:
+                    run.write_chunk(c, i, run_chunk(study, c, design, chunks[i], chunk_size))
+                    bar(len(chunks[i]))
+            else:
+                ctx = multiprocessing.get_context("spawn")
+                with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                            initargs=(study.precision,)) as pool:
+                    futures = {pool.submit(run_chunk, study, c, design, chunks[i], chunk_size): (c, i)
+                               for c, i in todo}
+                    try:
+                        for fut in cf.as_completed(futures):
+                            c, i = futures[fut]
+                            run.write_chunk(c, i, fut.result())
+                            bar(len(chunks[i]))
+                    except BaseException:
+                        pool.shutdown(wait=False, cancel_futures=True)
+                        raise
+        results = run.read_chunks(names, len(chunks))
+        results = results.sort_values(["controller", "sample"], kind="stable").reset_index(drop=True)
+        write_parquet_atomic(results, out / "results.parquet")
+        write_csv_atomic(summarise(results), out / "summary.csv")
+        if study.timing.enabled:
+            write_csv_atomic(time_per_step(study), out / "timing.csv")
+        if save_traces:
+            kept = traces(study, design, results, save_traces, chunk_size)
+            write_parquet_atomic(kept, out / "traces.parquet")
+        status = "complete"
+        results.attrs["out"] = str(out)
+        return results
+    finally:
+        jax.config.update("jax_enable_x64", x64_before)
+        run.finish(status)
+
+
+class _progress:
+    """A rich progress bar with samples/s and ETA (a no-op when disabled)."""
+
+    def __init__(self, enabled: bool, *, total: int, done: int, label: str):
+        self.enabled, self.total, self.done, self.label = enabled, total, done, label
+
+    def __enter__(self):
+        if not self.enabled:
+            return lambda k: None
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TaskProgressColumn,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        speed = TextColumn("{task.fields[speed]}")
+        self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                            TaskProgressColumn(), speed, TimeElapsedColumn(), TextColumn("ETA"),
+                            TimeRemainingColumn())
+        self.bar.__enter__()
+        self.task = self.bar.add_task(self.label, total=self.total, completed=self.done, speed="")
+        self.t0, self.start = time.perf_counter(), self.done
+
+        def advance(k):
+            self.done += k
+            rate = (self.done - self.start) / max(time.perf_counter() - self.t0, 1e-9)
+            self.bar.update(self.task, advance=k, speed=f"{rate:,.0f} samples/s")
+
+        return advance
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self.bar.__exit__(*exc)
+        return False
+
+
+# ---------------------------------------------------------------------------
+# Compute time per control step (Table 6) and saved traces.
+
+
+def time_per_step(study: Study) -> pd.DataFrame:
+    """Median wall time per control step of one unbatched, jitted closed loop per controller
+    (sample 0's design replaced by the nominal plant and scenario), measured here, never assumed."""
+    import jax
+
+    from jaxquad.simulate import simulate
+
+    jax.config.update("jax_enable_x64", study.precision == "float64")
+    rows = []
+    nominal = {}
+    for c in study.controller_names:
+        batch = build_inputs(study, c, nominal, np.zeros(1, int))
+        ctrl, scen, plant = jax.tree_util.tree_map(lambda v: v[0], batch)
+        fn = jax.jit(simulate)
+        t0 = time.perf_counter()
+        compiled = fn.lower(ctrl, scen, plant).compile()
+        compile_s = time.perf_counter() - t0
+        runs = []
+        for _ in range(study.timing.repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(ctrl, scen, plant).metrics.rmse_rad)
+            runs.append(time.perf_counter() - t0)
+        med = statistics.median(runs)
+        rows.append({"controller": c, "controller_type": study.controller(c).type, "steps": scen.steps,
+                     "repeats": study.timing.repeats, "compile_s": compile_s, "median_run_s": med,
+                     "us_per_step": med / scen.steps * 1e6, "precision": study.precision})
+    return pd.DataFrame(rows)
+
+
+def traces(study: Study, design, results: pd.DataFrame, count: int, chunk_size: int) -> pd.DataFrame:
+    """Time series of the ``count`` worst samples per controller, rerun through a padded chunk."""
+    import jax  # noqa: F401
+
+    frames = []
+    for c, g in results.groupby("controller", sort=False):
+        norm = np.sqrt(sum(g[f"rmse_{a}_rad"].to_numpy(float) ** 2 for a in AXES))
+        order = np.lexsort((-np.nan_to_num(norm, nan=np.inf), ~g["diverged"].to_numpy(bool)))
+        picked = np.sort(g["sample"].to_numpy()[order[:count]])
+        size = padded_size(max(chunk_size, len(picked)))
+        padded = np.concatenate([picked, np.full(size - len(picked), picked[-1])])
+        _, _, traj = batch_function(with_trajectory=True)(*build_inputs(study, c, design, padded))
+        for j, s in enumerate(picked):
+            t = np.asarray(traj.t[j])
+            x = np.asarray(traj.x[j])
+            r = np.asarray(traj.reference[j])
+            u = np.vstack([np.asarray(traj.u[j]), np.full((1, 3), np.nan)])
+            cols = {"controller": c, "sample": int(s), "k": np.arange(len(t)), "t_s": t,
+                    "valid": np.asarray(traj.valid[j])}
+            for i, a in enumerate(AXES):
+                cols[f"{a}_rad"] = x[:, 2 * i]
+                cols[f"{a}_rate_rad_s"] = x[:, 2 * i + 1]
+                cols[f"ref_{a}_rad"] = r[:, i]
+                cols[f"u_{a}_nm"] = u[:, i]
+            frames.append(pd.DataFrame(cols))
+    return pd.concat(frames, ignore_index=True)
+
+
+def sample_count(n: int, chunk_size: int) -> int:
+    return math.ceil(n / chunk_size)

@@ -1,0 +1,72 @@
+"""Note 21's certificate against numpy / scipy computed from scratch (powers of A, eigvals,
+solve_discrete_lyapunov) and the observer contraction against its closed form."""
+
+import jax
+import numpy as np
+import pytest
+from scipy.linalg import solve_discrete_lyapunov
+
+from jaxquad.certificate import mpc_certificate
+from jaxquad.controllers import afmpc, do_afmpc, linear_mpc
+from jaxquad.fuzzy import PAPER_OPERATING_POINTS_DEG, fuzzy_model, linearise, model_at, operating_state
+
+NOMINAL = np.array([0.029, 0.029, 0.055])
+
+
+def _gain_by_powers(A, B, q, w, n_p, n_c):
+    """Unconstrained first move of the tracking MPC with r = 0, from explicit prediction matrices."""
+    C = np.zeros((3, 6))
+    C[0, 0] = C[1, 2] = C[2, 4] = 1
+    Phi = np.vstack([C @ np.linalg.matrix_power(A, j) for j in range(1, n_p + 1)])
+    Gam = np.zeros((3 * n_p, 3 * n_c))
+    for j in range(1, n_p + 1):
+        for i in range(j):  # input applied at step i affects y(j)
+            blk = min(i, n_c - 1)
+            Gam[3 * (j - 1):3 * j, 3 * blk:3 * blk + 3] += C @ np.linalg.matrix_power(A, j - 1 - i) @ B
+    Q = np.kron(np.eye(n_p), np.diag(q))
+    W = np.kron(np.eye(n_c), np.diag(w))
+    H = 2 * (Gam.T @ Q @ Gam + W)
+    F = 2 * Gam.T @ Q @ Phi
+    return -np.linalg.solve(H, F)[:3]
+
+
+def _reference(ctrl, inertia):
+    rules = fuzzy_model(ctrl.model_inertia, ctrl.dt, centers_deg=ctrl.centers_deg, sigma_deg=ctrl.sigma_deg)
+    rhos, mins = [], []
+    for n_p in sorted({int(ctrl.np_min), int(ctrl.np_init), ctrl.np_max}):
+        for c in np.deg2rad(PAPER_OPERATING_POINTS_DEG):
+            x = operating_state(jax.numpy.asarray(c))
+            m = model_at(rules, x)
+            K = _gain_by_powers(np.asarray(m.A), np.asarray(m.B), np.asarray(ctrl.q), np.asarray(ctrl.w),
+                                n_p, ctrl.n_c)
+            p = linearise(x, jax.numpy.asarray(inertia), ctrl.dt)
+            A_cl = np.asarray(p.A) + np.asarray(p.B) @ K
+            rhos.append(np.max(np.abs(np.linalg.eigvals(A_cl))))
+            P = solve_discrete_lyapunov(A_cl.T, np.eye(6))
+            mins.append(np.linalg.eigvalsh(P).min())
+    return max(rhos), min(mins)
+
+
+@pytest.mark.parametrize("make", [do_afmpc, afmpc, linear_mpc])
+@pytest.mark.parametrize("scale", [1.0, 1.1, 0.9])
+def test_certificate_matches_numpy_and_scipy(make, scale):
+    ctrl = make()
+    inertia = NOMINAL * np.array([scale, 1.0, 1.0 / scale])
+    cert = jax.jit(mpc_certificate)(ctrl, jax.numpy.asarray(inertia))
+    rho, min_eig = _reference(ctrl, inertia)
+    np.testing.assert_allclose(cert.spectral_radius, rho, rtol=1e-9)
+    np.testing.assert_allclose(cert.lyapunov_min_eig, min_eig, rtol=1e-8)
+    assert bool(cert.lyapunov_ok) == (rho < 1)
+    if ctrl.observer:
+        lam = np.asarray(ctrl.observer_lambda)
+        expected = np.max(np.abs(1 - (1 - lam) * NOMINAL / inertia))
+        np.testing.assert_allclose(cert.observer_contraction, expected, rtol=1e-9)
+    else:
+        assert np.isnan(cert.observer_contraction)
+
+
+def test_an_unstable_local_loop_is_not_certified():
+    # A plant 50x lighter than the model: the nominal gains overshoot wildly.
+    cert = jax.jit(mpc_certificate)(do_afmpc(), jax.numpy.asarray(NOMINAL / 50))
+    assert float(cert.spectral_radius) > 1 and not bool(cert.lyapunov_ok)
+    assert float(cert.observer_contraction) > 1

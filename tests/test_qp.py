@@ -1,0 +1,434 @@
+"""Tests of jaxquad.qp (GPAD dense QP solver) against DAQP, an independent solver.
+
+DAQP's multipliers ``info["lam"]`` use the same convention as ours, checked
+empirically (min 1/2 x^2 - 2x, x <= 1 gives lam = +1 at the upper bound;
+x >= -1 with +2x gives lam = -1): ``H x + g + C' lam = 0``, ``lam_i > 0`` at
+the upper bound, ``< 0`` at the lower one. ``qp_reference.daqp_solve`` maps
+infinite bounds to +-1e30 for DAQP.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from qp_reference import daqp_solve
+
+from jaxquad.qp import QPSolution, box_and_rate_constraints, solve_qp
+
+# The MPC's QP: 3 inputs x 3 moves, amplitude and rate rows.
+N_IN, N_MV = 3, 3
+N, M = N_IN * N_MV, 2 * N_IN * N_MV
+AMP = np.array([1.182, 1.182, 0.131])  # N m
+RATE = 0.709  # N m per sample
+W_DIAG = np.tile([0.075, 0.075, 0.045], N_MV)
+C_NP = np.asarray(box_and_rate_constraints(N_IN, N_MV, dtype=jnp.float64))
+BATCH = 2000
+
+# One compiled program per dtype and calling convention, shared by the tests.
+batched = jax.jit(jax.vmap(solve_qp))
+batched_warm = jax.jit(jax.vmap(lambda H, g, C, lo, up, w: solve_qp(H, g, C, lo, up, warm_start=w)))
+
+
+# --------------------------------------------------------------------------
+# Instances and the reusable DAQP comparison
+# --------------------------------------------------------------------------
+
+
+def mpc_bounds(rng, count):
+    """Amplitude bounds +-AMP shifted by a small offset; rate rows around a
+    previous input inside the amplitude box, so u = u_prev is always feasible."""
+    off = rng.uniform(-0.1, 0.1, size=(count, N_IN)) * AMP
+    amp_lo, amp_hi = -AMP + off, AMP + off
+    u_prev = rng.uniform(amp_lo, amp_hi)
+    rest = np.full((count, N_IN * (N_MV - 1)), RATE)
+    lower = np.concatenate([np.tile(amp_lo, N_MV), u_prev - RATE, -rest], axis=1)
+    upper = np.concatenate([np.tile(amp_hi, N_MV), u_prev + RATE, rest], axis=1)
+    return lower, upper
+
+
+def dynamic_matrix(rng, count, horizon=20):
+    """G of a step-response (dynamic-matrix) MPC: 3x3 first-order-plus-delay
+    plants, 20 outputs steps x 3 moves. Its columns are strongly correlated,
+    so H is ill-conditioned (cond ~1e3 - 2e4), unlike a random G."""
+    gain = rng.normal(size=(count, 3, 3))
+    tau = rng.uniform(1.0, 10.0, size=(count, 3, 3))
+    delay = rng.integers(0, 3, size=(count, 3, 3))
+    k = np.arange(horizon + 1)[None, :, None, None]
+    step = gain[:, None] * np.where(k > delay[:, None], 1 - np.exp(-(k - delay[:, None]) / tau[:, None]), 0.0)
+    G = np.zeros((count, 3 * horizon, N))
+    for p in range(1, horizon + 1):
+        for j in range(min(p, N_MV)):
+            G[:, 3 * (p - 1) : 3 * p, 3 * j : 3 * j + 3] = step[:, p - j]
+    return G
+
+
+def mpc_instances(seed, count=BATCH, family="random"):
+    """Feasible QPs of the MPC's shape: H = 2 (G'G + W), g = -2 G'e.
+
+    ``family="random"``: G ~ N(0, 0.5^2), 60 x 9 (cond(H) ~ 2 - 8).
+    ``family="dynamic"``: the ill-conditioned step-response G above.
+    The tracking error e has a log-uniform scale in [0.1, 3], so that some
+    instances are unconstrained and most saturate something.
+    """
+    rng = np.random.default_rng(seed)
+    G = rng.normal(size=(count, 60, N)) * 0.5 if family == "random" else dynamic_matrix(rng, count)
+    H = 2 * (np.einsum("bki,bkj->bij", G, G) + np.diag(W_DIAG))
+    scale = np.exp(rng.uniform(np.log(0.1), np.log(3.0), size=(count, 1)))
+    g = -2 * np.einsum("bki,bk->bi", G, rng.normal(size=(count, G.shape[1])) * scale)
+    lower, upper = mpc_bounds(rng, count)
+    C = np.broadcast_to(C_NP, (count, M, N)).copy()
+    return H, g, C, lower, upper
+
+
+def assert_matches_daqp(H, g, C, lower, upper, sol, atol, *, y_atol=None):
+    """Assert that ``sol`` (one QP or a batch) is DAQP's solution; return statistics.
+
+    Checks, per instance, with ``s_x = 1 + ||x_daqp||_inf``:
+
+    * ``||x - x_daqp||_inf <= atol * s_x`` (x is unique: H is positive definite);
+    * our multipliers are a valid KKT certificate on their own: stationarity
+      ``||H x + g + C'y||_inf <= y_atol * (1 + ||g||_inf + ||C'y||_inf)``,
+      feasibility ``<= atol * (1 + ||Cx||_inf)`` and, row by row,
+      ``|y_i| * slack_i <= y_atol * s_y * s_x`` (slack at the bound of y's sign);
+    * where the multipliers are unique (the rows active at DAQP's x, slack <=
+      1e-7, are linearly independent), ``||y - y_daqp||_inf <= y_atol * s_y``,
+      ``s_y = 1 + ||y_daqp||_inf``. Where they are not (e.g. u_0 and u_2 at
+      the same amplitude limit with u_1 one rate step away: four active rows
+      on three variables) any valid certificate is accepted.
+
+    Args:
+        H, g, C, lower, upper: the problem(s), shapes as for ``solve_qp``,
+            optionally with one leading batch axis.
+        sol: the :class:`QPSolution` (batched like the problem).
+        atol: tolerance on x (and feasibility), relative to ``s_x``.
+        y_atol: tolerance on the multipliers, default ``10 * atol``.
+
+    Returns:
+        dict with ``x_errs`` (per instance) and ``x_err`` (max) relative x errors, ``y_err`` (max relative
+        multiplier error where unique), ``active_agreement`` (fraction of
+        instances whose active sets, |y| > 1e-6 s_y with sign, agree with
+        DAQP's; over the instances with unique multipliers),
+        ``frac_active`` (fraction of instances with an active constraint in
+        DAQP's solution), ``n_degenerate`` and ``n``.
+    """
+    y_atol = 10 * atol if y_atol is None else y_atol
+    H, g, C, lower, upper = (np.asarray(a, np.float64) for a in (H, g, C, lower, upper))
+    x, y = np.asarray(sol.x, np.float64), np.asarray(sol.multipliers, np.float64)
+    if H.ndim == 2:
+        H, g, C, lower, upper, x, y = (a[None] for a in (H, g, C, lower, upper, x, y))
+    assert np.all(np.isfinite(x)) and np.all(np.isfinite(y)), "non-finite solution"
+    x_err, y_err, agree, active, degenerate = [], [], [], [], []
+    for b in range(H.shape[0]):
+        x_ref, y_ref = daqp_solve(H[b], g[b], C[b], lower[b], upper[b])
+        s_x, s_y = 1 + np.abs(x_ref).max(), 1 + np.abs(y_ref).max()
+        ex = np.abs(x[b] - x_ref).max() / s_x
+        assert ex <= atol, f"instance {b}: x error {ex:.3g} > {atol:.3g}"
+        x_err.append(ex)
+
+        cx = C[b] @ x[b]
+        viol = max(0.0, np.max(cx - upper[b]), np.max(lower[b] - cx))
+        assert viol <= atol * (1 + np.abs(cx).max()), f"instance {b}: infeasible by {viol:.3g}"
+        cty = C[b].T @ y[b]
+        stat = np.abs(H[b] @ x[b] + g[b] + cty).max()
+        assert stat <= y_atol * (1 + np.abs(g[b]).max() + np.abs(cty).max()), (
+            f"instance {b}: stationarity {stat:.3g}"
+        )
+        with np.errstate(invalid="ignore"):
+            slack = np.where(y[b] > 0, upper[b] - cx, np.where(y[b] < 0, cx - lower[b], 0.0))
+        comp = np.abs(y[b]) * np.abs(np.nan_to_num(slack, posinf=0.0))
+        assert np.all(np.isfinite(slack[y[b] != 0])), f"instance {b}: multiplier on an infinite bound"
+        assert comp.max() <= y_atol * s_y * s_x, f"instance {b}: complementarity {comp.max():.3g}"
+
+        cx_ref = C[b] @ x_ref
+        tight = (np.abs(upper[b] - cx_ref) <= 1e-7) | (np.abs(cx_ref - lower[b]) <= 1e-7)
+        unique = np.linalg.matrix_rank(C[b][tight], tol=1e-9) == tight.sum() if tight.any() else True
+        degenerate.append(not unique)
+        active.append(bool(np.any(np.abs(y_ref) > 1e-9)))
+        if unique:
+            ey = np.abs(y[b] - y_ref).max() / s_y
+            assert ey <= y_atol, f"instance {b}: multiplier error {ey:.3g} > {y_atol:.3g}"
+            y_err.append(ey)
+            thr = 1e-6 * s_y
+            agree.append(
+                np.array_equal(np.sign(y[b]) * (np.abs(y[b]) > thr), np.sign(y_ref) * (np.abs(y_ref) > thr))
+            )
+    return {
+        "x_errs": np.asarray(x_err),
+        "x_err": float(np.max(x_err)),
+        "y_err": float(np.max(y_err)) if y_err else 0.0,
+        "active_agreement": float(np.mean(agree)) if agree else 1.0,
+        "frac_active": float(np.mean(active)),
+        "n_degenerate": int(np.sum(degenerate)),
+        "n": int(H.shape[0]),
+    }
+
+
+@pytest.fixture(scope="module")
+def instances():
+    return mpc_instances(seed=0)
+
+
+@pytest.fixture(scope="module", params=[jnp.float64, jnp.float32], ids=["f64", "f32"])
+def solved(request, instances):
+    dtype = request.param
+    sol = batched(*(jnp.asarray(a, dtype) for a in instances))
+    return dtype, sol
+
+
+# --------------------------------------------------------------------------
+# Accuracy against DAQP
+# --------------------------------------------------------------------------
+
+
+def test_box_and_rate_constraints():
+    C = box_and_rate_constraints(3, 3, dtype=jnp.float32)
+    assert C.shape == (18, 9) and C.dtype == jnp.float32
+    u = np.arange(9.0) ** 2
+    cu = np.asarray(box_and_rate_constraints(3, 3, dtype=jnp.float64)) @ u
+    np.testing.assert_array_equal(cu[:9], u)
+    np.testing.assert_array_equal(cu[9:12], u[:3])  # first move, vs u_prev outside
+    np.testing.assert_array_equal(cu[12:], u[3:] - u[:-3])
+    assert box_and_rate_constraints(2, 4).shape == (16, 8)
+
+
+def test_matches_daqp(solved, instances):
+    """Thousands of MPC-shaped QPs, vmapped, against DAQP one by one.
+
+    float64: the polish makes the answer exact up to round-off of a 9x9
+    system with cond(H) < 10 (~1e-15, measured); an unpolished lane would
+    still meet the GPAD stopping rule, tol = 1e-6 relative, which bounds its
+    error at a few 1e-6: assert 1e-5 for all and ~round-off for 99.5%.
+    float32: eps 6e-8 x cond(H) < 10 x |x| ~ 1 gives ~1e-6 (measured max
+    4.4e-7 relative); assert 1e-5. Multipliers are 10x looser by default.
+    """
+    dtype, sol = solved
+    assert sol.x.dtype == dtype and sol.multipliers.dtype == dtype
+    assert sol.iterations.dtype == jnp.int32 and sol.converged.dtype == jnp.bool_
+    stats = assert_matches_daqp(*instances, sol, atol=1e-5)
+    # The test means something only if many instances hit their limits.
+    assert stats["frac_active"] >= 0.3, stats
+    assert stats["active_agreement"] >= 0.995, stats
+    assert bool(np.all(sol.converged))
+    exact = 1e-12 if dtype == jnp.float64 else 2e-6
+    assert np.mean(stats["x_errs"] <= exact) >= 0.995, np.quantile(stats["x_errs"], [0.5, 0.99, 1])
+    it = np.asarray(sol.iterations)
+    print(
+        f"\n{dtype.__name__}: x_err {stats['x_err']:.2g} y_err {stats['y_err']:.2g} "
+        f"active agreement {stats['active_agreement']:.4f} frac active {stats['frac_active']:.3f} "
+        f"degenerate {stats['n_degenerate']}/{stats['n']}; iterations median {np.median(it)} max {it.max()}"
+    )
+
+
+def test_reported_residuals(solved, instances):
+    """primal_residual, dual_residual and gap are what their docstrings say."""
+    dtype, sol = solved
+    H, g, C, lo, up = instances
+    x, y = np.asarray(sol.x, np.float64), np.asarray(sol.multipliers, np.float64)
+    cx = np.einsum("bij,bj->bi", C, x)
+    prim = np.maximum(np.maximum(cx - up, lo - cx).max(1), 0)
+    dual = np.abs(np.einsum("bij,bj->bi", H, x) + g + np.einsum("bji,bj->bi", C, y)).max(1)
+    gap = np.abs(np.sum(y * cx - up * np.maximum(y, 0) - lo * np.minimum(y, 0), axis=1))
+    rtol = 1e-9 if dtype == jnp.float64 else 1e-3
+    scale = 1 + np.abs(g).max(1)
+    np.testing.assert_allclose(np.asarray(sol.primal_residual), prim, atol=rtol)
+    np.testing.assert_allclose(np.asarray(sol.dual_residual), dual, atol=rtol * scale.max())
+    np.testing.assert_allclose(np.asarray(sol.gap), gap, atol=rtol * scale.max())
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32], ids=["f64", "f32"])
+def test_ill_conditioned_family(dtype):
+    """Step-response H, cond ~1e3 - 2e4: GPAD needs more iterations, and some
+    lanes stop at max_iter. What must hold: a lane that says converged is
+    accurate, and nearly all lanes converge (measured 99.6%).
+
+    Tolerances: float64, the GPAD rule at tol 1e-6 (measured max error of a
+    converged lane 4e-8 relative); float32, eps x cond ~ 1e-3 at worst
+    (measured 2.3e-5).
+    """
+    H, g, C, lo, up = mpc_instances(seed=1, family="dynamic")
+    sol = batched(*(jnp.asarray(a, dtype) for a in (H, g, C, lo, up)))
+    conv = np.asarray(sol.converged)
+    assert conv.mean() >= 0.985, conv.mean()
+    atol = 1e-5 if dtype == jnp.float64 else 1e-3
+    idx = np.flatnonzero(conv)[:500]
+    part = QPSolution(
+        *(
+            np.asarray(f)[idx]
+            for f in (
+                sol.x,
+                sol.multipliers,
+                sol.primal_residual,
+                sol.dual_residual,
+                sol.gap,
+                sol.iterations,
+                sol.converged,
+            )
+        )
+    )
+    stats = assert_matches_daqp(H[idx], g[idx], C[idx], lo[idx], up[idx], part, atol=atol, y_atol=10 * atol)
+    assert stats["frac_active"] >= 0.3, stats
+
+
+def test_infinite_bounds():
+    """Rows with one or both bounds infinite: no NaN anywhere, DAQP's answer."""
+    H, g, C, lo, up = mpc_instances(seed=2)
+    rng = np.random.default_rng(3)
+    lo = np.where(rng.random(lo.shape) < 0.3, -np.inf, lo)
+    up = np.where(rng.random(up.shape) < 0.3, np.inf, up)
+    lo[:, 4], up[:, 4] = -np.inf, np.inf  # a row that is free on both sides
+    sol = batched(*(jnp.asarray(a) for a in (H, g, C, lo, up)))
+    for field in (sol.x, sol.multipliers, sol.primal_residual, sol.dual_residual, sol.gap):
+        assert np.all(np.isfinite(np.asarray(field)))
+    assert np.all(np.asarray(sol.multipliers)[:, 4] == 0)
+    stats = assert_matches_daqp(
+        H[:500], g[:500], C[:500], lo[:500], up[:500], jax.tree.map(lambda a: a[:500], sol), atol=1e-5
+    )
+    assert stats["frac_active"] >= 0.3, stats
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32], ids=["f64", "f32"])
+def test_unconstrained(dtype, instances):
+    """All bounds infinite: x = -H^{-1} g, zero multipliers, no iteration."""
+    H, g, C, lo, _ = instances
+    inf = np.full_like(lo, np.inf)
+    sol = batched(*(jnp.asarray(a, dtype) for a in (H, g, C, -inf, inf)))
+    x_ref = -np.linalg.solve(H, g[..., None])[..., 0]
+    rtol = 1e-12 if dtype == jnp.float64 else 1e-5
+    np.testing.assert_allclose(np.asarray(sol.x, np.float64), x_ref, rtol=rtol, atol=rtol)
+    assert np.all(np.asarray(sol.multipliers) == 0)
+    assert int(sol.iterations.max()) == 0 and bool(np.all(sol.converged))
+    assert float(sol.gap.max()) == 0 and float(sol.primal_residual.max()) == 0
+
+
+def test_zero_and_duplicate_rows():
+    """A zero row (bounds around 0) and a duplicated row do not break the
+    scaling, the Lipschitz bound or the polish."""
+    H, g, C, lo, up = (a[0] for a in mpc_instances(seed=5, count=1))
+    g = g * 20  # push the solution into the limits
+    C2 = np.vstack([C, np.zeros((1, N)), C[:1]])
+    lo2, up2 = np.append(lo, [-1.0, lo[0]]), np.append(up, [1.0, up[0]])
+    sol = solve_qp(*(jnp.asarray(a) for a in (H, g, C2, lo2, up2)))
+    stats = assert_matches_daqp(H, g, C2, lo2, up2, sol, atol=1e-5)
+    assert stats["frac_active"] == 1.0
+    assert float(sol.multipliers[18]) == 0
+
+
+def test_honest_when_not_converged():
+    """With one iteration and no polish, constrained lanes report converged=False."""
+    H, g, C, lo, up = mpc_instances(seed=6, count=64)
+    sol = jax.vmap(functools.partial(solve_qp, max_iter=1, polish=False, check_every=1))(
+        *(jnp.asarray(a) for a in (H, g, C, lo, up))
+    )
+    unconstrained = np.array(
+        [np.all(np.abs(daqp_solve(*(a[b] for a in (H, g, C, lo, up)))[1]) < 1e-9) for b in range(64)]
+    )
+    conv = np.asarray(sol.converged)
+    assert not conv[~unconstrained].any()
+    assert conv[unconstrained].all()
+
+
+# --------------------------------------------------------------------------
+# Transformations: vmap, jit, recompilation, warm start
+# --------------------------------------------------------------------------
+
+
+def test_vmap_equals_loop(instances):
+    data = [jnp.asarray(a[:8]) for a in instances]
+    vm = batched(*data)
+    for b in range(8):
+        one = solve_qp(*(a[b] for a in data))
+        np.testing.assert_allclose(np.asarray(one.x), np.asarray(vm.x[b]), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(
+            np.asarray(one.multipliers), np.asarray(vm.multipliers[b]), rtol=1e-9, atol=1e-10
+        )
+        assert int(one.iterations) == int(vm.iterations[b])
+
+
+def test_jit_equals_no_jit(instances):
+    """Op-by-op execution (Python loops) gives the jitted answer, on a
+    constrained instance (most of the time is eager per-op compilation)."""
+    b = next(b for b in range(BATCH) if np.any(np.abs(daqp_solve(*(a[b] for a in instances))[1]) > 1e-6))
+    data = [jnp.asarray(a[b]) for a in instances]
+    jitted = solve_qp(*data)
+    with jax.disable_jit():
+        eager = solve_qp(*data)
+    np.testing.assert_allclose(np.asarray(jitted.x), np.asarray(eager.x), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(jitted.multipliers), np.asarray(eager.multipliers), rtol=1e-9, atol=1e-10
+    )
+    assert int(jitted.iterations) == int(eager.iterations)
+    assert bool(jitted.converged) == bool(eager.converged)
+
+
+def test_no_recompile_on_new_values(instances):
+    """New values of the same shapes reuse the compiled programs (vmapped and
+    single-instance; the single one is traced with a new float tol too)."""
+    first = [jnp.asarray(a) for a in instances]
+    other = [jnp.asarray(np.roll(a, 1, axis=0)) for a in instances]
+    batched(*first)
+    n = batched._cache_size()
+    batched(*other)
+    assert batched._cache_size() == n
+    solve_qp(*(a[0] for a in first), tol=1e-6)
+    n = solve_qp._cache_size()
+    solve_qp(*(a[0] for a in other), tol=1e-7)  # tol is traced, not static
+    assert solve_qp._cache_size() == n
+
+
+def test_warm_start_from_solution(instances):
+    """The solution's own multipliers: polish accepted before any iteration."""
+    data = [jnp.asarray(a) for a in instances]
+    cold = batched(*data)
+    warm = batched_warm(*data, cold.multipliers)
+    assert int(warm.iterations.max()) == 0
+    assert bool(np.all(warm.converged))
+    np.testing.assert_allclose(np.asarray(warm.x), np.asarray(cold.x), atol=1e-9)
+
+
+def test_warm_start_after_perturbation(instances):
+    """A closed-loop-like next problem (g and the previous input moved a
+    little), warm-started from the last multipliers: most lanes need no
+    iteration (measured 99.9%), the rest far fewer than cold."""
+    H, g, C, lo, up = instances
+    rng = np.random.default_rng(7)
+    g2 = g + 0.1 * np.abs(g).mean(1, keepdims=True) * rng.normal(size=g.shape)
+    shift = rng.normal(size=(g.shape[0], 1)) * 0.02
+    lo2, up2 = lo.copy(), up.copy()
+    lo2[:, 9:12] += shift
+    up2[:, 9:12] += shift
+    first = batched(*(jnp.asarray(a) for a in instances))
+    nxt = [jnp.asarray(a) for a in (H, g2, C, lo2, up2)]
+    cold, warm = batched(*nxt), batched_warm(*nxt, first.multipliers)
+    it_cold, it_warm = np.asarray(cold.iterations), np.asarray(warm.iterations)
+    assert np.mean(it_warm == 0) >= 0.95
+    assert it_warm.mean() < 0.2 * it_cold.mean()
+    assert bool(np.all(warm.converged))
+    np.testing.assert_allclose(np.asarray(warm.x), np.asarray(cold.x), atol=1e-5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "option",
+    [
+        dict(polish=False),
+        dict(restart=False, max_iter=400),
+        dict(scaling=False),
+        dict(lipschitz="gershgorin"),
+        dict(polish_every=10),
+        dict(check_every=1),
+    ],
+    ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()),
+)
+def test_options_still_solve(option):
+    """The ablation switches change speed, not the answer."""
+    H, g, C, lo, up = mpc_instances(seed=8, count=200)
+    sol = jax.jit(jax.vmap(functools.partial(solve_qp, **option)))(
+        *(jnp.asarray(a) for a in (H, g, C, lo, up))
+    )
+    assert bool(np.all(sol.converged))
+    # Without polish, only the GPAD rule (tol 1e-6 relative) bounds the error.
+    assert_matches_daqp(H, g, C, lo, up, sol, atol=1e-5)

@@ -1,0 +1,212 @@
+"""The sweep engine: loop equivalence, determinism, chunk-size invariance, resume after kill -9,
+the parquet schema, divergence accounting, and the CLI's exit codes."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from jaxquad import sweep as sw
+from jaxquad.cli import app
+from jaxquad.sampling import draw_design
+from jaxquad.simulate import simulate
+from jaxquad.study import load_study
+
+STUDY = """
+name = "tiny"
+precision = "{precision}"
+[sampler]
+method = "random"
+samples = {samples}
+seed = 11
+[scenario]
+reference = "tracking"
+steps = 25
+[scenario.disturbance]
+amplitude = 0.05
+[controllers.do-afmpc]
+type = "do-afmpc"
+[controllers.pid]
+type = "pid"
+[uncertain.inertia_x]
+dist = "uniform"
+low = 0.9
+high = 1.1
+relative = true
+[uncertain.inertia_z]
+dist = "{inertia_z_dist}"
+{inertia_z_args}
+relative = true
+[uncertain.x0_roll]
+dist = "normal"
+mean = 0.0
+std = 0.05
+[uncertain.noise_angle_std]
+dist = "uniform"
+low = 0.0
+high = 0.002
+"""
+
+
+def write_study(tmp_path, *, samples=40, precision="float32", inertia_z=("uniform", "low = 0.9\nhigh = 1.1"),
+                name="study.toml"):
+    path = tmp_path / name
+    path.write_text(STUDY.format(samples=samples, precision=precision, inertia_z_dist=inertia_z[0],
+                                 inertia_z_args=inertia_z[1]))
+    return path
+
+
+def sweep(path, out, **kw):
+    kw.setdefault("workers", 1)
+    return sw.run_sweep(path, out=out, progress=False, **kw)
+
+
+def test_determinism_and_chunk_size_invariance_bit_for_bit(tmp_path):
+    path = write_study(tmp_path, samples=150)
+    kw = {"controllers": ["do-afmpc"]}
+    a = sweep(path, tmp_path / "a", chunk_size=64, **kw)  # 3 chunks of one 64-lane block, the last padded
+    b = sweep(path, tmp_path / "b", chunk_size=64, **kw)
+    c = sweep(path, tmp_path / "c", chunk_size=150, **kw)  # one chunk of 3 blocks (padded to 192)
+    pd.testing.assert_frame_equal(a, b, check_exact=True)
+    pd.testing.assert_frame_equal(a, c, check_exact=True)
+    on_disk = pd.read_parquet(tmp_path / "c" / "results.parquet")
+    pd.testing.assert_frame_equal(c, on_disk, check_exact=True)
+    assert len(a) == 150 and a["sample"].tolist() == list(range(150))
+
+
+def test_one_compilation_per_controller(tmp_path):
+    path = write_study(tmp_path, samples=50)
+    before = sw.TRACE_COUNT["n"]
+    sweep(path, tmp_path / "r", chunk_size=16)  # 4 chunks per controller, the last one padded
+    assert sw.TRACE_COUNT["n"] - before <= 2
+
+
+@pytest.mark.slow
+def test_sweep_equals_a_loop_of_single_simulations(tmp_path):
+    path = write_study(tmp_path, samples=200, precision="float64")
+    res = sweep(path, tmp_path / "r", chunk_size=16)
+    study = load_study(path)
+    design = draw_design(study)
+    assert np.array_equal(res[res.controller == "pid"]["inertia_x"], design["inertia_x"])
+    step = jax.jit(simulate)
+    for controller in ("do-afmpc", "pid"):
+        rows = res[res.controller == controller].set_index("sample")
+        for i in range(0, 200, 1 if controller == "pid" else 4):
+            one = sw.build_inputs(study, controller, design, np.array([i]))
+            args = jax.tree_util.tree_map(lambda v: v[0], one)
+            m = step(*args).metrics
+            np.testing.assert_allclose(rows.loc[i, ["rmse_roll_rad", "rmse_pitch_rad", "rmse_yaw_rad"]]
+                                       .to_numpy(float), np.asarray(m.rmse_rad), rtol=1e-6)
+            np.testing.assert_allclose(rows.loc[i, "control_effort"], float(m.control_effort), rtol=1e-6)
+            assert rows.loc[i, "diverged"] == bool(m.diverged)
+
+
+def test_parquet_schema_summary_and_manifest(tmp_path):
+    path = write_study(tmp_path, samples=20)
+    sweep(path, tmp_path / "r", chunk_size=16, save_traces=2)
+    df = pd.read_parquet(tmp_path / "r" / "results.parquet")
+    expected = {"controller": object, "controller_type": object, "sample": np.int64,
+                "inertia_x": np.float64, "inertia_z": np.float64, "x0_roll": np.float64,
+                "noise_angle_std": np.float64, "diverged": bool, "diverged_step": np.int32,
+                "cert_lyapunov_ok": bool}
+    for col, dtype in expected.items():
+        assert col in df, col
+        if dtype is not object:
+            assert df[col].dtype == dtype, (col, df[col].dtype)
+    for stem in ("rmse", "rmse_steady", "max_abs_error"):
+        for a in ("roll", "pitch", "yaw"):
+            assert f"{stem}_{a}_rad" in df
+    for col in ("settling_time_s", "control_effort", "qp_max_primal_residual", "qp_max_dual_residual",
+                "qp_nonconverged_fraction", "mean_horizon", "time_at_limit_roll_fraction",
+                "cert_spectral_radius", "cert_lyapunov_min_eig", "cert_observer_contraction"):
+        assert col in df and df[col].dtype.kind == "f", col
+    assert list(df[["controller", "sample"]].itertuples(index=False)) == sorted(
+        df[["controller", "sample"]].itertuples(index=False))
+    summary = pd.read_csv(tmp_path / "r" / "summary.csv")
+    assert {"controller", "metric", "n_samples", "n_failed", "n_used", "mean", "std", "median", "p95",
+            "max"} <= set(summary.columns)
+    m = json.loads((tmp_path / "r" / "manifest.json").read_text())
+    assert m["status"] == "complete" and m["settings"]["seed"] == 11
+    assert len(m["settings"]["study_sha256"]) == 64
+    assert {"jax", "numpy", "pandas"} <= set(m["versions"]) and m["wall_s"] > 0
+    assert (tmp_path / "r" / "study.toml").read_bytes() == path.read_bytes()
+    traces = pd.read_parquet(tmp_path / "r" / "traces.parquet")
+    assert traces.groupby("controller")["sample"].nunique().tolist() == [2, 2]
+
+
+def test_a_diverging_sample_is_counted_and_the_others_are_unaffected(tmp_path):
+    grid = ("grid", "values = [1.0, 0.001]")  # every other sample: Jzz 1000x too small
+    bad = sweep(write_study(tmp_path, samples=16, inertia_z=grid), tmp_path / "bad", chunk_size=16)
+    ok = sweep(write_study(tmp_path, samples=16, inertia_z=("grid", "values = [1.0, 1.0]"), name="ok.toml"),
+               tmp_path / "ok", chunk_size=16)
+    absurd = bad["inertia_z"] < 0.01
+    assert bad.loc[absurd, "diverged"].all() and not bad.loc[~absurd, "diverged"].any()
+    metrics = [c for c in bad.columns if c.startswith(("rmse", "control_effort", "qp_", "cert_"))]
+    pd.testing.assert_frame_equal(bad.loc[~absurd, metrics], ok.loc[~absurd, metrics], check_exact=True)
+    summary = pd.read_csv(tmp_path / "bad" / "summary.csv")
+    assert (summary["n_failed"] == 8).all() and (summary["n_used"] <= 8).all()
+    rmse = summary[(summary.controller == "pid") & (summary.metric == "rmse_roll_rad")].iloc[0]
+    assert rmse["mean"] == pytest.approx(bad.loc[~absurd & (bad.controller == "pid"), "rmse_roll_rad"].mean())
+
+
+@pytest.mark.slow
+def test_resume_after_kill_9_equals_an_uninterrupted_run(tmp_path):
+    path = write_study(tmp_path, samples=96)
+    out = tmp_path / "killed"
+    code = textwrap.dedent(f"""
+        from jaxquad.sweep import run_sweep
+        run_sweep({str(path)!r}, out={str(out)!r}, chunk_size=16, workers=1, progress=False,
+                  controllers=["do-afmpc"])
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.time() + 120
+    while time.time() < deadline and not list((out / "chunks").glob("*.parquet")):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = list((out / "chunks").glob("*.parquet"))
+    assert 1 <= len(done) < 6 and not (out / "results.parquet").exists()
+    resumed = sweep(path, out, chunk_size=16, resume=True, controllers=["do-afmpc"])
+    full = sweep(path, tmp_path / "full", chunk_size=16, controllers=["do-afmpc"])
+    pd.testing.assert_frame_equal(resumed, full, check_exact=True)
+    assert len(json.loads((out / "manifest.json").read_text())["sessions"]) == 2
+
+
+runner = CliRunner()
+
+
+def test_cli_bad_study_exits_2_and_writes_nothing(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[controllers.a]\ntype = "do-afmpc"\n[uncertain.inertia_x]\ndist = "uniform"\n'
+                   'low = 1.2\nhigh = 1.1\nrelative = true\n')
+    out = tmp_path / "out"
+    res = runner.invoke(app, ["sweep", str(bad), "--out", str(out)])
+    assert res.exit_code == 2 and "uncertain.inertia_x.low: must be <= high" in res.output
+    assert not out.exists()
+    res = runner.invoke(app, ["sweep", str(tmp_path / "missing.toml"), "--out", str(out)])
+    assert res.exit_code == 2 and "does not exist" in res.output and not out.exists()
+
+
+def test_cli_runs_prints_a_summary_and_refuses_a_changed_study_on_resume(tmp_path):
+    path = write_study(tmp_path, samples=16)
+    out = tmp_path / "r"
+    res = runner.invoke(app, ["sweep", str(path), "--out", str(out), "--chunk-size", "16", "--workers", "1",
+                              "--no-progress", "--controllers", "pid"])
+    assert res.exit_code == 0, res.output
+    assert "pid" in res.output and "rmse roll" in res.output
+    again = runner.invoke(app, ["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress",
+                                "--controllers", "pid"])
+    assert again.exit_code == 2 and "--resume" in again.output
+    changed = runner.invoke(app, ["sweep", str(path), "--out", str(out), "--chunk-size", "16",
+                                  "--workers", "1", "--no-progress", "--controllers", "pid", "--seed", "5",
+                                  "--resume"])
+    assert changed.exit_code == 2 and "seed" in changed.output
