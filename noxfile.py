@@ -18,7 +18,7 @@ def lint(session: nox.Session) -> None:
     """ruff lint and format check."""
     session.install("ruff>=0.5")
     session.run("ruff", "check", "jaxquad", "tests", "benchmarks", "noxfile.py")
-    session.run("ruff", "format", "--check", "--diff", "jaxquad/qp.py")
+    session.run("ruff", "format", "--check", "jaxquad", "tests", "benchmarks", "noxfile.py")
 
 
 @nox.session

@@ -87,9 +87,12 @@ def main() -> None:
             r = bench_case(args.controller, dtype, batch, args.steps, args.repeats)
             results.append(r)
             kind = "1 loop, unbatched" if batch is None else f"vmap x{batch}"
-            print(f"{r['controller']:<9} {r['dtype']:<8} {kind:<18} compile {r['compile_s']:6.2f} s   "
-                  f"run {r['median_run_s'] * 1e3:9.2f} ms   {r['us_per_step']:9.3f} us/step "
-                  f"(median of {args.repeats})", flush=True)
+            print(
+                f"{r['controller']:<9} {r['dtype']:<8} {kind:<18} compile {r['compile_s']:6.2f} s   "
+                f"run {r['median_run_s'] * 1e3:9.2f} ms   {r['us_per_step']:9.3f} us/step "
+                f"(median of {args.repeats})",
+                flush=True,
+            )
     record = {
         "jaxquad": jaxquad.__version__,
         "jax": jax.__version__,

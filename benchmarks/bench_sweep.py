@@ -44,15 +44,19 @@ def main() -> None:
     for n in args.samples:
         for w in args.workers:
             with tempfile.TemporaryDirectory() as tmp:
-                code = CASE.format(study=study, samples=n, out=str(Path(tmp) / "run"), chunk=args.chunk_size,
-                                   workers=w)
+                code = CASE.format(
+                    study=study, samples=n, out=str(Path(tmp) / "run"), chunk=args.chunk_size, workers=w
+                )
                 out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
             r = json.loads(out.stdout.strip().splitlines()[-1])
             r.update(samples=n, workers=w, chunk_size=args.chunk_size, samples_per_s=n / r["wall_s"])
             results.append(r)
-            print(f"paper-inertia do-afmpc  {n:>6} samples  {w} worker(s)  {r['wall_s']:7.1f} s  "
-                  f"{r['samples_per_s']:7.1f} samples/s (compile included)  peak RSS main "
-                  f"{r['peak_rss_mib_main']:.0f} MiB, worker {r['peak_rss_mib_worker']:.0f} MiB", flush=True)
+            print(
+                f"paper-inertia do-afmpc  {n:>6} samples  {w} worker(s)  {r['wall_s']:7.1f} s  "
+                f"{r['samples_per_s']:7.1f} samples/s (compile included)  peak RSS main "
+                f"{r['peak_rss_mib_main']:.0f} MiB, worker {r['peak_rss_mib_worker']:.0f} MiB",
+                flush=True,
+            )
     record = {"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "cpu_count": os.cpu_count(), "results": results}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".tmp")

@@ -76,11 +76,13 @@ def mpc_certificate(controller: MPC, plant_inertia: Array) -> Certificate:
     """The certificate of one sample (see the module docstring)."""
     dtype = plant_inertia.dtype
     dt = controller.dt
-    rules = fuzzy_model(controller.model_inertia, dt, centers_deg=controller.centers_deg,
-                        sigma_deg=controller.sigma_deg)
+    rules = fuzzy_model(
+        controller.model_inertia, dt, centers_deg=controller.centers_deg, sigma_deg=controller.sigma_deg
+    )
     points = jax.vmap(operating_state)(jnp.deg2rad(jnp.asarray(PAPER_OPERATING_POINTS_DEG, dtype)))
-    horizons = jnp.stack([controller.np_min, controller.np_init,
-                          jnp.asarray(controller.np_max, jnp.int32)]).astype(jnp.int32)
+    horizons = jnp.stack(
+        [controller.np_min, controller.np_init, jnp.asarray(controller.np_max, jnp.int32)]
+    ).astype(jnp.int32)
 
     def at_point(x_op, horizon):
         model = model_at(rules, x_op)
@@ -113,5 +115,6 @@ def mpc_certificate(controller: MPC, plant_inertia: Array) -> Certificate:
 def no_certificate(dtype) -> Certificate:
     """For controllers without an MPC feedback (PID): NaN, and lyapunov_ok False."""
     nan = jnp.full((), jnp.nan, dtype)
-    return Certificate(spectral_radius=nan, lyapunov_min_eig=nan, lyapunov_ok=jnp.zeros((), bool),
-                       observer_contraction=nan)
+    return Certificate(
+        spectral_radius=nan, lyapunov_min_eig=nan, lyapunov_ok=jnp.zeros((), bool), observer_contraction=nan
+    )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-from enum import Enum
+from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -23,13 +23,13 @@ ControllerName = Enum("ControllerName", {n.replace("-", "_"): n for n in CONTROL
 ScenarioName = Enum("ScenarioName", {n.replace("-", "_"): n for n in SCENARIOS}, type=str)
 
 
-class LimitsName(str, Enum):
+class LimitsName(StrEnum):
     paper = "paper"
     motor_x = "motor-x"
     motor_plus = "motor-plus"
 
 
-class Precision(str, Enum):
+class Precision(StrEnum):
     float64 = "float64"
     float32 = "float32"
 
@@ -49,20 +49,35 @@ def _bad(param: str, message: str) -> typer.BadParameter:
 @app.command()
 def simulate(
     controller: Annotated[ControllerName, typer.Option(help="Controller under test.")] = "do-afmpc",
-    scenario: Annotated[ScenarioName, typer.Option(help="tracking: Section 6.1 references; "
-                                                   "hover-disturbance: Section 6.2.")] = "tracking",
-    inertia_scale: Annotated[float, typer.Option(
-        help="Scale of the plant's true inertias (the controller keeps the nominal model).")] = 1.0,
-    disturbance: Annotated[float | None, typer.Option(
-        help="Torque disturbance amplitude, N m (0.0318 Hz sine on all axes). "
-             "Default: 0 for tracking, 0.1 for hover-disturbance.")] = None,
+    scenario: Annotated[
+        ScenarioName, typer.Option(help="tracking: Section 6.1 references; hover-disturbance: Section 6.2.")
+    ] = "tracking",
+    inertia_scale: Annotated[
+        float,
+        typer.Option(help="Scale of the plant's true inertias (the controller keeps the nominal model)."),
+    ] = 1.0,
+    disturbance: Annotated[
+        float | None,
+        typer.Option(
+            help="Torque disturbance amplitude, N m (0.0318 Hz sine on all axes). "
+            "Default: 0 for tracking, 0.1 for hover-disturbance."
+        ),
+    ] = None,
     steps: Annotated[int, typer.Option(help="Number of control samples (dt = 0.2 s).")] = 150,
-    limits: Annotated[LimitsName, typer.Option(
-        help="Input limits: Section 6's numbers, or derived from the rotor speeds (X or plus frame).")] = "paper",
+    limits: Annotated[
+        LimitsName,
+        typer.Option(
+            help="Input limits: Section 6's numbers, or derived from the rotor speeds (X or plus frame)."
+        ),
+    ] = "paper",
     precision: Annotated[Precision, typer.Option(help="Floating-point precision.")] = "float64",
     as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as one JSON object.")] = False,
-    plot: Annotated[Path | None, typer.Option(
-        help="Write a figure of angles vs references and inputs vs limits (.png, .pdf or .svg).")] = None,
+    plot: Annotated[
+        Path | None,
+        typer.Option(
+            help="Write a figure of angles vs references and inputs vs limits (.png, .pdf or .svg)."
+        ),
+    ] = None,
 ) -> None:
     """Simulate one closed loop with the paper's defaults and print its metrics."""
     if not (math.isfinite(inertia_scale) and inertia_scale > 0):
@@ -102,23 +117,36 @@ def simulate(
 
 @app.command()
 def sweep(
-    study: Annotated[Path, typer.Argument(help="Study file (TOML), e.g. studies/paper-inertia.toml.",
-                                          show_default=False)],
+    study: Annotated[
+        Path, typer.Argument(help="Study file (TOML), e.g. studies/paper-inertia.toml.", show_default=False)
+    ],
     samples: Annotated[int | None, typer.Option(help="Override the study's sampler.samples.")] = None,
     seed: Annotated[int | None, typer.Option(help="Override the study's sampler.seed.")] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder. Default: runs/<study name>.")] = None,
-    chunk_size: Annotated[int, typer.Option(
-        help="Samples per compiled batch: bounds memory; results do not depend on it.")] = 256,
-    resume: Annotated[bool, typer.Option(
-        help="Continue an interrupted sweep in --out (same study and settings); "
-             "finished chunks are kept.")] = False,
-    controllers: Annotated[list[str] | None, typer.Option(
-        "--controllers", help="Run only these of the study's controllers (repeat the option).")] = None,
-    save_traces: Annotated[int, typer.Option(
-        help="Keep the time series of the N worst samples per controller in traces.parquet.")] = 0,
-    workers: Annotated[int | None, typer.Option(
-        help="Processes running chunks (default 1). 2 keeps both cores busy, but see the README: "
-             "not bit-identical to 1.")] = None,
+    chunk_size: Annotated[
+        int, typer.Option(help="Samples per compiled batch: bounds memory; results do not depend on it.")
+    ] = 256,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            help="Continue an interrupted sweep in --out (same study and settings); finished chunks are kept."
+        ),
+    ] = False,
+    controllers: Annotated[
+        list[str] | None,
+        typer.Option("--controllers", help="Run only these of the study's controllers (repeat the option)."),
+    ] = None,
+    save_traces: Annotated[
+        int,
+        typer.Option(help="Keep the time series of the N worst samples per controller in traces.parquet."),
+    ] = 0,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            help="Processes running chunks (default 1). 2 keeps both cores busy, but see the README: "
+            "not bit-identical to 1."
+        ),
+    ] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Run a Monte Carlo study: every sample through every controller, vmapped and chunked.
@@ -133,9 +161,18 @@ def sweep(
     from jaxquad.sweep import run_sweep
 
     try:
-        results = run_sweep(study, samples=samples, seed=seed, out=out, chunk_size=chunk_size, resume=resume,
-                            controllers=controllers, save_traces=save_traces, workers=workers,
-                            progress=progress)
+        results = run_sweep(
+            study,
+            samples=samples,
+            seed=seed,
+            out=out,
+            chunk_size=chunk_size,
+            resume=resume,
+            controllers=controllers,
+            save_traces=save_traces,
+            workers=workers,
+            progress=progress,
+        )
     except StudyError as e:
         typer.echo(f"Error: {e}", err=True)
         raise typer.Exit(2) from None

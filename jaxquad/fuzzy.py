@@ -24,9 +24,7 @@ from jaxquad._pytree import pytree_dataclass
 from jaxquad.dynamics import N_STATE, attitude_jacobian, attitude_rhs
 
 #: Table 2: (roll, pitch) of the nine operating points, degrees; yaw 0, rates 0.
-PAPER_OPERATING_POINTS_DEG = np.array(
-    [(r, p) for r in (-45.0, 0.0, 45.0) for p in (-45.0, 0.0, 45.0)]
-)
+PAPER_OPERATING_POINTS_DEG = np.array([(r, p) for r in (-45.0, 0.0, 45.0) for p in (-45.0, 0.0, 45.0)])
 #: Table 2's operating point 5 (hover), the linear MPC's single model.
 HOVER_OPERATING_POINT_DEG = np.array([[0.0, 0.0]])
 #: Default membership width, note 5.

@@ -29,10 +29,28 @@ class ObserverState:
 
 def observer_gain(G: Array, lam: Array) -> Array:
     """K = (I - Lambda) pinv(G) (3, 6) for G (6, 3) of full column rank, Lambda (3,) diag."""
-    # pinv(G) = (G'G)^-1 G' for full column rank; a 3x3 solve is cheaper and
-    # better behaved under vmap than an SVD-based pinv.
-    pinv = jnp.linalg.solve(G.T @ G, G.T)
+    # pinv(G) = (G'G)^-1 G' for full column rank. The 3x3 inverse is written
+    # out (adjugate / determinant) rather than calling LAPACK: batched LAPACK
+    # calls under vmap deadlocked intermittently on jaxlib 0.10.2's CPU
+    # runtime (see jaxquad/qp.py), and an SVD-based pinv is far costlier.
+    pinv = _inv3(G.T @ G) @ G.T
     return (1.0 - lam)[:, None] * pinv
+
+
+def _inv3(m: Array) -> Array:
+    """Inverse of a 3x3 matrix by its adjugate (cofactors transposed)."""
+    a, b, c = m[0]
+    d, e, f = m[1]
+    g, h, i = m[2]
+    adj = jnp.stack(
+        [
+            jnp.stack([e * i - f * h, c * h - b * i, b * f - c * e]),
+            jnp.stack([f * g - d * i, a * i - c * g, c * d - a * f]),
+            jnp.stack([d * h - e * g, b * g - a * h, a * e - b * d]),
+        ]
+    )
+    det = a * adj[0, 0] + b * adj[1, 0] + c * adj[2, 0]
+    return adj / det
 
 
 def observer_init(K: Array, x0: Array) -> ObserverState:

@@ -56,8 +56,14 @@ class SingleRun:
         for key in ("rmse_rad", "rmse_steady_rad", "max_abs_error_rad", "time_at_limit_fraction"):
             vals = ["-" if v is None else f"{v:.5f}" for v in s[key]]
             lines.append(f"{key:<28}" + "".join(f"{v:>12}" for v in vals))
-        for key in ("settling_time_s", "control_effort", "qp_max_primal_residual",
-                    "qp_nonconverged_fraction", "mean_horizon", "diverged"):
+        for key in (
+            "settling_time_s",
+            "control_effort",
+            "qp_max_primal_residual",
+            "qp_nonconverged_fraction",
+            "mean_horizon",
+            "diverged",
+        ):
             lines.append(f"{key:<28}{s[key]!s:>12}")
         return "\n".join(lines)
 
@@ -94,6 +100,8 @@ def run_single(
         "precision": precision,
         **metrics,
     }
-    title = (f"{controller} on {scenario}: inertia x{inertia_scale:g}, disturbance {amp:g} N m, "
-             f"{steps} samples, {limits} limits")
+    title = (
+        f"{controller} on {scenario}: inertia x{inertia_scale:g}, disturbance {amp:g} N m, "
+        f"{steps} samples, {limits} limits"
+    )
     return SingleRun(trajectory=result.trajectory, limits=lim, summary=summary, title=title)

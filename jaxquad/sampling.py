@@ -79,8 +79,9 @@ def draw_design(study: Study) -> dict[str, np.ndarray]:
     uncertain = study.uncertain_dict
     random_names = [k for k, d in uncertain.items() if d.dist != "grid"]
     grid_names = [k for k, d in uncertain.items() if d.dist == "grid"]
-    u = unit_design(study.sampler.method, n, len(random_names), study.sampler.seed,
-                    scramble=study.sampler.scramble)
+    u = unit_design(
+        study.sampler.method, n, len(random_names), study.sampler.seed, scramble=study.sampler.scramble
+    )
     out = {name: inverse_cdf(uncertain[name], u[:, j]) for j, name in enumerate(random_names)}
     if grid_names:
         cells = np.asarray(list(itertools.product(*(uncertain[g].values for g in grid_names))), float)

@@ -150,9 +150,7 @@ def paper_scenario(
         amplitude = 0.0 if disturbance_amplitude is None else disturbance_amplitude
     elif name == "hover-disturbance":
         reference = constant(0.0, dtype)
-        amplitude = (
-            PAPER_DISTURBANCE_AMPLITUDE if disturbance_amplitude is None else disturbance_amplitude
-        )
+        amplitude = PAPER_DISTURBANCE_AMPLITUDE if disturbance_amplitude is None else disturbance_amplitude
     else:
         raise ValueError(f"scenario must be one of {', '.join(SCENARIOS)}; got {name!r}")
     return Scenario(

@@ -16,7 +16,8 @@ sample of a batch never poisons the others.
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -25,7 +26,7 @@ from jax import Array
 
 from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.controllers.base import Controller
-from jaxquad.dynamics import OUTPUT_INDEX, rk4_step
+from jaxquad.dynamics import rk4_step
 from jaxquad.metrics import Metrics, compute_metrics
 from jaxquad.params import default_dtype
 from jaxquad.scenario import Scenario

@@ -70,8 +70,13 @@ def versions() -> dict[str, str]:
 
 
 def machine() -> dict:
-    return {"host": socket.gethostname(), "platform": platform.platform(), "machine": platform.machine(),
-            "processor": platform.processor(), "cpu_count": os.cpu_count()}
+    return {
+        "host": socket.gethostname(),
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "processor": platform.processor(),
+        "cpu_count": os.cpu_count(),
+    }
 
 
 def _now() -> str:
@@ -99,15 +104,20 @@ class RunDir:
         manifest_path = self.out / MANIFEST
         if manifest_path.exists():
             if not resume:
-                raise ResumeError(f"--out: {str(self.out)!r} already holds a sweep; pass --resume to "
-                                  "continue it, or choose another --out")
+                raise ResumeError(
+                    f"--out: {str(self.out)!r} already holds a sweep; pass --resume to "
+                    "continue it, or choose another --out"
+                )
             old = json.loads(manifest_path.read_text())
             diff = [k for k, v in self.settings.items() if old.get("settings", {}).get(k) != v]
             if diff:
-                what = ", ".join(f"{k} (was {old.get('settings', {}).get(k)!r}, now {self.settings[k]!r})"
-                                 for k in diff)
-                raise ResumeError(f"--resume: the sweep in {str(self.out)!r} was started with other "
-                                  f"settings: {what}; rerun with the same ones or choose another --out")
+                what = ", ".join(
+                    f"{k} (was {old.get('settings', {}).get(k)!r}, now {self.settings[k]!r})" for k in diff
+                )
+                raise ResumeError(
+                    f"--resume: the sweep in {str(self.out)!r} was started with other "
+                    f"settings: {what}; rerun with the same ones or choose another --out"
+                )
             self.manifest = old
         elif self.out.exists() and any(self.out.iterdir()):
             raise ResumeError(f"--out: {str(self.out)!r} exists and is not a jaxquad run folder")
@@ -146,5 +156,6 @@ def study_bytes(study: Study, path: Path | None) -> bytes:
     """What goes into ``study.toml``: the file itself, or the validated study for a Study object."""
     if path is not None:
         return Path(path).read_bytes()
-    return ("# study given as a Python object; validated form:\n# "
-            + json.dumps(study.to_json(), default=str)).encode()
+    return (
+        "# study given as a Python object; validated form:\n# " + json.dumps(study.to_json(), default=str)
+    ).encode()

@@ -225,12 +225,15 @@ class Study:
         if controllers:
             unknown = [c for c in controllers if c not in self.controller_names]
             if unknown:
-                raise StudyError(f"--controllers: unknown {', '.join(unknown)}; the study has "
-                                 f"{', '.join(self.controller_names)}")
+                raise StudyError(
+                    f"--controllers: unknown {', '.join(unknown)}; the study has "
+                    f"{', '.join(self.controller_names)}"
+                )
             ctrls = tuple(c for c in self.controllers if c.name in controllers)
-            _check_controller_references(self.uncertain, ctrls, strict=False)
-            unc = tuple((k, v) for k, v in self.uncertain
-                        if "." not in k or k.split(".", 1)[0] in controllers)
+            _check_controller_references(self.uncertain, ctrls, strict=True)
+            unc = tuple(
+                (k, v) for k, v in self.uncertain if "." not in k or k.split(".", 1)[0] in controllers
+            )
             return dataclasses.replace(self, sampler=sampler, controllers=ctrls, uncertain=unc)
         return dataclasses.replace(self, sampler=sampler)
 
@@ -246,8 +249,9 @@ def _type_name(v: Any) -> str:
 def _check_keys(where: str, table: dict, allowed: tuple[str, ...] | set[str]) -> None:
     for k in table:
         if k not in allowed:
-            raise StudyError(f"{where + '.' if where else ''}{k}: unknown key; allowed: "
-                             f"{', '.join(sorted(allowed))}")
+            raise StudyError(
+                f"{where + '.' if where else ''}{k}: unknown key; allowed: {', '.join(sorted(allowed))}"
+            )
 
 
 def _number(key: str, v: Any) -> float:
@@ -310,8 +314,17 @@ def _parse_sampler(t: dict) -> SamplerSpec:
 
 
 def _parse_scenario(t: dict) -> ScenarioSpec:
-    allowed = ("reference", "steps", "dt", "limits", "disturbance", "x0", "noise_std", "substeps",
-               "attitude_bound")
+    allowed = (
+        "reference",
+        "steps",
+        "dt",
+        "limits",
+        "disturbance",
+        "x0",
+        "noise_std",
+        "substeps",
+        "attitude_bound",
+    )
     _check_keys("scenario", t, allowed)
     d = ScenarioSpec()
     dist = _table("scenario.disturbance", t.get("disturbance", {}))
@@ -333,8 +346,9 @@ def _parse_scenario(t: dict) -> ScenarioSpec:
         steps=_check_int("scenario.steps", t.get("steps", d.steps), 1, 100_000),
         dt=dt,
         limits=_choice("scenario.limits", t.get("limits", d.limits), LIMITS),
-        disturbance_amplitude=_number("scenario.disturbance.amplitude",
-                                      dist.get("amplitude", d.disturbance_amplitude)),
+        disturbance_amplitude=_number(
+            "scenario.disturbance.amplitude", dist.get("amplitude", d.disturbance_amplitude)
+        ),
         disturbance_frequency_hz=freq,
         disturbance_phase=_number("scenario.disturbance.phase", dist.get("phase", d.disturbance_phase)),
         x0=_vector("scenario.x0", t.get("x0", list(d.x0)), 6),
@@ -423,8 +437,12 @@ def _parse_distribution(key: str, t: dict, info: ParamInfo) -> Distribution:
         raise StudyError(f"{key}.dist: missing; must be one of {', '.join(DISTRIBUTIONS)}")
     dist = _choice(f"{key}.dist", t["dist"], DISTRIBUTIONS)
     needs = {
-        "uniform": ("low", "high"), "loguniform": ("low", "high"), "normal": ("mean", "std"),
-        "truncnormal": ("mean", "std", "low", "high"), "choice": ("values",), "grid": ("values",),
+        "uniform": ("low", "high"),
+        "loguniform": ("low", "high"),
+        "normal": ("mean", "std"),
+        "truncnormal": ("mean", "std", "low", "high"),
+        "choice": ("values",),
+        "grid": ("values",),
     }[dist]
     _check_keys(key, t, ("dist", "relative", *needs))
     for n in needs:
@@ -432,8 +450,9 @@ def _parse_distribution(key: str, t: dict, info: ParamInfo) -> Distribution:
             raise StudyError(f"{key}.{n}: missing; dist = {dist!r} needs {', '.join(needs)}")
     relative = _bool(f"{key}.relative", t.get("relative", False))
     if relative and not info.nominal:
-        raise StudyError(f"{key}.relative: this parameter has no non-zero nominal value; "
-                         "give absolute values")
+        raise StudyError(
+            f"{key}.relative: this parameter has no non-zero nominal value; give absolute values"
+        )
     args: dict[str, Any] = {}
     for n in needs:
         if n == "values":
@@ -456,13 +475,17 @@ def _parse_distribution(key: str, t: dict, info: ParamInfo) -> Distribution:
         lower = 0.0 if relative else info.lower
         strict = True if relative else info.strict
         if dist == "normal":
-            raise StudyError(f"{key}.dist: a normal distribution is unbounded below but this parameter "
-                             f"must be {'>' if strict else '>='} {lower}; use truncnormal")
+            raise StudyError(
+                f"{key}.dist: a normal distribution is unbounded below but this parameter "
+                f"must be {'>' if strict else '>='} {lower}; use truncnormal"
+            )
         lowest = min(args["values"]) if "values" in args else args["low"]
         if lowest < lower or (strict and lowest == lower):
             what = "values" if "values" in args else "low"
-            raise StudyError(f"{key}.{what}: must be {'>' if strict else '>='} {lower} "
-                             f"({info.doc}{', relative factor' if relative else ''}), got {lowest}")
+            raise StudyError(
+                f"{key}.{what}: must be {'>' if strict else '>='} {lower} "
+                f"({info.doc}{', relative factor' if relative else ''}), got {lowest}"
+            )
     if key.endswith("observer_lambda"):
         highest = max(args["values"]) if "values" in args else args.get("high", math.inf)
         if dist == "normal" or highest >= 1:
@@ -474,17 +497,22 @@ def _param_info(key: str, name: str, controllers: dict[str, ControllerSpec]) -> 
     if "." in name:
         cname, opt = name.split(".", 1)
         if cname not in controllers:
-            raise StudyError(f"{key}: no controller named {cname!r}; the study has "
-                             f"{', '.join(controllers) or 'none'}")
+            raise StudyError(
+                f"{key}: no controller named {cname!r}; the study has {', '.join(controllers) or 'none'}"
+            )
         allowed = sampled_options_for(controllers[cname].type)
         if opt not in allowed:
-            raise StudyError(f"{key}: {controllers[cname].type} option {opt!r} cannot be sampled; "
-                             f"allowed: {', '.join(allowed)}")
+            raise StudyError(
+                f"{key}: {controllers[cname].type} option {opt!r} cannot be sampled; "
+                f"allowed: {', '.join(allowed)}"
+            )
         return allowed[opt]
     if name not in PARAMETERS:
-        raise StudyError(f"{key}: unknown parameter; allowed: {', '.join(PARAMETERS)}, or "
-                         f"CONTROLLER.OPTION with OPTION in {', '.join(MPC_SAMPLED_OPTIONS)} (MPC family) "
-                         f"or {', '.join(PID_SAMPLED_OPTIONS)} (pid)")
+        raise StudyError(
+            f"{key}: unknown parameter; allowed: {', '.join(PARAMETERS)}, or "
+            f"CONTROLLER.OPTION with OPTION in {', '.join(MPC_SAMPLED_OPTIONS)} (MPC family) "
+            f"or {', '.join(PID_SAMPLED_OPTIONS)} (pid)"
+        )
     return PARAMETERS[name]
 
 
@@ -503,7 +531,9 @@ def nominal_of(name: str, scenario: ScenarioSpec) -> float:
         "disturbance_phase": scenario.disturbance_phase,
         "noise_angle_std": scenario.noise_std[0],
         "noise_rate_std": scenario.noise_std[1],
-        "x0_roll": scenario.x0[0], "x0_pitch": scenario.x0[2], "x0_yaw": scenario.x0[4],
+        "x0_roll": scenario.x0[0],
+        "x0_pitch": scenario.x0[2],
+        "x0_yaw": scenario.x0[4],
     }
     if name in fixed:
         return fixed[name]
@@ -512,8 +542,17 @@ def nominal_of(name: str, scenario: ScenarioSpec) -> float:
 
 def parse_study(data: dict, *, name: str = "study") -> Study:
     """Validate a study given as a parsed TOML table."""
-    top = ("name", "description", "precision", "sampler", "scenario", "controllers", "uncertain",
-           "timing", "paper")
+    top = (
+        "name",
+        "description",
+        "precision",
+        "sampler",
+        "scenario",
+        "controllers",
+        "uncertain",
+        "timing",
+        "paper",
+    )
     _check_keys("", data, top)
     sname = data.get("name", name)
     if not isinstance(sname, str) or not sname or any(c in sname for c in "/\\ "):
@@ -526,8 +565,9 @@ def parse_study(data: dict, *, name: str = "study") -> Study:
     scenario = _parse_scenario(_table("scenario", data.get("scenario", {})))
     ctrl_table = _table("controllers", data.get("controllers", {}))
     if not ctrl_table:
-        raise StudyError("controllers: at least one controller is needed, e.g. "
-                         "[controllers.do-afmpc] type = \"do-afmpc\"")
+        raise StudyError(
+            'controllers: at least one controller is needed, e.g. [controllers.do-afmpc] type = "do-afmpc"'
+        )
     controllers = {}
     for cname, t in ctrl_table.items():
         if any(c in cname for c in "./\\ "):
@@ -549,8 +589,14 @@ def parse_study(data: dict, *, name: str = "study") -> Study:
     )
     paper = _table("paper", data.get("paper", {}))
     return Study(
-        name=sname, description=desc, precision=precision, sampler=sampler, scenario=scenario,
-        controllers=tuple(controllers.values()), uncertain=tuple(sorted(uncertain)), timing=timing,
+        name=sname,
+        description=desc,
+        precision=precision,
+        sampler=sampler,
+        scenario=scenario,
+        controllers=tuple(controllers.values()),
+        uncertain=tuple(sorted(uncertain)),
+        timing=timing,
         paper=paper,
     )
 

@@ -94,26 +94,48 @@ def build_inputs(study: Study, controller: str, design: dict[str, np.ndarray], i
     ref = paper_reference(sc.dt, dtype) if sc.reference == "tracking" else constant(0.0, dtype)
     ref = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n, *v.shape)), ref)
     three = lambda v: np.repeat(v[:, None], 3, axis=1)  # noqa: E731
-    disturbance = Sinusoid(offset=f(np.zeros((n, 3))), amplitude=f(three(amp)),
-                           omega=f(three(2 * np.pi * freq)), phase=f(three(phase)))
+    disturbance = Sinusoid(
+        offset=f(np.zeros((n, 3))),
+        amplitude=f(three(amp)),
+        omega=f(three(2 * np.pi * freq)),
+        phase=f(three(phase)),
+    )
     base_key = jax.random.PRNGKey(study.sampler.seed)
     keys = jax.vmap(lambda i: jax.random.fold_in(base_key, i))(jnp.asarray(indices, jnp.uint32))
-    scenario = Scenario(reference=ref, disturbance=disturbance, x0=f(x0), dt=f(np.full(n, sc.dt)),
-                        noise_std=f(noise), noise_key=keys, steps=sc.steps, noisy=_noisy(study))
-    plant = Plant(inertia=f(inertia), attitude_bound=f(np.full(n, sc.attitude_bound)),
-                  yaw_error_bound=f(np.full(n, DEFAULT_YAW_ERROR_BOUND)), substeps=sc.substeps)
+    scenario = Scenario(
+        reference=ref,
+        disturbance=disturbance,
+        x0=f(x0),
+        dt=f(np.full(n, sc.dt)),
+        noise_std=f(noise),
+        noise_key=keys,
+        steps=sc.steps,
+        noisy=_noisy(study),
+    )
+    plant = Plant(
+        inertia=f(inertia),
+        attitude_bound=f(np.full(n, sc.attitude_bound)),
+        yaw_error_bound=f(np.full(n, DEFAULT_YAW_ERROR_BOUND)),
+        substeps=sc.substeps,
+    )
 
     spec = study.controller(controller)
     prefix = f"{controller}."
-    sampled = {k[len(prefix):]: v for k, v in rows.items() if k.startswith(prefix)}
+    sampled = {k[len(prefix) :]: v for k, v in rows.items() if k.startswith(prefix)}
     limits = _limits(study)
     if spec.model == "sampled":
         sampled["inertia"] = inertia
     if sampled:
-        ctrls = [build_controller(spec, dtype=dtype, limits=limits, dt=sc.dt,
-                                  **{k: (tuple(v[j]) if np.ndim(v) > 1 else float(v[j]))
-                                     for k, v in sampled.items()})
-                 for j in range(n)]
+        ctrls = [
+            build_controller(
+                spec,
+                dtype=dtype,
+                limits=limits,
+                dt=sc.dt,
+                **{k: (tuple(v[j]) if np.ndim(v) > 1 else float(v[j])) for k, v in sampled.items()},
+            )
+            for j in range(n)
+        ]
         ctrl = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *ctrls)
     else:
         one = build_controller(spec, dtype=dtype, limits=limits, dt=sc.dt)
@@ -190,8 +212,9 @@ def _columns(metrics, cert) -> dict[str, np.ndarray]:
     return out
 
 
-def run_chunk(study: Study, controller: str, design: dict[str, np.ndarray], indices: np.ndarray,
-              chunk_size: int) -> pd.DataFrame:
+def run_chunk(
+    study: Study, controller: str, design: dict[str, np.ndarray], indices: np.ndarray, chunk_size: int
+) -> pd.DataFrame:
     """Rows of one chunk: ``indices`` (at most chunk_size samples), padded to chunk_size and run."""
     import jax
 
@@ -201,9 +224,15 @@ def run_chunk(study: Study, controller: str, design: dict[str, np.ndarray], indi
     args = build_inputs(study, controller, design, padded)
     metrics, cert, _ = batch_function()(*args)
     cols = {k: v[:n] for k, v in _columns(metrics, cert).items()}
-    df = pd.DataFrame({"controller": controller, "controller_type": study.controller(controller).type,
-                       "sample": indices.astype(np.int64),
-                       **{k: v[indices] for k, v in design.items()}, **cols})
+    df = pd.DataFrame(
+        {
+            "controller": controller,
+            "controller_type": study.controller(controller).type,
+            "sample": indices.astype(np.int64),
+            **{k: v[indices] for k, v in design.items()},
+            **cols,
+        }
+    )
     return df
 
 
@@ -273,8 +302,14 @@ def run_sweep(
     chunk_size = min(chunk_size, n)
     chunks = _chunks(n, chunk_size)
     names = list(study.controller_names)
-    settings = {"study_sha256": study.digest(), "samples": n, "seed": study.sampler.seed,
-                "chunk_size": chunk_size, "controllers": names, "precision": study.precision}
+    settings = {
+        "study_sha256": study.digest(),
+        "samples": n,
+        "seed": study.sampler.seed,
+        "chunk_size": chunk_size,
+        "controllers": names,
+        "precision": study.precision,
+    }
     run = RunDir(out, settings)
     run.open(study_bytes(study, path), resume=resume)
     run.manifest["settings_info"] = {"workers": workers, "study_name": study.name}
@@ -294,10 +329,13 @@ def run_sweep(
                     bar(len(chunks[i]))
             else:
                 ctx = multiprocessing.get_context("spawn")
-                with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                                            initargs=(study.precision,)) as pool:
-                    futures = {pool.submit(run_chunk, study, c, design, chunks[i], chunk_size): (c, i)
-                               for c, i in todo}
+                with cf.ProcessPoolExecutor(
+                    workers, mp_context=ctx, initializer=_worker_init, initargs=(study.precision,)
+                ) as pool:
+                    futures = {
+                        pool.submit(run_chunk, study, c, design, chunks[i], chunk_size): (c, i)
+                        for c, i in todo
+                    }
                     try:
                         for fut in cf.as_completed(futures):
                             c, i = futures[fut]
@@ -343,9 +381,16 @@ class _progress:
         )
 
         speed = TextColumn("{task.fields[speed]}")
-        self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                            TaskProgressColumn(), speed, TimeElapsedColumn(), TextColumn("ETA"),
-                            TimeRemainingColumn())
+        self.bar = Progress(
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TaskProgressColumn(),
+            speed,
+            TimeElapsedColumn(),
+            TextColumn("ETA"),
+            TimeRemainingColumn(),
+        )
         self.bar.__enter__()
         self.task = self.bar.add_task(self.label, total=self.total, completed=self.done, speed="")
         self.t0, self.start = time.perf_counter(), self.done
@@ -390,9 +435,18 @@ def time_per_step(study: Study) -> pd.DataFrame:
             jax.block_until_ready(compiled(ctrl, scen, plant).metrics.rmse_rad)
             runs.append(time.perf_counter() - t0)
         med = statistics.median(runs)
-        rows.append({"controller": c, "controller_type": study.controller(c).type, "steps": scen.steps,
-                     "repeats": study.timing.repeats, "compile_s": compile_s, "median_run_s": med,
-                     "us_per_step": med / scen.steps * 1e6, "precision": study.precision})
+        rows.append(
+            {
+                "controller": c,
+                "controller_type": study.controller(c).type,
+                "steps": scen.steps,
+                "repeats": study.timing.repeats,
+                "compile_s": compile_s,
+                "median_run_s": med,
+                "us_per_step": med / scen.steps * 1e6,
+                "precision": study.precision,
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -413,8 +467,13 @@ def traces(study: Study, design, results: pd.DataFrame, count: int, chunk_size: 
             x = np.asarray(traj.x[j])
             r = np.asarray(traj.reference[j])
             u = np.vstack([np.asarray(traj.u[j]), np.full((1, 3), np.nan)])
-            cols = {"controller": c, "sample": int(s), "k": np.arange(len(t)), "t_s": t,
-                    "valid": np.asarray(traj.valid[j])}
+            cols = {
+                "controller": c,
+                "sample": int(s),
+                "k": np.arange(len(t)),
+                "t_s": t,
+                "valid": np.asarray(traj.valid[j]),
+            }
             for i, a in enumerate(AXES):
                 cols[f"{a}_rad"] = x[:, 2 * i]
                 cols[f"{a}_rate_rad_s"] = x[:, 2 * i + 1]

@@ -22,7 +22,7 @@ def _gain_by_powers(A, B, q, w, n_p, n_c):
     for j in range(1, n_p + 1):
         for i in range(j):  # input applied at step i affects y(j)
             blk = min(i, n_c - 1)
-            Gam[3 * (j - 1):3 * j, 3 * blk:3 * blk + 3] += C @ np.linalg.matrix_power(A, j - 1 - i) @ B
+            Gam[3 * (j - 1) : 3 * j, 3 * blk : 3 * blk + 3] += C @ np.linalg.matrix_power(A, j - 1 - i) @ B
     Q = np.kron(np.eye(n_p), np.diag(q))
     W = np.kron(np.eye(n_c), np.diag(w))
     H = 2 * (Gam.T @ Q @ Gam + W)
@@ -37,8 +37,9 @@ def _reference(ctrl, inertia):
         for c in np.deg2rad(PAPER_OPERATING_POINTS_DEG):
             x = operating_state(jax.numpy.asarray(c))
             m = model_at(rules, x)
-            K = _gain_by_powers(np.asarray(m.A), np.asarray(m.B), np.asarray(ctrl.q), np.asarray(ctrl.w),
-                                n_p, ctrl.n_c)
+            K = _gain_by_powers(
+                np.asarray(m.A), np.asarray(m.B), np.asarray(ctrl.q), np.asarray(ctrl.w), n_p, ctrl.n_c
+            )
             p = linearise(x, jax.numpy.asarray(inertia), ctrl.dt)
             A_cl = np.asarray(p.A) + np.asarray(p.B) @ K
             rhos.append(np.max(np.abs(np.linalg.eigvals(A_cl))))

@@ -14,8 +14,21 @@ runner = CliRunner()
 
 def test_simulate_json_has_the_documented_keys(tmp_path):
     plot = tmp_path / "loop.png"
-    res = runner.invoke(app, ["simulate", "--controller", "do-afmpc", "--scenario", "hover-disturbance",
-                              "--steps", "30", "--json", "--plot", str(plot)])
+    res = runner.invoke(
+        app,
+        [
+            "simulate",
+            "--controller",
+            "do-afmpc",
+            "--scenario",
+            "hover-disturbance",
+            "--steps",
+            "30",
+            "--json",
+            "--plot",
+            str(plot),
+        ],
+    )
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
     for key in ("rmse_rad", "rmse_steady_rad", "max_abs_error_rad"):
@@ -26,11 +39,31 @@ def test_simulate_json_has_the_documented_keys(tmp_path):
 
 
 def test_inertia_scale_and_disturbance_change_the_result():
-    base = json.loads(runner.invoke(app, ["simulate", "--controller", "mpc", "--scenario", "hover-disturbance",
-                                          "--steps", "30", "--json"]).stdout)
-    other = json.loads(runner.invoke(app, ["simulate", "--controller", "mpc", "--scenario", "hover-disturbance",
-                                           "--steps", "30", "--json", "--inertia-scale", "1.1",
-                                           "--disturbance", "0.2"]).stdout)
+    base = json.loads(
+        runner.invoke(
+            app,
+            ["simulate", "--controller", "mpc", "--scenario", "hover-disturbance", "--steps", "30", "--json"],
+        ).stdout
+    )
+    other = json.loads(
+        runner.invoke(
+            app,
+            [
+                "simulate",
+                "--controller",
+                "mpc",
+                "--scenario",
+                "hover-disturbance",
+                "--steps",
+                "30",
+                "--json",
+                "--inertia-scale",
+                "1.1",
+                "--disturbance",
+                "0.2",
+            ],
+        ).stdout
+    )
     assert other["disturbance_amplitude"] == pytest.approx(0.2)
     assert other["rmse_rad"][0] > 1.5 * base["rmse_rad"][0]  # twice the disturbance, no observer
 
@@ -68,13 +101,19 @@ def test_bad_plot_path_writes_nothing(tmp_path):
 
 
 def test_console_script_help():
-    res = subprocess.run([sys.executable, "-m", "jaxquad.cli", "simulate", "--help"],
-                         capture_output=True, text=True, check=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "jaxquad.cli", "simulate", "--help"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert "--inertia-scale" in res.stdout and "do-afmpc" in res.stdout
 
 
 def test_core_modules_do_not_import_pandas_or_matplotlib():
-    code = ("import sys, jaxquad, jaxquad.simulate, jaxquad.controllers, jaxquad.qp;"
-            "bad = [m for m in ('pandas', 'matplotlib') if m in sys.modules];"
-            "assert not bad, bad")
+    code = (
+        "import sys, jaxquad, jaxquad.simulate, jaxquad.controllers, jaxquad.qp;"
+        "bad = [m for m in ('pandas', 'matplotlib') if m in sys.modules];"
+        "assert not bad, bad"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)

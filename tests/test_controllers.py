@@ -62,8 +62,13 @@ def test_applied_input_respects_limits_on_every_step(name):
         (paper_scenario("tracking", steps=STEPS), NOMINAL),
         (paper_scenario("hover-disturbance", disturbance_amplitude=0.3, steps=STEPS), NOMINAL * 0.9),
         # Attitude steps from rest drive every controller into its limits.
-        (replace(paper_scenario("hover-disturbance", disturbance_amplitude=0.05, steps=STEPS),
-                 reference=constant([0.6, -0.6, 1.0])), NOMINAL * 1.1),
+        (
+            replace(
+                paper_scenario("hover-disturbance", disturbance_amplitude=0.05, steps=STEPS),
+                reference=constant([0.6, -0.6, 1.0]),
+            ),
+            NOMINAL * 1.1,
+        ),
     ]
     hit = []
     for scenario, inertia in cases:
@@ -82,7 +87,7 @@ def test_vmap_equals_python_loop(name, rng):
     for i, p in enumerate(plants):
         single = run(ctrl, scenario, p)
         leaves = jax.tree_util.tree_leaves_with_path(single)
-        for (path, a), b in zip(leaves, jax.tree_util.tree_leaves(batched)):
+        for (path, a), b in zip(leaves, jax.tree_util.tree_leaves(batched), strict=True):
             a, b = np.asarray(a), np.asarray(b[i])
             if "qp_iterations" in jax.tree_util.keystr(path):
                 continue
@@ -100,7 +105,7 @@ def test_jit_equals_no_jit(name):
     jitted = run(ctrl, scenario, p)
     with jax.disable_jit():
         eager = simulate(ctrl, scenario, p)
-    for a, b in zip(jax.tree_util.tree_leaves(jitted), jax.tree_util.tree_leaves(eager)):
+    for a, b in zip(jax.tree_util.tree_leaves(jitted), jax.tree_util.tree_leaves(eager), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
 
 
@@ -116,8 +121,9 @@ def test_second_call_with_new_values_does_not_recompile(name):
     scenario = paper_scenario("tracking", steps=10)
     f(make_controller(name), scenario, plant(NOMINAL)).metrics.rmse_rad.block_until_ready()
     # New gains, limits, inertias and disturbance values: leaves only, same shapes.
-    other = jax.tree_util.tree_map(lambda v: v * 1.01 if jnp.issubdtype(v.dtype, jnp.floating) else v,
-                                   make_controller(name))
+    other = jax.tree_util.tree_map(
+        lambda v: v * 1.01 if jnp.issubdtype(v.dtype, jnp.floating) else v, make_controller(name)
+    )
     f(other, paper_scenario("hover-disturbance", steps=10), plant(NOMINAL * 0.9))
     assert len(traces) == 1
 
@@ -147,7 +153,9 @@ def test_unconstrained_long_horizon_mpc_equals_discrete_lqr(rng):
 
 
 def test_observer_removes_a_constant_matched_disturbance():
-    scenario = replace(paper_scenario("hover-disturbance", steps=100), disturbance=constant([0.05, -0.04, 0.02]))
+    scenario = replace(
+        paper_scenario("hover-disturbance", steps=100), disturbance=constant([0.05, -0.04, 0.02])
+    )
     p = plant(NOMINAL)
     with_obs = run(do_afmpc(), scenario, p).metrics.rmse_steady_rad
     without = run(afmpc(), scenario, p).metrics.rmse_steady_rad
@@ -166,8 +174,13 @@ def test_adaptive_horizon_stays_in_bounds_and_moves():
 
 @pytest.mark.parametrize(
     "options, field",
-    [({"np_min": 25}, "np_min"), ({"np_init": 3}, "np_init"), ({"w": (0.1, 0.0, 0.1)}, "w"),
-     ({"observer_lambda": (0.5, 1.0, 0.5)}, "observer_lambda"), ({"inertia": (0.029, -1, 0.05)}, "model_inertia")],
+    [
+        ({"np_min": 25}, "np_min"),
+        ({"np_init": 3}, "np_init"),
+        ({"w": (0.1, 0.0, 0.1)}, "w"),
+        ({"observer_lambda": (0.5, 1.0, 0.5)}, "observer_lambda"),
+        ({"inertia": (0.029, -1, 0.05)}, "model_inertia"),
+    ],
 )
 def test_bad_options_are_rejected_by_name(options, field):
     with pytest.raises(ValueError, match=field):

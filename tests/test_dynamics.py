@@ -52,19 +52,30 @@ def euler_rhs_reference(x, u, inertia):
 def test_rhs_matches_rigid_body_euler_equations(rng):
     for x in random_states(rng, 50):
         u = rng.uniform(-1, 1, 3)
-        np.testing.assert_allclose(attitude_rhs(jnp.asarray(x), jnp.asarray(u), jnp.asarray(J)),
-                                   euler_rhs_reference(x, u, J), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(
+            attitude_rhs(jnp.asarray(x), jnp.asarray(u), jnp.asarray(J)),
+            euler_rhs_reference(x, u, J),
+            rtol=1e-12,
+            atol=1e-12,
+        )
 
 
 def test_rk4_step_matches_solve_ivp(rng):
     dist = sine_disturbance(0.1, 0.0318, phase=0.3)
-    step = jax.jit(lambda x, u, t0, n: rk4_step(x, u, jnp.asarray(J), t0, 0.2, dist, substeps=n),
-                   static_argnums=3)
+    step = jax.jit(
+        lambda x, u, t0, n: rk4_step(x, u, jnp.asarray(J), t0, 0.2, dist, substeps=n), static_argnums=3
+    )
     for x in random_states(rng, 20):
         u = rng.uniform(-0.5, 0.5, 3)
         t0 = rng.uniform(0, 30)
-        ref = solve_ivp(lambda t, s: euler_rhs_reference(s, u + np.asarray(dist(t)), J),
-                        (t0, t0 + 0.2), x, method="DOP853", rtol=1e-12, atol=1e-12).y[:, -1]
+        ref = solve_ivp(
+            lambda t, s: euler_rhs_reference(s, u + np.asarray(dist(t)), J),  # noqa: B023 (used at once)
+            (t0, t0 + 0.2),
+            x,
+            method="DOP853",
+            rtol=1e-12,
+            atol=1e-12,
+        ).y[:, -1]
         # The plant's RK4 (h = 0.02 s) is fourth order: its error at rates up to
         # 2 rad/s and pitch up to 1 rad is ~1e-7..1e-5 and falls 16x per halving
         # of h, so at h = 0.005 s it must match DOP853 (rtol 1e-12) to ~1e-8.
@@ -78,10 +89,18 @@ def test_rk4_is_fourth_order(rng):
     x = jnp.asarray(random_states(rng, 1)[0])
     u = jnp.asarray([0.3, -0.2, 0.05])
     dist = sine_disturbance(0.0)
-    ref = solve_ivp(lambda t, s: euler_rhs_reference(s, np.asarray(u), J), (0, 0.2), np.asarray(x),
-                    method="DOP853", rtol=1e-13, atol=1e-13).y[:, -1]
-    errs = [np.max(np.abs(np.asarray(rk4_step(x, u, jnp.asarray(J), 0.0, 0.2, dist, substeps=n)) - ref))
-            for n in (2, 4)]
+    ref = solve_ivp(
+        lambda t, s: euler_rhs_reference(s, np.asarray(u), J),
+        (0, 0.2),
+        np.asarray(x),
+        method="DOP853",
+        rtol=1e-13,
+        atol=1e-13,
+    ).y[:, -1]
+    errs = [
+        np.max(np.abs(np.asarray(rk4_step(x, u, jnp.asarray(J), 0.0, 0.2, dist, substeps=n)) - ref))
+        for n in (2, 4)
+    ]
     assert 10 < errs[0] / errs[1] < 24  # 2^4 = 16 for a fourth-order method
 
 

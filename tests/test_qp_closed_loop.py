@@ -21,10 +21,18 @@ def recorded_problems(ctrl, dtype):
     """
     cases = [
         (paper_scenario("tracking", steps=40, dtype=dtype), NOMINAL),
-        (paper_scenario("hover-disturbance", disturbance_amplitude=0.12, steps=40, dtype=dtype), NOMINAL * 0.9),
+        (
+            paper_scenario("hover-disturbance", disturbance_amplitude=0.12, steps=40, dtype=dtype),
+            NOMINAL * 0.9,
+        ),
         # Attitude steps that drive the inputs into their limits.
-        (replace(paper_scenario("hover-disturbance", disturbance_amplitude=0.05, steps=40, dtype=dtype),
-                 reference=constant([0.6, -0.6, 1.0], dtype)), NOMINAL * 1.1),
+        (
+            replace(
+                paper_scenario("hover-disturbance", disturbance_amplitude=0.05, steps=40, dtype=dtype),
+                reference=constant([0.6, -0.6, 1.0], dtype),
+            ),
+            NOMINAL * 1.1,
+        ),
     ]
     sim = jax.jit(simulate, static_argnames="probe")
     out = []
@@ -47,8 +55,9 @@ def test_closed_loop_qps_match_daqp(make, dtype):
         valid = np.asarray(traj.valid)
         assert valid.all(), "a recorded loop diverged"
         for k in range(problems.H.shape[0]):
-            H, g, C, lo, up = (np.asarray(getattr(problems, n)[k], np.float64)
-                               for n in ("H", "g", "C", "lower", "upper"))
+            H, g, C, lo, up = (
+                np.asarray(getattr(problems, n)[k], np.float64) for n in ("H", "g", "C", "lower", "upper")
+            )
             x_ref, lam = daqp_solve(H, g, C, lo, up)
             n_active += int(np.any(np.abs(lam) > 1e-9))
             n_total += 1

@@ -56,9 +56,11 @@ def test_lhs_puts_one_point_per_stratum():
 def test_grid_is_a_full_factorial_cycled_over_samples():
     s = copy.deepcopy(STUDY)
     s["sampler"]["samples"] = 12
-    s["uncertain"] = {"disturbance_amplitude": {"dist": "grid", "values": [0.0, 0.1]},
-                      "disturbance_frequency_hz": {"dist": "grid", "values": [0.01, 0.02, 0.05]},
-                      "inertia_x": {"dist": "uniform", "low": 0.9, "high": 1.1, "relative": True}}
+    s["uncertain"] = {
+        "disturbance_amplitude": {"dist": "grid", "values": [0.0, 0.1]},
+        "disturbance_frequency_hz": {"dist": "grid", "values": [0.01, 0.02, 0.05]},
+        "inertia_x": {"dist": "uniform", "low": 0.9, "high": 1.1, "relative": True},
+    }
     d = draw_design(parse_study(s))
     cells = list(zip(d["disturbance_amplitude"], d["disturbance_frequency_hz"], strict=True))
     assert cells[:6] == [(a, f) for a in (0.0, 0.1) for f in (0.01, 0.02, 0.05)] and cells[6:] == cells[:6]

@@ -38,7 +38,9 @@ def test_metrics_match_a_direct_numpy_computation():
     y = np.asarray(tr.x)[:, [0, 2, 4]]
     e = y - np.asarray(tr.reference)
     np.testing.assert_allclose(m.rmse_rad, np.sqrt(np.mean(e[1:] ** 2, axis=0)), rtol=1e-12)
-    np.testing.assert_allclose(m.rmse_steady_rad, np.sqrt(np.mean(e[STEADY_START + 1:] ** 2, axis=0)), rtol=1e-12)
+    np.testing.assert_allclose(
+        m.rmse_steady_rad, np.sqrt(np.mean(e[STEADY_START + 1 :] ** 2, axis=0)), rtol=1e-12
+    )
     np.testing.assert_allclose(m.max_abs_error_rad, np.max(np.abs(e[1:]), axis=0), rtol=1e-12)
     norm = np.linalg.norm(e, axis=1)
     outside = np.nonzero(norm >= SETTLE_TOL)[0]

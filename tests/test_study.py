@@ -12,8 +12,10 @@ STUDIES = sorted((Path(__file__).parent.parent / "studies").glob("*.toml"))
 BASE = {
     "sampler": {"method": "random", "samples": 8, "seed": 1},
     "scenario": {"reference": "tracking", "steps": 20},
-    "controllers": {"do-afmpc": {"type": "do-afmpc"}, "np6": {"type": "do-afmpc", "adaptive": False,
-                                                                "np_init": 6, "np_max": 20}},
+    "controllers": {
+        "do-afmpc": {"type": "do-afmpc"},
+        "np6": {"type": "do-afmpc", "adaptive": False, "np_init": 6, "np_max": 20},
+    },
     "uncertain": {"inertia_x": {"dist": "uniform", "low": 0.9, "high": 1.1, "relative": True}},
 }
 
@@ -65,14 +67,23 @@ def _with(path, value):
         (("uncertain", "inertia_x", "low"), -0.1, "uncertain.inertia_x.low: must be > 0"),
         (("uncertain", "inertia_x", "dist"), "cauchy", "uncertain.inertia_x.dist"),
         (("uncertain", "inertia_x", "dist"), "normal", "uncertain.inertia_x"),
-        (("uncertain", "inertia_q"), {"dist": "uniform", "low": 0, "high": 1},
-         "uncertain.inertia_q: unknown"),
-        (("uncertain", "np6.sigma_deg"), {"dist": "uniform", "low": 0, "high": 30},
-         "uncertain.np6.sigma_deg.low"),
+        (
+            ("uncertain", "inertia_q"),
+            {"dist": "uniform", "low": 0, "high": 1},
+            "uncertain.inertia_q: unknown",
+        ),
+        (
+            ("uncertain", "np6.sigma_deg"),
+            {"dist": "uniform", "low": 0, "high": 30},
+            "uncertain.np6.sigma_deg.low",
+        ),
         (("uncertain", "nope.sigma_deg"), {"dist": "uniform", "low": 1, "high": 30}, "no controller named"),
         (("uncertain", "x0_roll"), {"dist": "normal", "mean": 0, "std": 0}, "uncertain.x0_roll.std"),
-        (("uncertain", "disturbance_amplitude"), {"dist": "loguniform", "low": 0, "high": 1},
-         "uncertain.disturbance_amplitude.low"),
+        (
+            ("uncertain", "disturbance_amplitude"),
+            {"dist": "loguniform", "low": 0, "high": 1},
+            "uncertain.disturbance_amplitude.low",
+        ),
         (("uncertain", "x0_roll"), {"dist": "choice", "values": []}, "uncertain.x0_roll.values"),
         (("uncertain", "x0_roll"), {"dist": "uniform", "low": 0}, "uncertain.x0_roll.high: missing"),
     ],

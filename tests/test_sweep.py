@@ -57,11 +57,20 @@ high = 0.002
 """
 
 
-def write_study(tmp_path, *, samples=40, precision="float32", inertia_z=("uniform", "low = 0.9\nhigh = 1.1"),
-                name="study.toml"):
+def write_study(
+    tmp_path,
+    *,
+    samples=40,
+    precision="float32",
+    inertia_z=("uniform", "low = 0.9\nhigh = 1.1"),
+    name="study.toml",
+):
     path = tmp_path / name
-    path.write_text(STUDY.format(samples=samples, precision=precision, inertia_z_dist=inertia_z[0],
-                                 inertia_z_args=inertia_z[1]))
+    path.write_text(
+        STUDY.format(
+            samples=samples, precision=precision, inertia_z_dist=inertia_z[0], inertia_z_args=inertia_z[1]
+        )
+    )
     return path
 
 
@@ -104,8 +113,11 @@ def test_sweep_equals_a_loop_of_single_simulations(tmp_path):
             one = sw.build_inputs(study, controller, design, np.array([i]))
             args = jax.tree_util.tree_map(lambda v: v[0], one)
             m = step(*args).metrics
-            np.testing.assert_allclose(rows.loc[i, ["rmse_roll_rad", "rmse_pitch_rad", "rmse_yaw_rad"]]
-                                       .to_numpy(float), np.asarray(m.rmse_rad), rtol=1e-6)
+            np.testing.assert_allclose(
+                rows.loc[i, ["rmse_roll_rad", "rmse_pitch_rad", "rmse_yaw_rad"]].to_numpy(float),
+                np.asarray(m.rmse_rad),
+                rtol=1e-6,
+            )
             np.testing.assert_allclose(rows.loc[i, "control_effort"], float(m.control_effort), rtol=1e-6)
             assert rows.loc[i, "diverged"] == bool(m.diverged)
 
@@ -114,10 +126,18 @@ def test_parquet_schema_summary_and_manifest(tmp_path):
     path = write_study(tmp_path, samples=20)
     sweep(path, tmp_path / "r", chunk_size=16, save_traces=2)
     df = pd.read_parquet(tmp_path / "r" / "results.parquet")
-    expected = {"controller": object, "controller_type": object, "sample": np.int64,
-                "inertia_x": np.float64, "inertia_z": np.float64, "x0_roll": np.float64,
-                "noise_angle_std": np.float64, "diverged": bool, "diverged_step": np.int32,
-                "cert_lyapunov_ok": bool}
+    expected = {
+        "controller": object,
+        "controller_type": object,
+        "sample": np.int64,
+        "inertia_x": np.float64,
+        "inertia_z": np.float64,
+        "x0_roll": np.float64,
+        "noise_angle_std": np.float64,
+        "diverged": bool,
+        "diverged_step": np.int32,
+        "cert_lyapunov_ok": bool,
+    }
     for col, dtype in expected.items():
         assert col in df, col
         if dtype is not object:
@@ -125,15 +145,35 @@ def test_parquet_schema_summary_and_manifest(tmp_path):
     for stem in ("rmse", "rmse_steady", "max_abs_error"):
         for a in ("roll", "pitch", "yaw"):
             assert f"{stem}_{a}_rad" in df
-    for col in ("settling_time_s", "control_effort", "qp_max_primal_residual", "qp_max_dual_residual",
-                "qp_nonconverged_fraction", "mean_horizon", "time_at_limit_roll_fraction",
-                "cert_spectral_radius", "cert_lyapunov_min_eig", "cert_observer_contraction"):
+    for col in (
+        "settling_time_s",
+        "control_effort",
+        "qp_max_primal_residual",
+        "qp_max_dual_residual",
+        "qp_nonconverged_fraction",
+        "mean_horizon",
+        "time_at_limit_roll_fraction",
+        "cert_spectral_radius",
+        "cert_lyapunov_min_eig",
+        "cert_observer_contraction",
+    ):
         assert col in df and df[col].dtype.kind == "f", col
     assert list(df[["controller", "sample"]].itertuples(index=False)) == sorted(
-        df[["controller", "sample"]].itertuples(index=False))
+        df[["controller", "sample"]].itertuples(index=False)
+    )
     summary = pd.read_csv(tmp_path / "r" / "summary.csv")
-    assert {"controller", "metric", "n_samples", "n_failed", "n_used", "mean", "std", "median", "p95",
-            "max"} <= set(summary.columns)
+    assert {
+        "controller",
+        "metric",
+        "n_samples",
+        "n_failed",
+        "n_used",
+        "mean",
+        "std",
+        "median",
+        "p95",
+        "max",
+    } <= set(summary.columns)
     m = json.loads((tmp_path / "r" / "manifest.json").read_text())
     assert m["status"] == "complete" and m["settings"]["seed"] == 11
     assert len(m["settings"]["study_sha256"]) == 64
@@ -146,8 +186,11 @@ def test_parquet_schema_summary_and_manifest(tmp_path):
 def test_a_diverging_sample_is_counted_and_the_others_are_unaffected(tmp_path):
     grid = ("grid", "values = [1.0, 0.001]")  # every other sample: Jzz 1000x too small
     bad = sweep(write_study(tmp_path, samples=16, inertia_z=grid), tmp_path / "bad", chunk_size=16)
-    ok = sweep(write_study(tmp_path, samples=16, inertia_z=("grid", "values = [1.0, 1.0]"), name="ok.toml"),
-               tmp_path / "ok", chunk_size=16)
+    ok = sweep(
+        write_study(tmp_path, samples=16, inertia_z=("grid", "values = [1.0, 1.0]"), name="ok.toml"),
+        tmp_path / "ok",
+        chunk_size=16,
+    )
     absurd = bad["inertia_z"] < 0.01
     assert bad.loc[absurd, "diverged"].all() and not bad.loc[~absurd, "diverged"].any()
     metrics = [c for c in bad.columns if c.startswith(("rmse", "control_effort", "qp_", "cert_"))]
@@ -186,8 +229,10 @@ runner = CliRunner()
 
 def test_cli_bad_study_exits_2_and_writes_nothing(tmp_path):
     bad = tmp_path / "bad.toml"
-    bad.write_text('[controllers.a]\ntype = "do-afmpc"\n[uncertain.inertia_x]\ndist = "uniform"\n'
-                   'low = 1.2\nhigh = 1.1\nrelative = true\n')
+    bad.write_text(
+        '[controllers.a]\ntype = "do-afmpc"\n[uncertain.inertia_x]\ndist = "uniform"\n'
+        "low = 1.2\nhigh = 1.1\nrelative = true\n"
+    )
     out = tmp_path / "out"
     res = runner.invoke(app, ["sweep", str(bad), "--out", str(out)])
     assert res.exit_code == 2 and "uncertain.inertia_x.low: must be <= high" in res.output
@@ -199,14 +244,46 @@ def test_cli_bad_study_exits_2_and_writes_nothing(tmp_path):
 def test_cli_runs_prints_a_summary_and_refuses_a_changed_study_on_resume(tmp_path):
     path = write_study(tmp_path, samples=16)
     out = tmp_path / "r"
-    res = runner.invoke(app, ["sweep", str(path), "--out", str(out), "--chunk-size", "16", "--workers", "1",
-                              "--no-progress", "--controllers", "pid"])
+    res = runner.invoke(
+        app,
+        [
+            "sweep",
+            str(path),
+            "--out",
+            str(out),
+            "--chunk-size",
+            "16",
+            "--workers",
+            "1",
+            "--no-progress",
+            "--controllers",
+            "pid",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "pid" in res.output and "rmse roll" in res.output
-    again = runner.invoke(app, ["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress",
-                                "--controllers", "pid"])
+    again = runner.invoke(
+        app,
+        ["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress", "--controllers", "pid"],
+    )
     assert again.exit_code == 2 and "--resume" in again.output
-    changed = runner.invoke(app, ["sweep", str(path), "--out", str(out), "--chunk-size", "16",
-                                  "--workers", "1", "--no-progress", "--controllers", "pid", "--seed", "5",
-                                  "--resume"])
+    changed = runner.invoke(
+        app,
+        [
+            "sweep",
+            str(path),
+            "--out",
+            str(out),
+            "--chunk-size",
+            "16",
+            "--workers",
+            "1",
+            "--no-progress",
+            "--controllers",
+            "pid",
+            "--seed",
+            "5",
+            "--resume",
+        ],
+    )
     assert changed.exit_code == 2 and "seed" in changed.output

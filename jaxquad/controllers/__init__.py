@@ -6,9 +6,9 @@ plus one line here, and every controller test is parametrised over it.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
-from jaxquad.controllers.base import ControlOutput, Controller
+from jaxquad.controllers.base import Controller, ControlOutput
 from jaxquad.controllers.mpc import MPC, MPCState, afmpc, do_afmpc, linear_mpc
 from jaxquad.controllers.pid import PID, PIDState, pid
 
@@ -31,6 +31,17 @@ def make_controller(name: str, **options) -> Controller:
 
 
 __all__ = [
-    "CONTROLLER_NAMES", "REGISTRY", "ControlOutput", "Controller", "MPC", "MPCState", "PID",
-    "PIDState", "afmpc", "do_afmpc", "linear_mpc", "make_controller", "pid",
+    "CONTROLLER_NAMES",
+    "REGISTRY",
+    "ControlOutput",
+    "Controller",
+    "MPC",
+    "MPCState",
+    "PID",
+    "PIDState",
+    "afmpc",
+    "do_afmpc",
+    "linear_mpc",
+    "make_controller",
+    "pid",
 ]

@@ -157,7 +157,9 @@ class MPC:
             raise ValueError(f"sigma_deg must be > 0, got {float(val('sigma_deg'))}")
 
     def init(self, x0: Array) -> MPCState:
-        model = fuzzy_model(self.model_inertia, self.dt, centers_deg=self.centers_deg, sigma_deg=self.sigma_deg)
+        model = fuzzy_model(
+            self.model_inertia, self.dt, centers_deg=self.centers_deg, sigma_deg=self.sigma_deg
+        )
         lin = model_at(model, x0)
         K = observer_gain(lin.B, self.observer_lambda)
         return MPCState(
@@ -171,9 +173,15 @@ class MPC:
     def step(self, state: MPCState, x: Array, reference_preview: Array) -> tuple[MPCState, ControlOutput]:
         problem = self.qp_problem(state, x, reference_preview)
         sol = solve_qp(
-            problem.H, problem.g, problem.C, problem.lower, problem.upper,
+            problem.H,
+            problem.g,
+            problem.C,
+            problem.lower,
+            problem.upper,
             warm_start=problem.warm_start,
-            max_iter=self.qp_max_iter, tol=self.qp_tol, polish=self.qp_polish,
+            max_iter=self.qp_max_iter,
+            tol=self.qp_tol,
+            polish=self.qp_polish,
         )
         u_d = compensation(problem.d_hat)
         u_c = sol.x[:3]
@@ -185,13 +193,21 @@ class MPC:
         if self.observer:
             observer = observer_update(state.observer, problem.K, problem.model, x, u, problem.d_hat)
         new_state = MPCState(
-            model=state.model, u_prev=u, horizon=problem.horizon, observer=observer,
+            model=state.model,
+            u_prev=u,
+            horizon=problem.horizon,
+            observer=observer,
             multipliers=jnp.where(jnp.isfinite(sol.multipliers), sol.multipliers, 0.0),
         )
         out = ControlOutput(
-            u=u, u_c=u - u_d, d_hat=problem.d_hat, horizon=problem.horizon,
-            qp_primal_residual=sol.primal_residual, qp_dual_residual=sol.dual_residual,
-            qp_iterations=sol.iterations, qp_converged=sol.converged,
+            u=u,
+            u_c=u - u_d,
+            d_hat=problem.d_hat,
+            horizon=problem.horizon,
+            qp_primal_residual=sol.primal_residual,
+            qp_dual_residual=sol.dual_residual,
+            qp_iterations=sol.iterations,
+            qp_converged=sol.converged,
         )
         return new_state, out
 
@@ -203,17 +219,28 @@ class MPC:
         if self.adaptive:
             error = jnp.linalg.norm(x[jnp.array(OUTPUT_INDEX)] - reference_preview[0])
             horizon = adapt_horizon(
-                state.horizon, error, threshold=self.threshold, alpha=self.alpha,
-                np_min=self.np_min, np_max=self.np_max,
+                state.horizon,
+                error,
+                threshold=self.threshold,
+                alpha=self.alpha,
+                np_min=self.np_min,
+                np_max=self.np_max,
             )
         else:
             horizon = state.horizon
         cost = condense(lin, x, reference_preview[1:], self.q, self.w, horizon, n_c=self.n_c)
         lower, upper = self._bounds(state.u_prev, compensation(d_hat))
         return MPCProblem(
-            H=cost.H, g=cost.g, C=box_and_rate_constraints(3, self.n_c, dtype=x.dtype),
-            lower=lower, upper=upper, warm_start=shift_multipliers(state.multipliers, self.n_c),
-            model=lin, K=K, d_hat=d_hat, horizon=horizon,
+            H=cost.H,
+            g=cost.g,
+            C=box_and_rate_constraints(3, self.n_c, dtype=x.dtype),
+            lower=lower,
+            upper=upper,
+            warm_start=shift_multipliers(state.multipliers, self.n_c),
+            model=lin,
+            K=K,
+            d_hat=d_hat,
+            horizon=horizon,
         )
 
     def _bounds(self, u_prev: Array, u_d: Array) -> tuple[Array, Array]:
@@ -266,12 +293,25 @@ def _mpc(
     f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
     i = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
     return MPC(
-        model_inertia=f(inertia), centers_deg=f(centers_deg), sigma_deg=f(sigma_deg),
-        q=f(q), w=f(w), limits=limits if limits is not None else paper_limits(dtype),
-        observer_lambda=f(observer_lambda), threshold=f(threshold),
-        np_init=i(np_init), np_min=i(np_min), alpha=i(alpha), dt=f(dt), qp_tol=f(qp_tol),
-        np_max=np_max, n_c=n_c, adaptive=adaptive, observer=observer,
-        qp_max_iter=qp_max_iter, qp_polish=qp_polish,
+        model_inertia=f(inertia),
+        centers_deg=f(centers_deg),
+        sigma_deg=f(sigma_deg),
+        q=f(q),
+        w=f(w),
+        limits=limits if limits is not None else paper_limits(dtype),
+        observer_lambda=f(observer_lambda),
+        threshold=f(threshold),
+        np_init=i(np_init),
+        np_min=i(np_min),
+        alpha=i(alpha),
+        dt=f(dt),
+        qp_tol=f(qp_tol),
+        np_max=np_max,
+        n_c=n_c,
+        adaptive=adaptive,
+        observer=observer,
+        qp_max_iter=qp_max_iter,
+        qp_polish=qp_polish,
     )
 
 
@@ -279,8 +319,12 @@ def linear_mpc(*, np_horizon: int = 10, **options) -> MPC:
     """Baseline MPC: one linear model at hover, fixed Np (default 10), no observer."""
     options.setdefault("np_max", np_horizon)
     return _mpc(
-        centers_deg=HOVER_OPERATING_POINT_DEG, adaptive=False, observer=False,
-        np_init=np_horizon, np_min=min(np_horizon, options.pop("np_min", np_horizon)), **options,
+        centers_deg=HOVER_OPERATING_POINT_DEG,
+        adaptive=False,
+        observer=False,
+        np_init=np_horizon,
+        np_min=min(np_horizon, options.pop("np_min", np_horizon)),
+        **options,
     )
 
 
