@@ -31,6 +31,7 @@ import jaxquad  # noqa: E402
 from jaxquad.controllers import make_controller  # noqa: E402
 from jaxquad.scenario import paper_scenario  # noqa: E402
 from jaxquad.simulate import plant, simulate  # noqa: E402
+from jaxquad.storage import write_atomic  # noqa: E402
 
 
 def _time(fn, args, repeats):
@@ -103,9 +104,7 @@ def main() -> None:
         "results": results,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, args.out)
+    write_atomic(args.out, json.dumps(record, indent=2).encode())
     print(f"wrote {args.out}")
 
 

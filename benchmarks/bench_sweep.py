@@ -17,6 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from jaxquad.storage import write_atomic
+
 ROOT = Path(__file__).resolve().parent.parent
 CASE = """
 import json, resource, sys, time
@@ -59,9 +61,7 @@ def main() -> None:
             )
     record = {"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "cpu_count": os.cpu_count(), "results": results}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, args.out)
+    write_atomic(args.out, json.dumps(record, indent=2).encode())
     print(f"wrote {args.out}")
 
 
