@@ -36,6 +36,7 @@ from jaxquad.controllers.mpc import MPC
 from jaxquad.fuzzy import PAPER_OPERATING_POINTS_DEG, fuzzy_model, linearise, model_at, operating_state
 from jaxquad.observer import observer_gain
 from jaxquad.prediction import condense
+from jaxquad.qp import _cholesky, _solve_lower, _solve_upper_t
 
 
 @pytree_dataclass
@@ -49,6 +50,39 @@ class Certificate:
     observer_contraction: Array
 
 
+# Batched LAPACK calls (solve, eig) under vmap deadlocked intermittently on
+# jaxlib 0.10.2's CPU runtime (see jaxquad/qp.py), so the certificate uses only
+# matrix products and the QP module's rolled Cholesky.
+_SQUARINGS = 40  # A^(2^40): the Gelfand estimate's bias is (cond * n)^(2^-40)
+_DOUBLINGS = 30  # sum of 2^30 terms of the Lyapunov series
+
+
+def spectral_radius(A: Array) -> Array:
+    """rho(A) = lim ||A^k||^(1/k) (Gelfand), with k = 2^_SQUARINGS by repeated squaring.
+
+    The matrix is renormalised after each squaring, so nothing over- or
+    underflows: with B_0 = A / c_0 and B_j = B_{j-1}^2 / c_j (c_j Frobenius
+    norms), log rho ~ log c_0 + sum_j 2^-j log c_j.
+    """
+    tiny = jnp.finfo(A.dtype).tiny
+    c0 = jnp.sqrt(jnp.sum(A * A))
+    b = A / jnp.maximum(c0, tiny)
+    log_rho = jnp.log(jnp.maximum(c0, tiny))
+    for j in range(1, _SQUARINGS + 1):
+        b = b @ b
+        c = jnp.sqrt(jnp.sum(b * b))
+        log_rho = log_rho + jnp.log(jnp.maximum(c, tiny)) / 2.0**j
+        b = b / jnp.maximum(c, tiny)
+    return jnp.where(c0 > 0, jnp.exp(log_rho), 0.0)
+
+
+def _solve_spd(H: Array, B: Array) -> Array:
+    """H^-1 B for symmetric positive definite H, B (n, k)."""
+    r = _cholesky(H)
+    w = _solve_lower(r, B)
+    return jax.vmap(lambda col: _solve_upper_t(r, col), in_axes=1, out_axes=1)(w)
+
+
 def mpc_feedback(controller: MPC, lin, horizon: Array) -> Array:
     """K (3, 6): the unconstrained MPC's first move u = K x for the model ``lin``, r = 0."""
     n_x = lin.A.shape[0]
@@ -60,16 +94,27 @@ def mpc_feedback(controller: MPC, lin, horizon: Array) -> Array:
     x0 = jnp.zeros(n_x, lin.A.dtype)
     H = condense(lin, x0, r0, controller.q, controller.w, horizon, n_c=controller.n_c).H
     dg_dx = jax.jacfwd(g_of)(x0)  # g is affine in x
-    return -jnp.linalg.solve(H, dg_dx)[:3]
+    return -_solve_spd(H, dg_dx)[:3]
 
 
 def lyapunov(A: Array) -> Array:
-    """P solving A' P A - P = -I, through the Kronecker form (n^2 x n^2 solve)."""
-    n = A.shape[0]
-    eye = jnp.eye(n * n, dtype=A.dtype)
-    # vec(A' P A) = kron(A', A') vec(P) for row-major vec as well (A' P A is symmetric in form).
-    p = jnp.linalg.solve(eye - jnp.kron(A.T, A.T), jnp.eye(n, dtype=A.dtype).ravel())
-    return p.reshape(n, n)
+    """P solving A' P A - P = -I, as the series sum_k (A')^k A^k by doubling.
+
+    P_{j+1} = P_j + A_j' P_j A_j, A_{j+1} = A_j^2 sums 2^j terms after j steps
+    (Smith's method). It converges iff rho(A) < 1; otherwise P grows without
+    bound (inf in float32; callers also check rho < 1).
+    """
+    P = jnp.eye(A.shape[0], dtype=A.dtype)
+    for _ in range(_DOUBLINGS):
+        P = P + A.T @ P @ A
+        A = A @ A
+    return P
+
+
+def min_eigenvalue_psd(P: Array) -> Array:
+    """lambda_min of a symmetric P: s - lambda_max(s I - P) with s >= lambda_max(P)."""
+    s = jnp.max(jnp.sum(jnp.abs(P), axis=1))  # Gershgorin bound on lambda_max(P)
+    return s - spectral_radius(s * jnp.eye(P.shape[0], dtype=P.dtype) - P)
 
 
 def mpc_certificate(controller: MPC, plant_inertia: Array) -> Certificate:
@@ -89,10 +134,10 @@ def mpc_certificate(controller: MPC, plant_inertia: Array) -> Certificate:
         K = mpc_feedback(controller, model, horizon)
         true = linearise(x_op, plant_inertia, dt)
         A_cl = true.A + true.B @ K
-        rho = jnp.max(jnp.abs(jnp.linalg.eigvals(A_cl)))
+        rho = spectral_radius(A_cl)
         P = lyapunov(A_cl)
-        min_eig = jnp.min(jnp.linalg.eigvalsh(0.5 * (P + P.T)))
-        ok = jnp.all(jnp.isfinite(P)) & (min_eig > 0)
+        min_eig = min_eigenvalue_psd(0.5 * (P + P.T))
+        ok = (rho < 1) & jnp.all(jnp.isfinite(P)) & (min_eig > 0)
         return rho, jnp.where(jnp.isfinite(min_eig), min_eig, -jnp.inf), ok
 
     over_h = jax.vmap(at_point, in_axes=(None, 0))
@@ -101,7 +146,7 @@ def mpc_certificate(controller: MPC, plant_inertia: Array) -> Certificate:
     hover = operating_state(jnp.zeros(2, dtype))
     K_obs = observer_gain(model_at(rules, hover).B, controller.observer_lambda)
     B_p = linearise(hover, plant_inertia, dt).B
-    contraction = jnp.max(jnp.abs(jnp.linalg.eigvals(jnp.eye(3, dtype=dtype) - K_obs @ B_p)))
+    contraction = spectral_radius(jnp.eye(3, dtype=dtype) - K_obs @ B_p)
     if not controller.observer:
         contraction = jnp.full((), jnp.nan, dtype)
     return Certificate(
