@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad._pytree import replace
 from jaxquad.controllers import do_afmpc, pid
 from jaxquad.metrics import SETTLE_TOL, STEADY_START
 from jaxquad.scenario import paper_scenario
@@ -52,10 +53,7 @@ def test_metrics_match_a_direct_numpy_computation():
 
 def test_settling_time_on_hover_from_an_offset():
     scenario = paper_scenario("hover-disturbance", disturbance_amplitude=0.0, steps=100)
-    scenario = jax.tree_util.tree_map(lambda v: v, scenario)
     x0 = jnp.asarray([0.3, 0, -0.2, 0, 0.1, 0])
-    from jaxquad._pytree import replace
-
     res = jax.jit(simulate)(do_afmpc(), replace(scenario, x0=x0), plant(NOMINAL))
     t = float(res.metrics.settling_time_s)
     norm = np.linalg.norm(np.asarray(res.trajectory.x)[:, [0, 2, 4]], axis=1)
@@ -64,8 +62,6 @@ def test_settling_time_on_hover_from_an_offset():
 
 
 def test_sensor_noise_depends_on_the_key_only_and_is_off_by_default():
-    from jaxquad._pytree import replace
-
     base = paper_scenario("hover-disturbance", steps=30)
     noisy = replace(base, noise_std=jnp.full(6, 0.01), noisy=True)
     sim = jax.jit(simulate)

@@ -244,46 +244,11 @@ def test_cli_bad_study_exits_2_and_writes_nothing(tmp_path):
 def test_cli_runs_prints_a_summary_and_refuses_a_changed_study_on_resume(tmp_path):
     path = write_study(tmp_path, samples=16)
     out = tmp_path / "r"
-    res = runner.invoke(
-        app,
-        [
-            "sweep",
-            str(path),
-            "--out",
-            str(out),
-            "--chunk-size",
-            "16",
-            "--workers",
-            "1",
-            "--no-progress",
-            "--controllers",
-            "pid",
-        ],
-    )
+    base = ["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress", "--controllers", "pid"]
+    res = runner.invoke(app, [*base, "--chunk-size", "16"])
     assert res.exit_code == 0, res.output
     assert "pid" in res.output and "rmse roll" in res.output
-    again = runner.invoke(
-        app,
-        ["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress", "--controllers", "pid"],
-    )
+    again = runner.invoke(app, base)
     assert again.exit_code == 2 and "--resume" in again.output
-    changed = runner.invoke(
-        app,
-        [
-            "sweep",
-            str(path),
-            "--out",
-            str(out),
-            "--chunk-size",
-            "16",
-            "--workers",
-            "1",
-            "--no-progress",
-            "--controllers",
-            "pid",
-            "--seed",
-            "5",
-            "--resume",
-        ],
-    )
+    changed = runner.invoke(app, [*base, "--chunk-size", "16", "--seed", "5", "--resume"])
     assert changed.exit_code == 2 and "seed" in changed.output
