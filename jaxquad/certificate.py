@@ -11,8 +11,12 @@ of the 9 operating points x_i of Table 2 (rates 0, yaw 0):
 - the sample's *true* plant there is the Euler-discretised linearisation
   x+ = A_p x + B_p u built from the plant's inertia;
 - the local closed loop is A_cl = A_p + B_p K, for Np in {Np_min, Np_init,
-  Np_max} (every horizon the adaptive rule can settle at lies between these;
-  a fixed-horizon controller has them all equal).
+  Np_max}. A fixed-horizon controller has them all equal, so its frozen loop
+  is certified exactly. For the adaptive horizon these are the loops it starts
+  in and saturates at; intermediate horizons are not checked (each costs as
+  much again: the certificate already costs about 0.7x a 150-step closed
+  loop), and stable frozen loops would not prove the switched loop stable in
+  any case, so this is a diagnostic, not a proof.
 
 Reported per sample: ``spectral_radius`` = max rho(A_cl) over points and
 horizons; ``lyapunov_min_eig`` = min over them of lambda_min(P) for P solving

@@ -140,11 +140,12 @@ def sweep(
         int,
         typer.Option(help="Keep the time series of the N worst samples per controller in traces.parquet."),
     ] = 0,
-    workers: Annotated[
+    devices: Annotated[
         int | None,
         typer.Option(
-            help="Processes running chunks (default 1). 2 keeps both cores busy, but see the README: "
-            "not bit-identical to 1."
+            help="Devices each chunk is sharded over. Default: all; on CPU, one per core (XLA host "
+            "devices). Results do not depend on it.",
+            show_default=False,
         ),
     ] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
@@ -158,8 +159,9 @@ def sweep(
     """
     from jaxquad.study import StudyError
     from jaxquad.summary import summarise, table
-    from jaxquad.sweep import run_sweep
+    from jaxquad.sweep import run_sweep, use_cpu_devices
 
+    use_cpu_devices(devices)  # before JAX's first operation; asking for more than exist errors below
     try:
         results = run_sweep(
             study,
@@ -170,7 +172,7 @@ def sweep(
             resume=resume,
             controllers=controllers,
             save_traces=save_traces,
-            workers=workers,
+            devices=devices,
             progress=progress,
         )
     except StudyError as e:

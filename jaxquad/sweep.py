@@ -11,17 +11,23 @@ Reproducibility: the design is drawn up front from the seed
 (:mod:`jaxquad.sampling`), sample i's sensor-noise key is
 ``fold_in(PRNGKey(seed), i)``, and every chunk is a pure function of its
 samples, so results do not depend on the order chunks run in, on resuming, or
-on the number of workers. With ``workers = 2`` two processes each compile and
-run whole chunks (XLA on CPU keeps only ~1.3 cores busy with one process).
+on the number of devices.
+
+Devices: a chunk's LANES-wide blocks are sharded over the local JAX devices
+(``jax.shard_map``); each device runs whole blocks, so every sample is computed
+by the same compiled block program wherever it runs, and results are bitwise
+identical for 1, 2 or more devices (tests/test_sweep.py). On CPU, XLA runs one
+closed loop's small kernels on about one core, so the CLI asks for one CPU
+device per core (``jax_num_cpu_devices``, see :func:`use_cpu_devices`) and both
+cores of a 2-core machine stay busy.
 
 Host side: numpy and pandas live here and in storage/summary, never below.
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import math
-import multiprocessing
+import os
 import statistics
 import time
 from pathlib import Path
@@ -171,15 +177,23 @@ _JITTED: dict = {}
 LANES = 64
 
 
-def padded_size(chunk_size: int) -> int:
-    """The batch a chunk of ``chunk_size`` samples actually runs: a multiple of LANES."""
-    return -(-chunk_size // LANES) * LANES
+def padded_size(chunk_size: int, devices: int = 1) -> int:
+    """The batch a chunk of ``chunk_size`` samples actually runs: whole LANES blocks, a multiple of
+    ``devices`` of them."""
+    return -(-chunk_size // (LANES * devices)) * LANES * devices
 
 
-def batch_function(with_trajectory: bool = False):
-    """jit(lax.map(vmap(simulate + certificate))) over blocks of LANES samples; compiled once per
-    controller pytree structure and chunk size. Inputs have a leading axis, a multiple of LANES."""
-    if with_trajectory not in _JITTED:
+def chunk_devices(chunk_size: int, devices: int) -> int:
+    """Devices a chunk is sharded over: no more than it has blocks, so small chunks are not padded."""
+    return max(1, min(devices, -(-chunk_size // LANES)))
+
+
+def batch_function(with_trajectory: bool = False, devices: int = 1):
+    """jit(lax.map(vmap(simulate + certificate))) over blocks of LANES samples, sharded over the
+    first ``devices`` local devices; compiled once per controller pytree structure and chunk size.
+    Inputs have a leading axis, a multiple of LANES * devices."""
+    key = (with_trajectory, devices)
+    if key not in _JITTED:
         import jax
 
         def traced(*args):
@@ -191,8 +205,34 @@ def batch_function(with_trajectory: bool = False):
             out = jax.lax.map(lambda b: jax.vmap(traced)(*b), blocks)
             return jax.tree_util.tree_map(lambda v: v.reshape((-1, *v.shape[2:])), out)
 
-        _JITTED[with_trajectory] = jax.jit(batched)
-    return _JITTED[with_trajectory]
+        fn = batched
+        if devices > 1:
+            from jax.sharding import Mesh, PartitionSpec
+
+            mesh = Mesh(np.array(jax.local_devices()[:devices]), ("samples",))
+            spec = PartitionSpec("samples")
+            # No collectives: each device maps its own blocks. Constants created inside the
+            # loop (a scan's initial carry) are device-invariant, which check_vma would reject.
+            fn = jax.shard_map(batched, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+        _JITTED[key] = jax.jit(fn)
+    return _JITTED[key]
+
+
+def use_cpu_devices(n: int | None = None) -> int:
+    """Ask XLA for ``n`` CPU devices (default: one per core) so a sweep keeps every core busy.
+
+    Only possible before JAX runs its first operation in this process (a JAX rule); afterwards
+    this leaves the devices as they are. Returns the number of local devices now in use.
+    """
+    import jax
+
+    if n is not None and not 1 <= n <= 64:
+        return jax.local_device_count()  # run_sweep's --devices check reports it
+    try:
+        jax.config.update("jax_num_cpu_devices", n or os.cpu_count() or 1)
+    except RuntimeError:  # backends already initialised: keep what there is
+        pass
+    return jax.local_device_count()
 
 
 def _columns(metrics, cert) -> dict[str, np.ndarray]:
@@ -213,16 +253,24 @@ def _columns(metrics, cert) -> dict[str, np.ndarray]:
 
 
 def run_chunk(
-    study: Study, controller: str, design: dict[str, np.ndarray], indices: np.ndarray, chunk_size: int
+    study: Study,
+    controller: str,
+    design: dict[str, np.ndarray],
+    indices: np.ndarray,
+    chunk_size: int,
+    devices: int = 1,
 ) -> pd.DataFrame:
-    """Rows of one chunk: ``indices`` (at most chunk_size samples), padded to chunk_size and run."""
+    """Rows of one chunk: ``indices`` (at most chunk_size samples), padded to a whole number of
+    blocks per device, and run."""
     import jax
 
     jax.config.update("jax_enable_x64", study.precision == "float64")
     n = len(indices)
-    padded = np.concatenate([indices, np.full(padded_size(chunk_size) - n, indices[-1])]).astype(np.int64)
+    devices = chunk_devices(chunk_size, devices)
+    size = padded_size(chunk_size, devices)
+    padded = np.concatenate([indices, np.full(size - n, indices[-1])]).astype(np.int64)
     args = build_inputs(study, controller, design, padded)
-    metrics, cert, _ = batch_function()(*args)
+    metrics, cert, _ = batch_function(devices=devices)(*args)
     cols = {k: v[:n] for k, v in _columns(metrics, cert).items()}
     df = pd.DataFrame(
         {
@@ -240,20 +288,8 @@ def run_chunk(
 # Executors.
 
 
-def _worker_init(precision: str) -> None:
-    import jax
-
-    jax.config.update("jax_enable_x64", precision == "float64")
-
-
 def _chunks(n: int, chunk_size: int) -> list[np.ndarray]:
     return [np.arange(s, min(s + chunk_size, n)) for s in range(0, n, chunk_size)]
-
-
-def default_workers() -> int:
-    """One process. Measured on the 2-core dev machine (under load from other jobs): 2 workers were
-    not faster, and their results were not bit-identical to a single process's (see README)."""
-    return 1
 
 
 def run_sweep(
@@ -266,7 +302,7 @@ def run_sweep(
     resume: bool = False,
     controllers: list[str] | None = None,
     save_traces: int = 0,
-    workers: int | None = None,
+    devices: int | None = None,
     progress: bool = True,
 ) -> pd.DataFrame:
     """Run a study; return its results (one row per (controller, sample)).
@@ -280,7 +316,9 @@ def run_sweep(
         controllers: run only these of the study's controllers.
         save_traces: keep the time series of this many samples per controller (the worst by RMSE norm,
             diverged first) in ``traces.parquet``.
-        workers: processes running chunks (default 1; see :func:`default_workers`).
+        devices: local JAX devices each chunk is sharded over (default all; results do not depend
+            on it). On CPU there is one device unless :func:`use_cpu_devices` ran first, which the
+            CLI does.
         progress: show a rich progress bar.
 
     Raises:
@@ -295,7 +333,10 @@ def run_sweep(
 
     _check_int("--chunk-size", chunk_size, 1, 1_000_000)
     _check_int("--save-traces", save_traces, 0, study.sampler.samples)
-    workers = default_workers() if workers is None else _check_int("--workers", workers, 1, 64)
+    import jax
+
+    available = jax.local_device_count()
+    devices = available if devices is None else _check_int("--devices", devices, 1, available)
     out = Path(out) if out is not None else Path("runs") / study.name
     design = draw_design(study)
     n = study.sampler.samples
@@ -312,38 +353,22 @@ def run_sweep(
     }
     run = RunDir(out, settings)
     run.open(study_bytes(study, path), resume=resume)
-    run.manifest["settings_info"] = {"workers": workers, "study_name": study.name}
+    run.manifest["settings_info"] = {
+        "devices": devices,
+        "device_kind": jax.local_devices()[0].device_kind,
+        "study_name": study.name,
+    }
 
     todo = [(c, i) for c in names for i in range(len(chunks)) if not run.done(c, i)]
     status = "interrupted"
-    import jax
-
     x64_before = jax.config.jax_enable_x64  # restored below: a sweep must not change the caller's JAX
     try:
         total = len(names) * n
         done = total - sum(len(chunks[i]) for _, i in todo)
         with _progress(progress, total=total, done=done, label=study.name) as bar:
-            if workers == 1 or len(todo) <= 1:
-                for c, i in todo:
-                    run.write_chunk(c, i, run_chunk(study, c, design, chunks[i], chunk_size))
-                    bar(len(chunks[i]))
-            else:
-                ctx = multiprocessing.get_context("spawn")
-                with cf.ProcessPoolExecutor(
-                    workers, mp_context=ctx, initializer=_worker_init, initargs=(study.precision,)
-                ) as pool:
-                    futures = {
-                        pool.submit(run_chunk, study, c, design, chunks[i], chunk_size): (c, i)
-                        for c, i in todo
-                    }
-                    try:
-                        for fut in cf.as_completed(futures):
-                            c, i = futures[fut]
-                            run.write_chunk(c, i, fut.result())
-                            bar(len(chunks[i]))
-                    except BaseException:
-                        pool.shutdown(wait=False, cancel_futures=True)
-                        raise
+            for c, i in todo:
+                run.write_chunk(c, i, run_chunk(study, c, design, chunks[i], chunk_size, devices))
+                bar(len(chunks[i]))
         results = run.read_chunks(names, len(chunks))
         results = results.sort_values(["controller", "sample"], kind="stable").reset_index(drop=True)
         write_parquet_atomic(results, out / "results.parquet")

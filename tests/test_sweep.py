@@ -75,7 +75,7 @@ def write_study(
 
 
 def sweep(path, out, **kw):
-    kw.setdefault("workers", 1)
+    kw.setdefault("devices", 1)
     return sw.run_sweep(path, out=out, progress=False, **kw)
 
 
@@ -207,7 +207,7 @@ def test_resume_after_kill_9_equals_an_uninterrupted_run(tmp_path):
     out = tmp_path / "killed"
     code = textwrap.dedent(f"""
         from jaxquad.sweep import run_sweep
-        run_sweep({str(path)!r}, out={str(out)!r}, chunk_size=16, workers=1, progress=False,
+        run_sweep({str(path)!r}, out={str(out)!r}, chunk_size=16, devices=1, progress=False,
                   controllers=["do-afmpc"])
     """)
     proc = subprocess.Popen([sys.executable, "-c", code])
@@ -222,6 +222,44 @@ def test_resume_after_kill_9_equals_an_uninterrupted_run(tmp_path):
     full = sweep(path, tmp_path / "full", chunk_size=16, controllers=["do-afmpc"])
     pd.testing.assert_frame_equal(resumed, full, check_exact=True)
     assert len(json.loads((out / "manifest.json").read_text())["sessions"]) == 2
+
+
+def test_two_cpu_devices_give_the_results_of_one_bit_for_bit(tmp_path):
+    # A fresh process: the CPU device count is fixed at JAX's first operation.
+    path = write_study(tmp_path, samples=130)
+    code = textwrap.dedent(f"""
+        import jax
+        from jaxquad.sweep import run_sweep, use_cpu_devices
+        assert use_cpu_devices(2) == 2
+        for devices, out in ((2, "two"), (1, "one")):
+            run_sweep({str(path)!r}, out={str(tmp_path)!r} + "/" + out, chunk_size=130,
+                      devices=devices, progress=False)
+    """)
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=600)
+    one = pd.read_parquet(tmp_path / "one" / "results.parquet")
+    two = pd.read_parquet(tmp_path / "two" / "results.parquet")
+    pd.testing.assert_frame_equal(one, two, check_exact=True)
+    manifest = json.loads((tmp_path / "two" / "manifest.json").read_text())
+    assert manifest["settings_info"]["devices"] == 2
+    # And both equal this process's single-device sweep: the device count is not part of the result.
+    here = sweep(path, tmp_path / "here", chunk_size=64)
+    pd.testing.assert_frame_equal(here, one, check_exact=True)
+
+
+def test_timing_csv_holds_a_measured_time_per_step_per_controller(tmp_path):
+    text = write_study(tmp_path, samples=4).read_text() + "[timing]\nenabled = true\nrepeats = 3\n"
+    path = tmp_path / "timed.toml"
+    path.write_text(text)
+    sweep(path, tmp_path / "r")
+    timing = pd.read_csv(tmp_path / "r" / "timing.csv")
+    assert timing["controller"].tolist() == ["do-afmpc", "pid"]
+    assert (timing["steps"] == 25).all() and (timing["repeats"] == 3).all()
+    assert np.all(np.isfinite(timing["us_per_step"])) and (timing["us_per_step"] > 0).all()
+    np.testing.assert_allclose(timing["us_per_step"], timing["median_run_s"] / 25 * 1e6, rtol=1e-12)
+    assert (timing["compile_s"] > 0).all()
+    # A study without [timing] writes none.
+    sweep(write_study(tmp_path, samples=4), tmp_path / "untimed", controllers=["pid"])
+    assert not (tmp_path / "untimed" / "timing.csv").exists()
 
 
 runner = CliRunner()
@@ -244,7 +282,7 @@ def test_cli_bad_study_exits_2_and_writes_nothing(tmp_path):
 def test_cli_runs_prints_a_summary_and_refuses_a_changed_study_on_resume(tmp_path):
     path = write_study(tmp_path, samples=16)
     out = tmp_path / "r"
-    base = ["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress", "--controllers", "pid"]
+    base = ["sweep", str(path), "--out", str(out), "--no-progress", "--controllers", "pid"]
     res = runner.invoke(app, [*base, "--chunk-size", "16"])
     assert res.exit_code == 0, res.output
     assert "pid" in res.output and "rmse roll" in res.output
@@ -252,3 +290,6 @@ def test_cli_runs_prints_a_summary_and_refuses_a_changed_study_on_resume(tmp_pat
     assert again.exit_code == 2 and "--resume" in again.output
     changed = runner.invoke(app, [*base, "--chunk-size", "16", "--seed", "5", "--resume"])
     assert changed.exit_code == 2 and "seed" in changed.output
+    fresh = tmp_path / "devices"
+    bad = runner.invoke(app, ["sweep", str(path), "--out", str(fresh), "--devices", "0", "--no-progress"])
+    assert bad.exit_code == 2 and "--devices: must be >= 1" in bad.output and not fresh.exists()
