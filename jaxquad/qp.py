@@ -64,6 +64,18 @@ Ingredients (each measured; see ``docs/qp.md``):
    SIAM J. Optim. 2002). With a warm start the polish is also tried before
    any iteration: the previous active set is usually still right.
 
+Derivatives
+-----------
+``solve_qp`` is reverse-mode differentiable (``jax.grad``, ``jax.vjp``) in
+``H``, ``g``, ``C``, ``lower`` and ``upper`` by implicit differentiation of
+the KKT conditions at the returned solution, not by differentiating the
+iterations (see :func:`_solve_bwd`). Only ``x`` carries a derivative:
+``multipliers``, residuals and counters are treated as constants, and the
+warm start and ``tol`` get zero cotangents (the solution does not depend on
+them). The active set is frozen at the solution's, so the derivative is the
+one of the QP on that active set: exact wherever the active set is locally
+constant (strict complementarity), a one-sided derivative at a switch.
+
 Everything has fixed shapes and uses ``jnp.where`` / ``lax.while_loop``, so the
 solver is jit- and vmap-compatible and never raises inside traced code; the
 dtype (float32 or float64) follows the inputs. The small factorisations are
@@ -488,6 +500,71 @@ def _solve(
     )
 
 
+# --------------------------------------------------------------------------
+# Implicit differentiation
+# --------------------------------------------------------------------------
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(7,))
+def _solve_diff(H, g, C, lower, upper, warm_start, tol, options: tuple) -> QPSolution:
+    return _solve(H, g, C, lower, upper, warm_start, tol, **dict(options))
+
+
+def _solve_fwd(H, g, C, lower, upper, warm_start, tol, options):
+    sol = _solve(H, g, C, lower, upper, warm_start, tol, **dict(options))
+    return sol, (H, C, lower, upper, sol.x, sol.multipliers, warm_start, tol)
+
+
+def _solve_bwd(options, res, ct: QPSolution):
+    """VJP of x* from the KKT system on the solution's active set A.
+
+    With b_A the active bounds (upper where y > 0, lower where y < 0), the
+    solution satisfies H x + g + C' y = 0 and C_A x = b_A. Differentiating,
+    the adjoint (v, w) of a cotangent xbar solves
+
+        H v + C_A' w = xbar,   C_A v = 0,
+
+    and then gbar = -v, Hbar = -sym(v x'), Cbar = -(y v' + w x'),
+    bbar_A = w. It is solved range-space style, like the polish:
+    S w = C_A H^{-1} xbar with S = C_A H^{-1} C_A' (masked to fixed shape,
+    Jacobi-scaled, pivots floored for dependent active rows), then
+    v = H^{-1} (xbar - C_A' w).
+    """
+    H, C, lower, upper, x, y, warm_start, tol = res
+    xbar = ct.x
+    dtype = x.dtype
+    m, n = C.shape
+    Hs = 0.5 * (H + H.T)
+    rinv = _solve_lower(_cholesky(Hs), jnp.eye(n, dtype=dtype))  # R^{-1}, H = R R'
+    bt = rinv @ C.T  # (n, m): M = bt' bt = C H^{-1} C'
+    act_up = (y > 0) & jnp.isfinite(upper)
+    act_lo = (y < 0) & jnp.isfinite(lower)
+    af = (act_up | act_lo).astype(dtype)
+    dm = jnp.sum(bt * bt, axis=0)
+    eps = jnp.finfo(dtype).eps
+    ok = dm > eps * jnp.maximum(jnp.max(dm), jnp.finfo(dtype).tiny)
+    dscale = jnp.where(ok, lax.rsqrt(jnp.where(ok, dm, 1)), 1)
+    bts = bt * dscale[None, :]
+    ms = bts.T @ bts
+    kmat = af[:, None] * ms * af[None, :] + jnp.diag(1 - af)
+    floor = 1e-10 if dtype == jnp.float64 else 16 * eps
+    r = _cholesky(kmat, floor)
+    hinv_xbar = rinv.T @ (rinv @ xbar)
+    rhs = af * dscale * (C @ hinv_xbar)
+    w = af * dscale * _solve_upper_t(r, _solve_lower(r, rhs))
+    v = hinv_xbar - rinv.T @ (rinv @ (C.T @ w))
+    gbar = -v
+    hbar = -0.5 * (jnp.outer(v, x) + jnp.outer(x, v))
+    cbar = -(jnp.outer(y, v) + jnp.outer(w, x))
+    ubar = jnp.where(act_up, w, 0)
+    lbar = jnp.where(act_lo, w, 0)
+    ws_bar = None if warm_start is None else jnp.zeros_like(warm_start)
+    return hbar, gbar, cbar, lbar, ubar, ws_bar, jnp.zeros_like(tol)
+
+
+_solve_diff.defvjp(_solve_fwd, _solve_bwd)
+
+
 @functools.partial(
     jax.jit,
     static_argnames=(
@@ -575,21 +652,19 @@ def solve_qp(
         raise ValueError(f"unknown lipschitz bound {lipschitz!r}")
     if max_iter < 0 or check_every < 1 or polish_passes < 1 or polish_every < 0 or squarings < 0:
         raise ValueError("need max_iter >= 0, check_every >= 1, polish_passes >= 1, polish_every >= 0")
-    return _solve(
-        H,
-        g,
-        C,
-        lower,
-        upper,
-        warm_start,
-        tol,
-        max_iter=max_iter,
-        polish=polish,
-        polish_passes=polish_passes,
-        polish_every=polish_every,
-        check_every=check_every,
-        scaling=scaling,
-        restart=restart,
-        lipschitz=lipschitz,
-        squarings=squarings,
+    dtype = jnp.result_type(H, g, C, lower, upper, 1.0)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    H, g, C, lower, upper = (jnp.asarray(a, dtype) for a in (H, g, C, lower, upper))
+    options = (
+        ("max_iter", max_iter),
+        ("polish", polish),
+        ("polish_passes", polish_passes),
+        ("polish_every", polish_every),
+        ("check_every", check_every),
+        ("scaling", scaling),
+        ("restart", restart),
+        ("lipschitz", lipschitz),
+        ("squarings", squarings),
     )
+    return _solve_diff(H, g, C, lower, upper, warm_start, jnp.asarray(tol, dtype), options)

@@ -1,0 +1,94 @@
+"""Gradients of closed-loop metrics through the whole loop (QP by implicit differentiation) against
+central finite differences in float64.
+
+Reference: the jitted forward loop re-run on perturbed parameters, at two step sizes. The points are
+smooth ones (the difference quotients at h and h/10 agree to 1e-6 relative, so no active-set switch,
+horizon change or saturation edge lies within h). Tolerance 1e-5 relative (+1e-9 absolute): the QP
+solves to 1e-12 on a frozen active set and a 30-step loop amplifies that by ~1e2, so the quotient's
+error is ~1e-7; a missing chain-rule term gives O(1) errors.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxquad.controllers import make_controller
+from jaxquad.scenario import paper_scenario
+from jaxquad.simulate import plant, simulate
+
+pytestmark = pytest.mark.slow
+STEPS = 30
+
+
+@pytest.fixture(autouse=True)
+def _x64():
+    with jax.enable_x64(True):
+        yield
+
+
+def tracking_cost(ctrl, pl, scen):
+    return jnp.sum(simulate(ctrl, scen, pl).metrics.rmse_rad ** 2)
+
+
+def set_leaf(obj, path, value):
+    head, *rest = path.split(".")
+    if not rest:
+        return dataclasses.replace(obj, **{head: value})
+    return dataclasses.replace(obj, **{head: set_leaf(getattr(obj, head), ".".join(rest), value)})
+
+
+def get_leaf(obj, path):
+    for name in path.split("."):
+        obj = getattr(obj, name)
+    return obj
+
+
+CASES = {
+    "do-afmpc": [
+        "c:q",
+        "c:w",
+        "c:observer_lambda",
+        "c:sigma_deg",
+        "p:inertia",
+        "s:disturbance.amplitude",
+        "s:disturbance.omega",
+        "s:disturbance.phase",
+    ],
+    "pid": ["c:kp", "c:ki", "c:kd", "p:inertia"],
+}
+
+
+def central_difference(forward, args, slot, path, value, i, h):
+    out = []
+    for sign in (1, -1):
+        v = value.copy()
+        v.flat[i] += sign * h
+        moved = list(args)
+        moved[slot] = set_leaf(args[slot], path, jnp.asarray(v, jnp.float64))
+        out.append(float(forward(*moved)))
+    return (out[0] - out[1]) / (2 * h)
+
+
+@pytest.mark.parametrize("controller", sorted(CASES))
+def test_closed_loop_gradients_match_central_differences(controller):
+    dtype = jnp.float64
+    ctrl = make_controller(controller, dtype=dtype)
+    scen = paper_scenario("tracking", disturbance_amplitude=0.05, steps=STEPS, dtype=dtype)
+    pl = plant(np.array([0.029, 0.029, 0.055]) * 1.05, dtype=dtype)
+    args = [ctrl, pl, scen]
+    grads = jax.jit(jax.grad(tracking_cost, argnums=(0, 1, 2), allow_int=True))(*args)
+    forward = jax.jit(tracking_cost)
+    for spec in CASES[controller]:
+        kind, path = spec.split(":")
+        slot = {"c": 0, "p": 1, "s": 2}[kind]
+        value = np.asarray(get_leaf(args[slot], path), np.float64)
+        grad = np.asarray(get_leaf(grads[slot], path)).ravel()
+        for i in range(value.size):
+            h = 1e-5 * max(1.0, abs(value.flat[i]))
+            fd = central_difference(forward, args, slot, path, value, i, h)
+            fd_fine = central_difference(forward, args, slot, path, value, i, h / 10)
+            assert abs(fd - fd_fine) <= 1e-6 * abs(fd) + 1e-10, (spec, i, "not a smooth point")
+            assert abs(grad[i] - fd) <= 1e-5 * abs(fd) + 1e-9, (spec, i, grad[i], fd)
