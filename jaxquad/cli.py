@@ -149,6 +149,9 @@ def sweep(
         ),
     ] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    report: Annotated[
+        bool, typer.Option(help="Write OUT/report.html, report.pdf and figures/ at the end (jaxquad report).")
+    ] = True,
 ) -> None:
     """Run a Monte Carlo study: every sample through every controller, vmapped and chunked.
 
@@ -183,6 +186,48 @@ def sweep(
         raise typer.Exit(130) from None
     typer.echo(table(summarise(results)))
     typer.echo(f"results: {results.attrs['out']}")
+    if report:
+        _write_report(Path(results.attrs["out"]), after_sweep=True)
+
+
+def _write_report(run_dir: Path, *, after_sweep: bool = False) -> None:
+    from jaxquad.report import ReportError, build_report
+
+    try:
+        paths = build_report(run_dir)
+    except ReportError as e:
+        typer.echo(f"Error: {e}", err=True)
+        raise typer.Exit(2) from None
+    except Exception as e:
+        if not after_sweep:
+            raise
+        # The sweep's results are complete on disk: say so rather than lose them in a traceback.
+        typer.echo(
+            f"Error: the report failed ({type(e).__name__}: {e}); the results in {run_dir} are "
+            f"complete; rerun `jaxquad report {run_dir}`",
+            err=True,
+        )
+        raise typer.Exit(1) from None
+    typer.echo(f"report: {paths['html']} and {paths['pdf']}")
+
+
+@app.command("report")
+def report_command(
+    run_dir: Annotated[
+        Path,
+        typer.Argument(
+            metavar="DIR", help="A finished run folder of jaxquad sweep (its --out).", show_default=False
+        ),
+    ],
+) -> None:
+    """Write DIR/report.html (self-contained), report.pdf and figures/*.png from a run folder.
+
+    The report holds the study and its provenance, per-controller statistics with CIs, distributions,
+    the paired comparison, sensitivity, convergence, traces, failures, timing and, for the paper's
+    studies, the paper's figures beside ours with a verdict on each claim. Exits with code 2 if DIR
+    is not a finished run folder.
+    """
+    _write_report(run_dir)
 
 
 def main() -> None:

@@ -11,6 +11,19 @@ column of a unit-cube design U (n, d) from the sampler:
   prefix-stable. Balance properties hold best for n a power of 2.
 - ``lhs``: Latin hypercube (``scipy.stats.qmc.LatinHypercube``, seeded); the
   design depends on n.
+- ``saltelli``: the design of Sobol' sensitivity indices (Saltelli et al.
+  2010, Comput. Phys. Commun. 181:259). ``samples`` counts every closed loop
+  and must be n = N (d + 2), N a power of 2 (:func:`jaxquad.study.saltelli_base_points`).
+  N scrambled Sobol' points in 2d dimensions (seeded) give A = U[:, :d] and
+  B = U[:, d:]; the rows are the blocks, N rows each, in this order::
+
+      A | B | AB_1 | ... | AB_d       AB_i = A with column i taken from B
+
+  so sample ``k N + j`` is row j of block k, and the columns are the random
+  parameters in the order of their names, as for every sampler. This is the
+  layout of ``f_A``, ``f_B``, ``f_AB`` in ``scipy.stats.sobol_indices``;
+  :func:`jaxquad.stats.sobol` reads the blocks back from the sample index.
+  Not prefix-stable (the blocks move with N); grid parameters are refused.
 
 and maps it through the inverse CDF of its distribution. ``grid`` parameters
 take no column: all grid parameters together form a full factorial (in the
@@ -28,7 +41,7 @@ import numpy as np
 from scipy import stats
 from scipy.stats import qmc
 
-from jaxquad.study import Distribution, Study, nominal_of
+from jaxquad.study import SAMPLERS, Distribution, Study, nominal_of, saltelli_base_points
 
 #: The unit design is clipped to [EPS, 1 - EPS] before inverse CDFs.
 EPS = 1e-12
@@ -46,7 +59,26 @@ def unit_design(method: str, n: int, d: int, seed: int, *, scramble: bool = True
             return qmc.Sobol(d, scramble=scramble, rng=seed).random(n)
     if method == "lhs":
         return qmc.LatinHypercube(d, rng=seed).random(n)
-    raise ValueError(f"sampler.method must be one of random, sobol, lhs; got {method!r}")
+    if method == "saltelli":
+        return saltelli_design(n, d, seed, scramble=scramble)
+    raise ValueError(f"sampler.method must be one of {', '.join(SAMPLERS)}; got {method!r}")
+
+
+def saltelli_design(n: int, d: int, seed: int, *, scramble: bool = True) -> np.ndarray:
+    """(n, d) rows [A; B; AB_1; ...; AB_d], N = n / (d + 2) rows each (module docstring)."""
+    base = saltelli_base_points(n, d)
+    if base is None:
+        raise ValueError(
+            f"sampler.samples: a Saltelli design needs N * {d + 2} rows, N a power of 2; got {n}"
+        )
+    ab = qmc.Sobol(2 * d, scramble=scramble, rng=seed).random(base)
+    a, b = ab[:, :d], ab[:, d:]
+    blocks = [a, b]
+    for i in range(d):
+        a_b = a.copy()
+        a_b[:, i] = b[:, i]
+        blocks.append(a_b)
+    return np.concatenate(blocks)
 
 
 def inverse_cdf(dist: Distribution, u: np.ndarray) -> np.ndarray:

@@ -30,7 +30,7 @@ from jaxquad.controllers import CONTROLLER_NAMES, REGISTRY
 from jaxquad.controllers import mpc as _mpc_module
 
 PRECISIONS = ("float32", "float64")
-SAMPLERS = ("random", "sobol", "lhs")
+SAMPLERS = ("random", "sobol", "lhs", "saltelli")
 DISTRIBUTIONS = ("uniform", "normal", "truncnormal", "loguniform", "choice", "grid")
 REFERENCES = ("tracking", "hover")
 LIMITS = ("paper", "motor-x", "motor-plus")
@@ -221,6 +221,7 @@ class Study:
         if seed is not None:
             _check_int("--seed", seed, 0)
             sampler = dataclasses.replace(sampler, seed=seed)
+        samples_key = "--samples" if samples is not None else "sampler.samples"
         ctrls = self.controllers
         if controllers:
             unknown = [c for c in controllers if c not in self.controller_names]
@@ -234,7 +235,9 @@ class Study:
             unc = tuple(
                 (k, v) for k, v in self.uncertain if "." not in k or k.split(".", 1)[0] in controllers
             )
+            _check_saltelli(sampler, unc, samples_key=samples_key)
             return dataclasses.replace(self, sampler=sampler, controllers=ctrls, uncertain=unc)
+        _check_saltelli(sampler, self.uncertain, samples_key=samples_key)
         return dataclasses.replace(self, sampler=sampler)
 
 
@@ -311,6 +314,39 @@ def _parse_sampler(t: dict) -> SamplerSpec:
         seed=_check_int("sampler.seed", t.get("seed", d.seed), 0, 2**32 - 1),
         scramble=_bool("sampler.scramble", t.get("scramble", d.scramble)),
     )
+
+
+def saltelli_base_points(samples: int, d: int) -> int | None:
+    """N of a Saltelli design of ``samples = N (d + 2)`` closed loops, or None if there is none.
+
+    N must be a power of 2: ``scipy.stats.sobol_indices`` refuses any other N
+    (the balance of the Sobol' points the A and B blocks come from).
+    """
+    n, rest = divmod(samples, d + 2)
+    return n if rest == 0 and n >= 1 and n & (n - 1) == 0 else None
+
+
+def _check_saltelli(sampler: SamplerSpec, uncertain, *, samples_key: str = "sampler.samples") -> None:
+    """A ``saltelli`` sampler needs random parameters only and N (d + 2) samples, N a power of 2."""
+    if sampler.method != "saltelli":
+        return
+    for k, dist in uncertain:
+        if dist.dist == "grid":
+            raise StudyError(
+                f"uncertain.{k}.dist: grid parameters cannot be used with sampler.method = 'saltelli' "
+                "(its A, B and AB blocks redraw every parameter); give a distribution or use another sampler"
+            )
+    d = len(uncertain)
+    if d == 0:
+        raise StudyError("sampler.method: 'saltelli' needs at least one [uncertain.PARAM]")
+    if saltelli_base_points(sampler.samples, d) is None:
+        lo = 2 ** max(0, (sampler.samples // (d + 2)).bit_length() - 1)
+        valid = sorted({lo * (d + 2), 2 * lo * (d + 2)})
+        raise StudyError(
+            f"{samples_key}: with sampler.method = 'saltelli' and d = {d} parameters the sweep runs "
+            f"N * (d + 2) = N * {d + 2} closed loops with N a power of 2 (e.g. "
+            f"{' or '.join(map(str, valid))}); got {sampler.samples}"
+        )
 
 
 def _parse_scenario(t: dict) -> ScenarioSpec:
@@ -581,6 +617,7 @@ def parse_study(data: dict, *, name: str = "study") -> Study:
         if "." not in pname and info.nominal is None:
             info = dataclasses.replace(info, nominal=nominal_of(pname, scenario))
         uncertain.append((pname, _parse_distribution(key, t, info)))
+    _check_saltelli(sampler, uncertain)
     timing_t = _table("timing", data.get("timing", {}))
     _check_keys("timing", timing_t, ("enabled", "repeats"))
     timing = TimingSpec(
@@ -588,6 +625,9 @@ def parse_study(data: dict, *, name: str = "study") -> Study:
         repeats=_check_int("timing.repeats", timing_t.get("repeats", 5), 1, 1000),
     )
     paper = _table("paper", data.get("paper", {}))
+    from jaxquad.claims import parse_paper  # imports StudyError from here
+
+    parse_paper(paper, controllers=tuple(controllers), timing=timing.enabled)
     return Study(
         name=sname,
         description=desc,

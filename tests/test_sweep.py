@@ -282,7 +282,7 @@ def test_cli_bad_study_exits_2_and_writes_nothing(tmp_path):
 def test_cli_runs_prints_a_summary_and_refuses_a_changed_study_on_resume(tmp_path):
     path = write_study(tmp_path, samples=16)
     out = tmp_path / "r"
-    base = ["sweep", str(path), "--out", str(out), "--no-progress", "--controllers", "pid"]
+    base = ["sweep", str(path), "--out", str(out), "--no-progress", "--no-report", "--controllers", "pid"]
     res = runner.invoke(app, [*base, "--chunk-size", "16"])
     assert res.exit_code == 0, res.output
     assert "pid" in res.output and "rmse roll" in res.output

@@ -1,0 +1,54 @@
+"""Reports of a finished sweep: ``report.html``, ``report.pdf`` and ``figures/*.png`` in its run folder.
+
+``content`` reads the run folder into sections of tables, figures and text (statistics from
+:mod:`jaxquad.stats`, paper claims from :mod:`jaxquad.claims`); ``html`` and ``pdf`` lay the
+same content out; ``figures`` draws. Host side only (pandas, matplotlib, jinja2).
+
+Every file is rendered in memory (or to a temporary name) first and moved into place, so an
+error leaves the previous report, or none, never a half-written one.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from jaxquad.report.content import Figure, ReportError, check_run_dir, collect
+from jaxquad.storage import write_atomic
+
+__all__ = ["ReportError", "build_report", "check_run_dir"]
+
+
+def build_report(run_dir: str | os.PathLike) -> dict[str, Path]:
+    """Write the report of the sweep in ``run_dir``.
+
+    Returns:
+        Paths by name: ``html``, ``pdf``, and ``figure:<name>`` for each PNG under ``figures/``.
+
+    Raises:
+        ReportError: ``run_dir`` is not a finished run folder (the message names what is missing).
+    """
+    from jaxquad.report.html import render_html
+    from jaxquad.report.pdf import write_pdf
+
+    run_dir = Path(run_dir)
+    report = collect(run_dir)
+    html = render_html(report).encode()
+    pdf_path = run_dir / "report.pdf"
+    tmp = pdf_path.with_name(f".{pdf_path.name}.{os.getpid()}.tmp")
+    try:
+        write_pdf(report, tmp)
+        figs = run_dir / "figures"
+        figs.mkdir(exist_ok=True)
+        paths: dict[str, Path] = {}
+        for s in report.sections:
+            for b in s.blocks:
+                if isinstance(b, Figure):
+                    paths[f"figure:{b.name}"] = figs / f"{b.name}.png"
+                    write_atomic(paths[f"figure:{b.name}"], b.png)
+        write_atomic(run_dir / "report.html", html)
+        os.replace(tmp, pdf_path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return {"html": run_dir / "report.html", "pdf": pdf_path, **paths}

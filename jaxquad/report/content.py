@@ -1,0 +1,630 @@
+"""What a report says, independent of its format: sections of text, tables and figures.
+
+:func:`collect` reads a finished run folder and returns a :class:`Report`; ``html`` and ``pdf``
+only lay it out, so both formats show the same content.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from jaxquad import claims as claims_mod
+from jaxquad import stats
+from jaxquad.report import figures as F
+from jaxquad.study import MPC_SAMPLED_OPTIONS, PARAMETERS, PID_SAMPLED_OPTIONS, StudyError, parse_study
+
+#: The metric the distributions, sensitivity and convergence sections are about.
+KEY_METRIC = "rmse_norm_rad"
+SUMMARY = (
+    "rmse_norm_rad",
+    "rmse_roll_rad",
+    "rmse_pitch_rad",
+    "rmse_yaw_rad",
+    "rmse_steady_mean_rad",
+    "max_abs_error_max_rad",
+    "settling_time_s",
+    "control_effort",
+)
+PAIRED = ("rmse_norm_rad", "rmse_steady_mean_rad", "max_abs_error_max_rad")
+REQUIRED = ("manifest.json", "study.toml", "results.parquet")
+NOTES = Path(__file__).resolve().parents[2] / "docs" / "paper-notes.md"
+
+
+class ReportError(StudyError):
+    """A folder that is not a finished run folder; the message names what is missing."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Table:
+    title: str
+    headers: tuple[str, ...]
+    rows: tuple[tuple[str, ...], ...]
+    note: str = ""
+    #: One CSS class per row ("" for none), e.g. a verdict.
+    row_classes: tuple[str, ...] = ()
+    #: Cells of prose that should wrap (else numbers, kept on one line; the table scrolls).
+    wrap: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Figure:
+    name: str  # file stem under figures/
+    title: str
+    caption: str
+    png: bytes
+    fig: object = dataclasses.field(repr=False, compare=False, default=None)
+
+
+@dataclasses.dataclass(frozen=True)
+class Text:
+    text: str
+    mono: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Section:
+    id: str
+    title: str
+    blocks: tuple = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class Report:
+    title: str
+    subtitle: str
+    provenance: tuple[tuple[str, str], ...]
+    sections: tuple[Section, ...]
+    appendix: tuple  # parsed docs/paper-notes.md: ("h", level, text) | ("p", text) | ("table", headers, rows)
+
+
+# ---------------------------------------------------------------------------
+# Formatting.
+
+
+def fmt(x, digits: int = 4) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    x = float(x)
+    if x != 0 and (abs(x) >= 1e5 or abs(x) < 1e-3):
+        return f"{x:.{digits - 1}e}"
+    return f"{x:.{digits}g}"
+
+
+def fmt_ci(mean, lo, hi, digits: int = 4) -> str:
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return fmt(mean, digits)
+    return f"{fmt(mean, digits)} [{fmt(lo, digits)}, {fmt(hi, digits)}]"
+
+
+def pct(x) -> str:
+    return "-" if not math.isfinite(x) else f"{100 * x:+.1f}%"
+
+
+def pct_ci(x, lo, hi) -> str:
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return pct(x)
+    return f"{pct(x)} [{pct(lo)}, {pct(hi)}]"
+
+
+# ---------------------------------------------------------------------------
+# Reading the run folder.
+
+
+def check_run_dir(run_dir: Path) -> None:
+    if not run_dir.is_dir():
+        raise ReportError(
+            f"DIR: {str(run_dir)!r} is not a folder (give a run folder written by jaxquad sweep)"
+        )
+    missing = [f for f in REQUIRED if not (run_dir / f).is_file()]
+    if missing:
+        raise ReportError(
+            f"DIR: {str(run_dir)!r} is not a finished run folder: missing {', '.join(missing)} "
+            "(written by jaxquad sweep)"
+        )
+    status = json.loads((run_dir / "manifest.json").read_text()).get("status")
+    if status != "complete":
+        raise ReportError(
+            f"DIR: the sweep in {str(run_dir)!r} is not finished (manifest status {status!r}); "
+            "rerun it with jaxquad sweep --resume"
+        )
+
+
+def _load_study(run_dir: Path):
+    """(study text, study or None, paper or None, a note on what could not be read)."""
+    text = (run_dir / "study.toml").read_text()
+    if text.startswith("# study given as a Python object"):  # storage.study_bytes
+        return text, None, None, "the study was given as a Python object; study.toml holds its validated form"
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        return text, None, None, f"study.toml is not valid TOML ({e})"
+    paper_raw = data.pop("paper", {})
+    try:
+        study = parse_study(data, name=run_dir.name)
+    except StudyError as e:
+        return text, None, None, f"study.toml no longer validates ({e})"
+    try:
+        paper = claims_mod.parse_paper(
+            paper_raw, controllers=study.controller_names, timing=study.timing.enabled
+        )
+    except StudyError as e:
+        return text, study, None, f"the study's [paper] table was not read: {e}"
+    return text, study, paper, ""
+
+
+def _param_units(study) -> dict[str, str]:
+    out = {k: v.unit for k, v in PARAMETERS.items()}
+    if study is not None:
+        for c in study.controllers:
+            opts = PID_SAMPLED_OPTIONS if c.type == "pid" else MPC_SAMPLED_OPTIONS
+            out.update({f"{c.name}.{k}": v.unit for k, v in opts.items()})
+    return out
+
+
+# ---------------------------------------------------------------------------
+# Sections.
+
+
+def _figure(name, title, caption, fig) -> Figure:
+    return Figure(name=name, title=title, caption=caption, png=F.png_bytes(fig), fig=fig)
+
+
+def _summary_section(res, controllers) -> Section:
+    metrics = [m for m in SUMMARY if m in res]
+    desc = stats.describe(res, metrics).set_index(["controller", "metric"])
+
+    def scaled(c, m, k):
+        return desc.loc[(c, m), k] * F.display(m)[1]
+
+    means = Table(
+        "Mean [95% CI] per controller",
+        ("controller", "failed", *(F.axis_label(m) for m in metrics)),
+        tuple(
+            (
+                c,
+                str(int(desc.loc[(c, metrics[0]), "n_failed"])),
+                *(
+                    fmt_ci(scaled(c, m, "mean"), scaled(c, m, "mean_ci_low"), scaled(c, m, "mean_ci_high"))
+                    for m in metrics
+                ),
+            )
+            for c in controllers
+        ),
+        note="Means over the samples that did not diverge and whose value is finite (an unsettled run's "
+        "settling "
+        "time is NaN, shown as '-' when no run settled); the CI is a bootstrap percentile interval.",
+    )
+    rows = []
+    for m in metrics:
+        for c in controllers:
+            d = desc.loc[(c, m)]
+            rows.append(
+                (
+                    F.axis_label(m),
+                    c,
+                    f"{int(d['n_used'])} / {int(d['n_samples'])}",
+                    *(fmt(scaled(c, m, k)) for k in ("median", "std", "p95", "p99", "worst", "cvar")),
+                )
+            )
+    tails = Table(
+        "Spread and tails",
+        ("metric", "controller", "used / samples", "median", "std", "p95", "p99", "worst", "CVaR 95%"),
+        tuple(rows),
+        note="CVaR 95%: the mean of the worst 5% of the samples; worst: the largest value (lower is better).",
+    )
+    dist = _figure(
+        "distributions",
+        "Distributions per controller",
+        f"{F.display(KEY_METRIC)[0]} and the roll RMSE of every sample, per controller.",
+        F.distributions(res, controllers, [KEY_METRIC, "rmse_roll_rad"]),
+    )
+    return Section("summary", "Summary", (means, dist, tails))
+
+
+def _baseline(study, controllers) -> str:
+    """The paper's controller (DO-AFMPC with its adaptive horizon) when the run has one, else the first."""
+    if "do-afmpc" in controllers:
+        return "do-afmpc"
+    if study is not None:
+        for c in study.controllers:
+            if c.name in controllers and c.type == "do-afmpc" and c.option_dict.get("adaptive", True):
+                return c.name
+    return controllers[0]
+
+
+def _paired_section(res, controllers, baseline) -> Section | None:
+    if len(controllers) < 2:
+        return None
+    frames, rows = [], []
+    for m in PAIRED:
+        p = stats.paired(res, m, baseline=baseline)
+        frames.append((m, p))
+        for _, r in p.iterrows():
+            _, factor, unit = F.display(m)
+            rows.append(
+                (
+                    r["controller"],
+                    F.display(m)[0],
+                    str(int(r["n_pairs"])),
+                    fmt_ci(r["mean_diff"] * factor, r["diff_ci_low"] * factor, r["diff_ci_high"] * factor)
+                    + f" {unit}",
+                    pct_ci(r["rel_diff"], r["rel_ci_low"], r["rel_ci_high"]),
+                    f"{100 * r['win_rate']:.0f}% [{100 * r['win_ci_low']:.0f}, {100 * r['win_ci_high']:.0f}]"
+                    if math.isfinite(r["win_ci_low"])
+                    else fmt(r["win_rate"]),
+                )
+            )
+    table = Table(
+        f"Each controller against {baseline}, paired on the sample",
+        (
+            "controller",
+            "metric",
+            "pairs",
+            "mean difference [95% CI]",
+            "relative [95% CI]",
+            "win rate [95% CI]",
+        ),
+        tuple(rows),
+        note=f"Negative differences: the controller is better than {baseline} (all metrics are "
+        "lower-is-better). "
+        f"Win rate: the fraction of samples where the controller is lower than {baseline} (ties count half).",
+    )
+    fig = _figure(
+        "paired",
+        "Paired comparison",
+        f"Relative difference of the mean against {baseline} with its 95% bootstrap CI; left of 0 is better.",
+        F.forest(frames, [c for c in controllers if c != baseline]),
+    )
+    return Section("paired", f"Paired comparison against {baseline}", (table, fig))
+
+
+def _sensitivity_section(res, controllers, study, params) -> Section | None:
+    params = [p for p in params if p in res and res[p].nunique() > 1]
+    if not params:
+        return None
+    sens = stats.sensitivity(res, KEY_METRIC, params)
+    rows = tuple(
+        (
+            r["controller"],
+            r["parameter"],
+            f"{r['spearman']:+.2f}",
+            f"[{r['ci_low']:+.2f}, {r['ci_high']:+.2f}]",
+            fmt(r["p_value"], 2),
+            str(int(r["n"])),
+        )
+        for _, r in sens.iterrows()
+    )
+    table = Table(
+        f"Spearman rank correlation of {F.display(KEY_METRIC)[0]} with each sampled parameter",
+        ("controller", "parameter", "rho", "95% CI", "p-value", "n"),
+        rows,
+    )
+    top = list(
+        sens.assign(a=sens["spearman"].abs())
+        .groupby("parameter")["a"]
+        .max()
+        .sort_values(ascending=False)
+        .index[:3]
+    )
+    blocks = [
+        _figure(
+            "sensitivity",
+            "Sensitivity (tornado)",
+            "Spearman rank correlation of the key metric with each parameter, with 95% CIs; "
+            "parameters sorted by the largest |rho| over controllers.",
+            F.tornado(sens, controllers, KEY_METRIC),
+        ),
+        _figure(
+            "scatter",
+            "Key metric against the most influential parameters",
+            f"{F.display(KEY_METRIC)[0]} of every non-diverged sample against the top {len(top)} parameters.",
+            F.scatter(res, controllers, KEY_METRIC, top, _param_units(study)),
+        ),
+        table,
+    ]
+    if study is not None and stats.is_saltelli(study):
+        names = list(study.uncertain_dict)
+        sob = stats.sobol(res, KEY_METRIC, names)
+        blocks.append(
+            _figure(
+                "sobol",
+                "Sobol' indices",
+                "First-order and total Sobol' indices (Saltelli design) with bootstrap CIs; NaN "
+                "indices (a controller with failed samples) are not drawn.",
+                F.sobol_bars(sob, controllers, KEY_METRIC),
+            )
+        )
+        blocks.append(
+            Table(
+                f"Sobol' indices of {F.display(KEY_METRIC)[0]}",
+                ("controller", "parameter", "first order [95% CI]", "total [95% CI]"),
+                tuple(
+                    (
+                        r["controller"],
+                        r["parameter"],
+                        fmt_ci(r["first_order"], r["first_ci_low"], r["first_ci_high"], 3),
+                        fmt_ci(r["total_order"], r["total_ci_low"], r["total_ci_high"], 3),
+                    )
+                    for _, r in sob.iterrows()
+                ),
+            )
+        )
+    return Section("sensitivity", "Sensitivity", tuple(blocks))
+
+
+def _convergence_section(res, controllers) -> Section:
+    conv = stats.convergence(res, KEY_METRIC)
+    return Section(
+        "convergence",
+        "Convergence",
+        (
+            _figure(
+                "convergence",
+                "Convergence of the Monte Carlo mean",
+                f"Mean {F.display(KEY_METRIC)[0]} over the first n samples with its 95% t interval; "
+                "a flat curve with a narrow band means the sample count suffices.",
+                F.convergence(conv, controllers, KEY_METRIC),
+            ),
+        ),
+    )
+
+
+def _traces_section(run_dir, res, controllers) -> Section | None:
+    path = run_dir / "traces.parquet"
+    if not path.is_file():
+        return None
+    tr = pd.read_parquet(path)
+    saved = [c for c in controllers if c in set(tr["controller"])]
+    worst = {}
+    for c in saved:
+        g = res[
+            (res["controller"] == c) & res["sample"].isin(tr.loc[tr["controller"] == c, "sample"].unique())
+        ]
+        order = g.assign(d=~g["diverged"].astype(bool), m=-g[KEY_METRIC].fillna(np.inf)).sort_values(
+            ["d", "m"]
+        )
+        worst[c] = (int(order["sample"].iloc[0]), bool(not order["d"].iloc[0]))
+    n = tr.groupby("controller")["sample"].nunique().max()
+    return Section(
+        "traces",
+        "Time traces of the worst samples",
+        (
+            _figure(
+                "traces",
+                "Worst samples",
+                f"The {n} saved worst samples per controller (diverged first, then by RMSE norm); "
+                "the worst is bold, the reference dashed. A diverged sample's line ends where it diverged.",
+                F.traces(tr, worst, saved),
+            ),
+        ),
+    )
+
+
+def _failures_section(res) -> Section:
+    f = stats.failures(res)
+    kinds = [c for c in f.columns if c not in ("controller", "n_samples") and not c.endswith("_fraction")]
+    rows = tuple(
+        (
+            r["controller"],
+            str(int(r["n_samples"])),
+            *(f"{int(r[k])} ({100 * r[k + '_fraction']:.1f}%)" for k in kinds),
+        )
+        for _, r in f.iterrows()
+    )
+    return Section(
+        "failures",
+        "Failures",
+        (
+            Table(
+                "Failed samples per controller",
+                ("controller", "samples", *(k.replace("_", " ") for k in kinds)),
+                rows,
+                note="diverged: the state left the attitude bound or became non-finite; qp nonconverged: "
+                "at least "
+                "one QP missed its tolerance; saturated: an input at its limit more than half of the time; "
+                "any failure: any of these.",
+            ),
+        ),
+    )
+
+
+def _timing_section(run_dir) -> Section | None:
+    path = run_dir / "timing.csv"
+    if not path.is_file():
+        return None
+    t = pd.read_csv(path)
+    rows = tuple(
+        (
+            r["controller"],
+            r["controller_type"],
+            fmt(r["us_per_step"]),
+            fmt(r["compile_s"], 3),
+            str(int(r["repeats"])),
+            r["precision"],
+        )
+        for _, r in t.iterrows()
+    )
+    return Section(
+        "timing",
+        "Compute time per control step",
+        (
+            Table(
+                "Measured here, unbatched (median of the jitted runs / steps)",
+                ("controller", "type", "us per step", "compile s", "repeats", "precision"),
+                rows,
+            ),
+        ),
+    )
+
+
+def _paper_section(paper, res, timing, source: str) -> Section | None:
+    if paper is None or not (paper.tables or paper.claims):
+        return None
+    blocks = []
+    if paper.note:
+        blocks.append(Text(paper.note))
+    for t in paper.tables:
+        df = claims_mod.paper_beside_ours(t, res, timing).set_index(["controller", "metric"])
+        headers = ["controller"]
+        for col, unit in zip(t.columns, t.units, strict=True):
+            ours_unit = claims_mod.conversion(col, unit)[1]
+            headers += [f"{F.display(col)[0]}: paper [{unit}]", f"ours [{ours_unit}]"]
+        rows = []
+        for controller, _ in t.rows:
+            cells = [controller]
+            for col in t.columns:
+                r = df.loc[(controller, col)]
+                cells += [fmt(r["paper"]), fmt_ci(r["ours_mean"], r["ours_ci_low"], r["ours_ci_high"])]
+            rows.append(tuple(cells))
+        blocks.append(
+            Table(
+                t.title,
+                tuple(headers),
+                tuple(rows),
+                note=(t.note + " " if t.note else "")
+                + "Paper: as printed. Ours: mean [95% CI] in the paper's printed unit where a conversion "
+                "exists "
+                "(rad to deg, us to ms); '-' where no sample has a valid value (e.g. no run settled).",
+            )
+        )
+    verdicts = claims_mod.evaluate(paper, res, timing)
+    if verdicts:
+        blocks.append(
+            Table(
+                "The paper's claims",
+                ("claim", "verdict", "reason"),
+                tuple((v.claim.text, v.verdict, v.reason) for v in verdicts),
+                note=CLAIM_RULE,
+                wrap=True,
+                row_classes=tuple(v.verdict.replace(" ", "-") for v in verdicts),
+            )
+        )
+    return Section("paper", f"The paper's figures beside ours ({source})", tuple(blocks))
+
+
+CLAIM_RULE = (
+    "Rule: a relative claim is reproduced when the 95% paired bootstrap CI of the difference excludes 0 on "
+    "the claimed side and the estimate reaches at least half the claimed change; partly reproduced when it "
+    "is significant on that side but smaller; not reproduced otherwise. A 'less' claim without a number is "
+    "reproduced when the CI lies below 0. An ordering is reproduced when every neighbouring pair holds "
+    "significantly, partly when some do. Compute times are single measurements without a CI."
+)
+
+
+# ---------------------------------------------------------------------------
+# Appendix: docs/paper-notes.md, parsed into headings, paragraphs and pipe tables.
+
+
+def parse_markdown(text: str) -> tuple:
+    blocks, para, table = [], [], []
+
+    def flush():
+        if para:
+            blocks.append(("p", " ".join(para)))
+            para.clear()
+        if table:
+            cells = [
+                [c.strip().replace("\\|", "|") for c in re.split(r"(?<!\\)\|", row.strip())[1:-1]]
+                for row in table
+            ]
+            rows = [r for r in cells if not all(set(c) <= set("-: ") for c in r)]
+            blocks.append(("table", tuple(rows[0]), tuple(tuple(r) for r in rows[1:])))
+            table.clear()
+
+    for line in text.splitlines():
+        if line.startswith("#"):
+            flush()
+            level = len(line) - len(line.lstrip("#"))
+            blocks.append(("h", level, line.lstrip("#").strip()))
+        elif line.strip().startswith("|"):
+            if para:
+                blocks.append(("p", " ".join(para)))
+                para.clear()
+            table.append(line)
+        elif not line.strip():
+            flush()
+        else:
+            if table:
+                flush()
+            para.append(line.strip())
+    flush()
+    return tuple(blocks)
+
+
+# ---------------------------------------------------------------------------
+
+
+def collect(run_dir: Path) -> Report:
+    run_dir = Path(run_dir)
+    check_run_dir(run_dir)
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    text, study, paper, load_note = _load_study(run_dir)
+    res = claims_mod.with_derived(pd.read_parquet(run_dir / "results.parquet"))
+    settings = manifest.get("settings", {})
+    controllers = [c for c in settings.get("controllers", []) if c in set(res["controller"])] or list(
+        res["controller"].unique()
+    )
+    timing = pd.read_csv(run_dir / "timing.csv") if (run_dir / "timing.csv").is_file() else None
+    name = (
+        study.name if study is not None else manifest.get("settings_info", {}).get("study_name", run_dir.name)
+    )
+    sessions = manifest.get("sessions", [])
+    versions = manifest.get("versions", {})
+    machine = manifest.get("machine", {})
+    params = list(study.uncertain_dict) if study is not None else []
+    prov = [
+        ("study", name),
+        ("description", study.description if study is not None else ""),
+        ("run folder", str(run_dir.resolve())),
+        ("status", str(manifest.get("status"))),
+        ("samples", str(settings.get("samples"))),
+        ("seed", str(settings.get("seed"))),
+        ("sampler", study.sampler.method if study is not None else "-"),
+        ("precision", str(settings.get("precision"))),
+        ("controllers", ", ".join(controllers)),
+        ("uncertain parameters", ", ".join(params) or "-"),
+        ("chunk size", str(settings.get("chunk_size"))),
+        ("study sha256", str(settings.get("study_sha256"))),
+        ("started", str(sessions[0]["start"]) if sessions else "-"),
+        ("finished", str(sessions[-1]["end"]) if sessions else "-"),
+        ("wall time", f"{manifest.get('wall_s', math.nan):.1f} s over {len(sessions)} session(s)"),
+        ("machine", ", ".join(f"{k} {v}" for k, v in machine.items() if v not in ("", None))),
+        ("versions", ", ".join(f"{k} {v}" for k, v in versions.items())),
+        ("report written", time.strftime("%Y-%m-%dT%H:%M:%S%z")),
+    ]
+    if load_note:
+        prov.append(("note", load_note))
+    baseline = _baseline(study, controllers)
+    source = paper.source if paper is not None and paper.source else "paper"
+    sections = [
+        _paper_section(paper, res, timing, source),
+        _summary_section(res, controllers),
+        _paired_section(res, controllers, baseline),
+        _sensitivity_section(res, controllers, study, params),
+        _convergence_section(res, controllers),
+        _traces_section(run_dir, res, controllers),
+        _failures_section(res),
+        _timing_section(run_dir),
+        Section("study", "Study file", (Text(text, mono=True),)),
+    ]
+    appendix = (
+        parse_markdown(NOTES.read_text()) if NOTES.is_file() else (("p", "docs/paper-notes.md not found."),)
+    )
+    return Report(
+        title=f"jaxquad report: {name}",
+        subtitle=study.description if study is not None else "",
+        provenance=tuple(prov),
+        sections=tuple(s for s in sections if s is not None),
+        appendix=appendix,
+    )

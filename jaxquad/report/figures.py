@@ -1,0 +1,346 @@
+"""The report's figures: matplotlib ``Figure`` objects (no pyplot state), one style, PNG bytes.
+
+Angles are shown in degrees (metrics are stored in rad); every axis names its unit. Controllers
+keep one colour each, in study order, from :data:`jaxquad.plots.PALETTE` (Okabe-Ito).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import io
+import math
+
+import numpy as np
+
+from jaxquad.plots import AXES, PALETTE
+
+#: One style for every figure (a small rcParams context).
+STYLE = {
+    "font.size": 10,
+    "axes.titlesize": 11,
+    "axes.labelsize": 10,
+    "legend.fontsize": 9,
+    "xtick.labelsize": 9,
+    "ytick.labelsize": 9,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "axes.spines.top": False,
+    "axes.spines.right": False,
+    "figure.dpi": 100,
+    "savefig.dpi": 130,
+    "lines.linewidth": 1.4,
+}
+WIDTH = 8.0  # inches; the HTML scales every image to the page width
+
+_LABELS = {
+    "rmse_norm_rad": "RMSE norm (3 axes)",
+    "rmse_steady_mean_rad": "steady-state RMSE, mean of 3 axes",
+    "max_abs_error_max_rad": "max |error|, worst axis",
+    "settling_time_s": "settling time",
+    "control_effort": "control effort",
+    "us_per_step": "compute time per step",
+}
+
+
+def display(metric: str) -> tuple[str, float, str]:
+    """(label, factor, unit) to show a metric: rad values become deg."""
+    label = _LABELS.get(metric)
+    if label is None:
+        stem = metric.removesuffix("_rad").removesuffix("_s").removesuffix("_fraction")
+        for prefix, name in (
+            ("rmse_steady_", "steady RMSE "),
+            ("rmse_", "RMSE "),
+            ("max_abs_error_", "max |error| "),
+            ("time_at_limit_", "time at limit "),
+            ("cert_", "certificate "),
+            ("qp_", "QP "),
+        ):
+            if stem.startswith(prefix):
+                stem = name + stem[len(prefix) :]
+                break
+        label = stem.replace("_", " ")
+    if metric.endswith("_rad"):
+        return label, math.degrees(1.0), "deg"
+    if metric.endswith("_s"):
+        return label, 1.0, "s"
+    if metric == "control_effort":
+        return label, 1.0, "N^2 m^2 s"
+    if metric == "us_per_step":
+        return label, 1.0, "us"
+    return label, 1.0, ""
+
+
+def axis_label(metric: str) -> str:
+    label, _, unit = display(metric)
+    return f"{label} [{unit}]" if unit else label
+
+
+def colors(controllers) -> dict[str, str]:
+    return {c: PALETTE[i % len(PALETTE)] for i, c in enumerate(controllers)}
+
+
+@contextlib.contextmanager
+def style():
+    import matplotlib
+
+    with matplotlib.rc_context(STYLE):
+        yield
+
+
+def styled(fn):
+    """Run a drawing function inside :func:`style`: axes read the rcParams when they are created."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with style():
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+def new_figure(height: float, width: float = WIDTH):
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(width, height), layout="constrained")
+
+
+@styled
+def png_bytes(fig, dpi: float | None = None) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi or STYLE["savefig.dpi"])
+    return buf.getvalue()
+
+
+def _values(res, controller: str, metric: str) -> np.ndarray:
+    g = res[res["controller"] == controller]
+    v = g[metric].to_numpy(float)
+    return v[np.isfinite(v) & ~g["diverged"].to_numpy(bool)]
+
+
+# ---------------------------------------------------------------------------
+
+
+@styled
+def distributions(res, controllers, metrics):
+    """Violin + box + points of each metric per controller, one panel per metric."""
+    n = len(metrics)
+    fig = new_figure(2.8 * n)
+    axes = fig.subplots(n, 1, squeeze=False)[:, 0]
+    col = colors(controllers)
+    rng = np.random.default_rng(0)
+    for ax, metric in zip(axes, metrics, strict=True):
+        _, factor, _ = display(metric)
+        data = [_values(res, c, metric) * factor for c in controllers]
+        pos = [i for i, d in enumerate(data) if len(d)]
+        if pos:
+            parts = ax.violinplot([data[i] for i in pos], positions=pos, showextrema=False, widths=0.8)
+            for body, i in zip(parts["bodies"], pos, strict=True):
+                body.set_facecolor(col[controllers[i]])
+                body.set_alpha(0.35)
+            ax.boxplot(
+                [data[i] for i in pos],
+                positions=pos,
+                widths=0.18,
+                showfliers=False,
+                medianprops={"color": "black"},
+            )
+            for i in pos:
+                jitter = rng.uniform(-0.08, 0.08, len(data[i]))
+                ax.plot(i + 0.28 + jitter, data[i], ".", ms=2.5, alpha=0.5, color=col[controllers[i]])
+        for i, d in enumerate(data):
+            if not len(d):
+                ax.text(
+                    i, 0.5, "no valid\nsamples", ha="center", va="center", transform=ax.get_xaxis_transform()
+                )
+        ax.set_xticks(range(len(controllers)), controllers)
+        ax.set_xlim(-0.6, len(controllers) - 0.4)
+        ax.set_ylabel(axis_label(metric))
+    axes[-1].set_xlabel("controller (violin: density; box: quartiles; dots: samples)")
+    return fig
+
+
+@styled
+def forest(paired_frames, controllers):
+    """Paired relative difference of each controller against the baseline, with CIs (one panel per
+    metric); left of 0 is better than the baseline."""
+    n = len(paired_frames)
+    fig = new_figure(1.0 + 0.45 * max(len(controllers), 2), WIDTH)
+    axes = fig.subplots(1, n, squeeze=False, sharey=True)[0]
+    col = colors(controllers)
+    for ax, (metric, p) in zip(axes, paired_frames, strict=True):
+        p = p.reset_index(drop=True)
+        for j, r in p.iterrows():
+            lo, hi = 100 * r["rel_ci_low"], 100 * r["rel_ci_high"]
+            x = 100 * r["rel_diff"]
+            c = col.get(r["controller"], "black")
+            if np.isfinite(lo) and np.isfinite(hi):
+                ax.errorbar(x, j, xerr=[[x - lo], [hi - x]], fmt="o", color=c, capsize=3)
+            else:
+                ax.plot(x, j, "o", color=c)
+        ax.axvline(0, color="0.3", lw=1, ls="--")
+        ax.set_yticks(range(len(p)), list(p["controller"]))
+        ax.invert_yaxis()
+        ax.set_title(display(metric)[0])
+        ax.set_xlabel(f"vs {p['baseline'].iloc[0] if len(p) else '-'} [%]")
+    return fig
+
+
+@styled
+def tornado(sens, controllers, metric):
+    """Spearman rank correlation of the metric with each parameter, per controller, with CIs."""
+    params = (
+        sens.assign(a=sens["spearman"].abs())
+        .groupby("parameter")["a"]
+        .max()
+        .sort_values(ascending=True)
+        .index
+    )
+    k = len(controllers)
+    fig = new_figure(1.2 + 0.35 * len(params) * max(k, 1) ** 0.5 + 0.4)
+    ax = fig.subplots()
+    col = colors(controllers)
+    h = 0.8 / max(k, 1)
+    for j, c in enumerate(controllers):
+        s = sens[sens["controller"] == c].set_index("parameter").reindex(params)
+        y = np.arange(len(params)) - 0.4 + h * (k - 1 - j) + h / 2
+        rho = s["spearman"].to_numpy(float)
+        err = np.abs(np.stack([rho - s["ci_low"].to_numpy(float), s["ci_high"].to_numpy(float) - rho]))
+        ax.barh(y, rho, height=h, color=col[c], label=c, xerr=np.nan_to_num(err), capsize=2)
+    ax.axvline(0, color="0.3", lw=1)
+    ax.set_yticks(range(len(params)), list(params))
+    ax.set_xlim(-1.05, 1.05)
+    ax.set_xlabel(f"Spearman rank correlation with {display(metric)[0]} [-]")
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncol=len(controllers))
+    return fig
+
+
+@styled
+def scatter(res, controllers, metric, params, units):
+    """The metric against each of the top parameters: rows are controllers (each its own metric
+    scale, so a dependence within one controller shows), columns parameters."""
+    from matplotlib.ticker import MaxNLocator
+
+    k, n = len(controllers), len(params)
+    fig = new_figure(0.6 + 1.7 * k, WIDTH)
+    axes = fig.subplots(k, n, squeeze=False, sharex="col", sharey="row")
+    col = colors(controllers)
+    _, factor, unit = display(metric)
+    for i, c in enumerate(controllers):
+        g = res[(res["controller"] == c) & ~res["diverged"].astype(bool)]
+        for j, p in enumerate(params):
+            ax = axes[i, j]
+            ax.plot(g[p], g[metric] * factor, ".", ms=3.5, alpha=0.7, color=col[c])
+            ax.xaxis.set_major_locator(MaxNLocator(4))
+            ax.yaxis.set_major_locator(MaxNLocator(4))
+            if i == k - 1:
+                ax.set_xlabel(f"{p} [{units.get(p) or '-'}]")
+        axes[i, 0].set_ylabel(f"{c}\n[{unit}]" if unit else c)
+    fig.suptitle(f"{display(metric)[0]} against the sampled parameters", fontsize=STYLE["axes.titlesize"])
+    return fig
+
+
+@styled
+def sobol_bars(sob, controllers, metric):
+    """First-order and total Sobol' indices per parameter, one panel per controller, with CIs."""
+    k = len(controllers)
+    fig = new_figure(2.6 * k)
+    axes = fig.subplots(k, 1, squeeze=False, sharex=True)[:, 0]
+    for ax, c in zip(axes, controllers, strict=True):
+        s = sob[sob["controller"] == c]
+        x = np.arange(len(s))
+        for off, key, colr, lab in (
+            (-0.2, "first", PALETTE[0], "first order"),
+            (0.2, "total", PALETTE[1], "total"),
+        ):
+            v = s[f"{key}_order" if key == "first" else "total_order"].to_numpy(float)
+            lo, hi = s[f"{key}_ci_low"].to_numpy(float), s[f"{key}_ci_high"].to_numpy(float)
+            err = np.nan_to_num(np.abs(np.stack([v - lo, hi - v])))
+            ax.bar(x + off, v, width=0.4, color=colr, label=lab, yerr=err, capsize=3)
+        ax.set_xticks(x, list(s["parameter"]))
+        ax.set_ylabel(f"{c}: index [-]")
+        ax.set_ylim(bottom=min(0, ax.get_ylim()[0]))
+    axes[0].legend(loc="best")
+    axes[0].set_title(f"Sobol' indices of {display(metric)[0]}")
+    return fig
+
+
+@styled
+def convergence(conv, controllers, metric):
+    """Running mean of the metric over the first n samples with its 95% CI, one panel per controller
+    (each its own scale: a tight controller's band would vanish on a shared one)."""
+    from matplotlib.ticker import LogLocator, ScalarFormatter
+
+    k = len(controllers)
+    ncol = min(k, 2)
+    nrow = -(-k // ncol)
+    fig = new_figure(0.6 + 2.3 * nrow)
+    axes = fig.subplots(nrow, ncol, squeeze=False, sharex=True)
+    col = colors(controllers)
+    _, factor, unit = display(metric)
+    for idx, c in enumerate(controllers):
+        ax = axes[idx // ncol, idx % ncol]
+        g = conv[conv["controller"] == c]
+        ax.plot(g["n"], g["mean"] * factor, "-o", ms=3, color=col[c])
+        ax.fill_between(g["n"], g["ci_low"] * factor, g["ci_high"] * factor, color=col[c], alpha=0.25, lw=0)
+        ax.set_xscale("log")
+        ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_formatter("")
+        ax.set_title(c, fontsize=STYLE["legend.fontsize"])
+        ax.set_ylabel(f"mean [{unit}]" if unit else "mean")
+        if idx // ncol == nrow - 1 or idx + ncol >= k:
+            ax.set_xlabel("samples n [-]")
+    for idx in range(k, nrow * ncol):
+        axes[idx // ncol, idx % ncol].set_visible(False)
+    fig.suptitle(
+        f"Mean {display(metric)[0]} over the first n samples (band: 95% CI)", fontsize=STYLE["axes.titlesize"]
+    )
+    return fig
+
+
+@styled
+def traces(tr, worst: dict[str, tuple[int, bool]], controllers):
+    """Angles against references of the saved samples: rows are axes, columns controllers; the worst
+    sample of each controller (``worst[c] = (sample, diverged)``) is drawn bold, the others thin."""
+    from matplotlib.lines import Line2D
+
+    k = len(controllers)
+    fig = new_figure(6.8, WIDTH)
+    axes = fig.subplots(3, k, squeeze=False, sharex=True, sharey="row")
+    col = colors(controllers)
+    for j, c in enumerate(controllers):
+        g = tr[tr["controller"] == c]
+        for i, a in enumerate(AXES):
+            ax = axes[i, j]
+            for n, (s, h) in enumerate(g.groupby("sample")):
+                t = h["t_s"].to_numpy(float)
+                ok = h["valid"].to_numpy(bool)
+                y = np.where(ok, np.degrees(h[f"{a}_rad"].to_numpy(float)), np.nan)
+                bold = s == worst.get(c, (None,))[0]
+                ax.plot(
+                    t,
+                    y,
+                    color=col[c],
+                    lw=1.6 if bold else 0.8,
+                    alpha=1.0 if bold else 0.45,
+                    zorder=3 if bold else 2,
+                )
+                if n == 0:
+                    ref = np.degrees(h[f"ref_{a}_rad"].to_numpy(float))
+                    ax.plot(t, ref, color="black", ls="--", lw=0.9, zorder=4)
+            if j == 0:
+                ax.set_ylabel(f"{a} [deg]")
+            if i == 0:
+                s_worst, diverged = worst.get(c, ("-", False))
+                what = "diverged" if diverged else "worst"
+                ax.set_title(f"{c} ({what}: sample {s_worst})", fontsize=STYLE["legend.fontsize"])
+            if i == 2:
+                ax.set_xlabel("time [s]")
+    handles = [
+        Line2D([], [], color="black", ls="--", lw=0.9, label="reference"),
+        Line2D([], [], color="0.3", lw=1.6, label="worst saved sample"),
+        Line2D([], [], color="0.3", lw=0.8, alpha=0.45, label="other saved samples"),
+    ]
+    fig.legend(handles=handles, loc="outside lower center", ncol=3)
+    return fig

@@ -1,0 +1,659 @@
+"""Statistics of a sweep's results: confidence intervals, paired comparisons, failures, sensitivity.
+
+Every function takes the results frame of :func:`jaxquad.sweep.run_sweep`
+(``results.parquet``: one row per (controller, sample)) and returns a tidy
+frame, one row per (controller, ...). Host side: numpy, pandas and scipy.
+
+Conventions shared by every function:
+
+- A value is *valid* when its sample did not diverge and it is finite (an
+  unsettled ``settling_time_s`` is NaN). Statistics are over valid values;
+  diverged samples are counted (``n_failed``), never averaged in, as in
+  :mod:`jaxquad.summary`.
+- Metrics are lower-is-better; "worst" is the largest value.
+- Bootstrap CIs are percentile intervals from ``n_boot`` resamples of the
+  *samples* (all of a controller's rows, valid or not), drawn from
+  ``numpy.random.default_rng(seed)``; the statistic of a resample is taken
+  over its valid values. The resamples depend only on ``seed``, ``n_boot``
+  and the number of samples, so every metric and every controller of a sweep
+  sees the same resamples (common random numbers again, which keeps the CIs
+  of paired quantities consistent). Means are linear in the resample counts,
+  so a whole bootstrap is one matrix product (no Python loop per resample).
+- Comparisons are paired on ``sample``: every controller saw the same plants.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+
+import numpy as np
+import pandas as pd
+from scipy import stats as sps
+
+from jaxquad.study import saltelli_base_points
+from jaxquad.summary import SUMMARY_METRICS
+
+#: Each chunk of resamples holds about this many counts (bounds memory at 8 bytes each).
+_CHUNK_COUNTS = 2**21
+_SATURATION = re.compile(r"^time_at_limit(_\w+)?_fraction$")
+
+
+# ---------------------------------------------------------------------------
+# Shared helpers.
+
+
+def _groups(results: pd.DataFrame):
+    """(controller, rows sorted by sample) in the order controllers first appear."""
+    for controller in results["controller"].unique():
+        g = results[results["controller"] == controller]
+        yield controller, g.sort_values("sample", kind="stable")
+
+
+def _valid(g: pd.DataFrame, metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """(values, valid) of one metric: float64 (n,), and not diverged and finite (n,) bool."""
+    if metric not in g:
+        raise ValueError(f"metric {metric!r} is not a column of the results")
+    v = g[metric].to_numpy(np.float64, na_value=np.nan)
+    ok = ~g["diverged"].to_numpy(bool) & np.isfinite(v)
+    return np.where(ok, v, 0.0), ok
+
+
+def _resampled_sums(columns: np.ndarray, n_boot: int, seed: int) -> np.ndarray:
+    """Sums of ``columns`` (n, k) over ``n_boot`` bootstrap resamples of its n rows: (n_boot, k).
+
+    A resample is n row indices drawn with replacement; its sum is counts @ columns, with counts
+    the (n,) number of times each row was drawn. Rows are drawn in chunks of fixed size (a
+    function of n only), so the result depends on seed, n_boot and n alone.
+    """
+    n, k = columns.shape
+    rng = np.random.default_rng(seed)
+    rows = max(1, _CHUNK_COUNTS // max(n, 1))
+    out = np.empty((n_boot, k))
+    for start in range(0, n_boot, rows):
+        b = min(rows, n_boot - start)
+        idx = rng.integers(0, n, (b, n)) + (np.arange(b) * n)[:, None]
+        counts = np.bincount(idx.ravel(), minlength=b * n).reshape(b, n)
+        out[start : start + b] = counts @ columns
+    return out
+
+
+def _percentile_ci(boot: np.ndarray, confidence: float) -> tuple[np.ndarray, np.ndarray]:
+    """Percentile interval of bootstrap replicates (n_boot, k), ignoring NaN replicates."""
+    tail = 100 * (1 - confidence) / 2
+    with warnings.catch_warnings():  # an all-NaN column (no valid value) gives NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        lo, hi = np.nanpercentile(boot, [tail, 100 - tail], axis=0)
+    return lo, hi
+
+
+def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return num / den
+
+
+def cvar(values: np.ndarray, level: float = 0.95) -> float:
+    """Conditional value at risk: the mean of the worst (largest) fraction 1 - level of ``values``.
+
+    The exact tail mean of the empirical distribution: with k = (1 - level) n, the floor(k)
+    largest values count fully and the next one with weight k - floor(k) (Rockafellar and
+    Uryasev 2002), so CVaR is continuous in ``level`` and equals the maximum when k <= 1.
+    """
+    v = np.sort(np.asarray(values, np.float64))[::-1]
+    if len(v) == 0:
+        return np.nan
+    k = (1 - level) * len(v)
+    if k <= 1:
+        return float(v[0])
+    whole = int(np.floor(k))
+    tail = v[:whole].sum() + (k - whole) * (v[whole] if whole < len(v) else 0.0)
+    return float(tail / k)
+
+
+def _check_confidence(confidence: float) -> None:
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+
+
+# ---------------------------------------------------------------------------
+# Distributions of each metric.
+
+DESCRIBE_COLUMNS = (
+    "controller",
+    "metric",
+    "n_samples",
+    "n_used",
+    "n_failed",
+    "mean",
+    "mean_ci_low",
+    "mean_ci_high",
+    "std",
+    "median",
+    "p95",
+    "p99",
+    "worst",
+    "cvar",
+)
+
+
+def describe(
+    results: pd.DataFrame,
+    metrics: list[str] | tuple[str, ...] | None = None,
+    *,
+    confidence: float = 0.95,
+    n_boot: int = 2000,
+    seed: int = 0,
+    cvar_level: float = 0.95,
+) -> pd.DataFrame:
+    """Per (controller, metric): the distribution over valid samples, with a CI of the mean.
+
+    Args:
+        results: the sweep's results frame.
+        metrics: metric columns; None: those of :data:`jaxquad.summary.SUMMARY_METRICS` present.
+        confidence: level of the bootstrap percentile CI of the mean (module docstring).
+        n_boot: bootstrap resamples.
+        seed: seed of the resamples.
+        cvar_level: CVaR is the mean of the worst ``1 - cvar_level`` fraction (:func:`cvar`).
+
+    Returns:
+        One row per (controller, metric): ``n_samples`` (all rows), ``n_used`` (valid),
+        ``n_failed`` (diverged), ``mean``, ``mean_ci_low``, ``mean_ci_high``, ``std`` (ddof 1),
+        ``median``, ``p95``, ``p99`` (``numpy.percentile``, linear), ``worst`` (max), ``cvar``.
+        Statistics of a metric with no valid value are NaN; the CI needs 2 valid values.
+    """
+    _check_confidence(confidence)
+    if metrics is None:
+        metrics = [m for m in SUMMARY_METRICS if m in results]
+    groups = list(_groups(results))
+    # Controllers with the same number of samples share one bootstrap: one matrix product.
+    by_n: dict[int, list[int]] = {}
+    for i, (_, g) in enumerate(groups):
+        by_n.setdefault(len(g), []).append(i)
+    cols = [[_valid(g, m) for m in metrics] for _, g in groups]
+    boot_means: dict[int, np.ndarray] = {}
+    for n, members in by_n.items():
+        if n == 0 or not metrics:
+            continue
+        sums = np.column_stack([np.column_stack([v, ok]) for i in members for v, ok in cols[i]])
+        boot = _resampled_sums(sums, n_boot, seed).reshape(n_boot, len(members), len(metrics), 2)
+        means = _ratio(boot[..., 0], boot[..., 1])
+        for j, i in enumerate(members):
+            boot_means[i] = means[:, j]
+    rows = []
+    for i, (controller, g) in enumerate(groups):
+        n_failed = int(g["diverged"].to_numpy(bool).sum())
+        lo, hi = _percentile_ci(boot_means[i], confidence) if i in boot_means else (None, None)
+        for j, metric in enumerate(metrics):
+            v, ok = cols[i][j]
+            v = v[ok]
+            row = {"controller": controller, "metric": metric, "n_samples": len(g), "n_used": len(v)}
+            row["n_failed"] = n_failed
+            row.update(dict.fromkeys(DESCRIBE_COLUMNS[5:], np.nan))
+            if len(v):
+                row.update(
+                    mean=v.mean(),
+                    median=np.median(v),
+                    p95=np.percentile(v, 95),
+                    p99=np.percentile(v, 99),
+                    worst=v.max(),
+                    cvar=cvar(v, cvar_level),
+                )
+            if len(v) > 1:
+                row.update(std=v.std(ddof=1), mean_ci_low=lo[j], mean_ci_high=hi[j])
+            rows.append(row)
+    return pd.DataFrame(rows, columns=DESCRIBE_COLUMNS)
+
+
+# ---------------------------------------------------------------------------
+# Paired comparisons.
+
+PAIRED_COLUMNS = (
+    "controller",
+    "baseline",
+    "metric",
+    "n_pairs",
+    "mean_diff",
+    "diff_ci_low",
+    "diff_ci_high",
+    "rel_diff",
+    "rel_ci_low",
+    "rel_ci_high",
+    "win_rate",
+    "win_ci_low",
+    "win_ci_high",
+)
+
+
+def paired(
+    results: pd.DataFrame,
+    metric: str,
+    *,
+    baseline: str | None = None,
+    confidence: float = 0.95,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """Paired differences of ``metric`` between controllers, over samples where both are valid.
+
+    Args:
+        results: the sweep's results frame.
+        metric: one metric column.
+        baseline: compare every other controller with this one; None: all ordered pairs.
+        confidence: level of the bootstrap percentile CIs.
+        n_boot, seed: bootstrap resamples of the samples (module docstring); every pair and
+            every statistic uses the same resamples.
+
+    Returns:
+        One row per (controller, baseline): ``n_pairs``; ``mean_diff`` = mean(controller -
+        baseline) (negative: the controller is better); ``rel_diff`` = mean(controller) /
+        mean(baseline) - 1 over the pairs; ``win_rate``, the fraction of pairs where the
+        controller is lower (ties count half); each with ``*_ci_low`` / ``*_ci_high``.
+    """
+    _check_confidence(confidence)
+    controllers = list(results["controller"].unique())
+    if baseline is not None and baseline not in controllers:
+        raise ValueError(f"baseline: no controller {baseline!r}; the results have {', '.join(controllers)}")
+    pairs = [(c, b) for c in controllers for b in (controllers if baseline is None else [baseline]) if c != b]
+    if metric not in results:
+        raise ValueError(f"metric {metric!r} is not a column of the results")
+    wide = results.pivot(index="sample", columns="controller", values=metric).astype(np.float64)
+    diverged = results.pivot(index="sample", columns="controller", values="diverged")
+    valid = wide.notna() & np.isfinite(wide) & diverged.eq(False)
+    if not pairs or wide.empty:
+        return pd.DataFrame(columns=PAIRED_COLUMNS)
+    x = wide[[c for c, _ in pairs]].to_numpy()
+    y = wide[[b for _, b in pairs]].to_numpy()
+    ok = valid[[c for c, _ in pairs]].to_numpy() & valid[[b for _, b in pairs]].to_numpy()
+    x, y = np.where(ok, x, 0.0), np.where(ok, y, 0.0)
+    win = np.where(ok, (x < y) + 0.5 * (x == y), 0.0)
+    # Columns: pairs, then sums of controller, baseline and wins, all over the valid pairs.
+    terms = np.stack([ok.astype(np.float64), x, y, win])  # (4, n, P)
+    full = terms.sum(axis=1)
+    boot = _resampled_sums(np.concatenate(terms, axis=1), n_boot, seed).reshape(n_boot, 4, len(pairs))
+
+    def estimates(s):
+        count, sx, sy, sw = s[..., 0, :], s[..., 1, :], s[..., 2, :], s[..., 3, :]
+        return _ratio(sx - sy, count), _ratio(sx, sy) - 1, _ratio(sw, count)
+
+    point = estimates(full)
+    cis = [_percentile_ci(e, confidence) for e in estimates(boot)]
+    rows = []
+    for p, (c, b) in enumerate(pairs):
+        n_pairs = int(full[0, p])
+        row = {"controller": c, "baseline": b, "metric": metric, "n_pairs": n_pairs}
+        for name, est, (lo, hi) in zip(("diff", "rel", "win"), point, cis, strict=True):
+            key = {"diff": "mean_diff", "rel": "rel_diff", "win": "win_rate"}[name]
+            ci_ok = n_pairs > 1
+            row[key] = est[p] if n_pairs else np.nan
+            row[f"{name}_ci_low"] = lo[p] if ci_ok else np.nan
+            row[f"{name}_ci_high"] = hi[p] if ci_ok else np.nan
+        rows.append(row)
+    return pd.DataFrame(rows, columns=PAIRED_COLUMNS)
+
+
+# ---------------------------------------------------------------------------
+# Failures.
+
+
+def failures(results: pd.DataFrame, *, time_at_limit_threshold: float = 0.5) -> pd.DataFrame:
+    """Per controller: how many samples failed, and how.
+
+    Args:
+        results: the sweep's results frame.
+        time_at_limit_threshold: a sample is ``saturated`` when the fraction of steps an input
+            sits at its limit exceeds this on any axis (``time_at_limit_*_fraction``).
+
+    Returns:
+        One row per controller: ``n_samples``; counts ``diverged``, ``qp_nonconverged`` (at
+        least one QP missed its tolerance: ``qp_nonconverged_fraction > 0``), ``saturated`` and
+        ``any_failure`` (any of the three); and each count over ``n_samples`` as ``*_fraction``.
+        A column missing from the results (no QP for a PID-only sweep) counts no failure.
+    """
+    saturation_cols = [c for c in results.columns if _SATURATION.match(c)]
+    rows = []
+    for controller, g in _groups(results):
+        diverged = g["diverged"].to_numpy(bool)
+        qp = np.zeros(len(g), bool)
+        if "qp_nonconverged_fraction" in g:
+            qp = g["qp_nonconverged_fraction"].to_numpy(np.float64, na_value=np.nan) > 0
+        saturated = np.zeros(len(g), bool)
+        for c in saturation_cols:
+            saturated |= g[c].to_numpy(np.float64, na_value=np.nan) > time_at_limit_threshold
+        counts = {
+            "diverged": diverged,
+            "qp_nonconverged": qp,
+            "saturated": saturated,
+            "any_failure": diverged | qp | saturated,
+        }
+        row = {"controller": controller, "n_samples": len(g)}
+        row.update({k: int(v.sum()) for k, v in counts.items()})
+        row.update({f"{k}_fraction": v.mean() if len(g) else np.nan for k, v in counts.items()})
+        rows.append(row)
+    order = ["diverged", "qp_nonconverged", "saturated", "any_failure"]
+    columns = ["controller", "n_samples", *order, *(f"{k}_fraction" for k in order)]
+    return pd.DataFrame(rows, columns=columns)
+
+
+# ---------------------------------------------------------------------------
+# Sensitivity: rank correlations and Sobol' indices.
+
+SENSITIVITY_COLUMNS = ("controller", "parameter", "metric", "spearman", "ci_low", "ci_high", "p_value", "n")
+
+
+def _spearman(x: np.ndarray, y: np.ndarray) -> np.float64:
+    """Pearson correlation of the ranks (ties: average ranks); NaN if either is constant."""
+    rx, ry = sps.rankdata(x), sps.rankdata(y)
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    den = np.sqrt((rx**2).sum() * (ry**2).sum())
+    return np.clip((rx * ry).sum() / den, -1.0, 1.0) if den > 0 else np.float64(np.nan)
+
+
+def sensitivity(
+    results: pd.DataFrame, metric: str, params: list[str] | tuple[str, ...], *, confidence: float = 0.95
+) -> pd.DataFrame:
+    """Spearman rank correlation of ``metric`` with each parameter, per controller.
+
+    The CI is Fisher's z = artanh(r) +- z_{(1+confidence)/2} * SE, back-transformed, with the
+    Bonett-Wright SE sqrt((1 + r^2 / 2) / (n - 3)) (Bonett and Wright 2000, Psychometrika
+    65:23). Their simulations give near-nominal coverage for n >= 25 also at large |rho|, where
+    the older Fieller SE sqrt(1.06 / (n - 3)) is too narrow; it is closed form, so it needs no
+    seed and costs nothing next to a bootstrap. ``p_value``: two-sided test of rho = 0 by
+    t = r sqrt((n - 2) / (1 - r^2)) with n - 2 degrees of freedom (as ``scipy.stats.spearmanr``).
+
+    Args:
+        results: the sweep's results frame.
+        metric: one metric column; only valid samples (module docstring) enter.
+        params: parameter columns (the study's ``[uncertain.*]`` names).
+        confidence: level of the CI.
+
+    Returns:
+        One row per (controller, parameter): ``spearman``, ``ci_low``, ``ci_high``, ``p_value``,
+        ``n`` (samples used). A constant parameter or metric, or n < 4, gives NaN.
+    """
+    _check_confidence(confidence)
+    missing = [p for p in params if p not in results]
+    if missing:
+        raise ValueError(f"params: {', '.join(missing)} not columns of the results")
+    z_crit = sps.norm.ppf((1 + confidence) / 2)
+    rows = []
+    for controller, g in _groups(results):
+        v, ok = _valid(g, metric)
+        for p in params:
+            x = g[p].to_numpy(np.float64, na_value=np.nan)
+            use = ok & np.isfinite(x)
+            n = int(use.sum())
+            r = _spearman(x[use], v[use]) if n >= 4 else np.nan
+            lo = hi = pv = np.nan
+            if np.isfinite(r):
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    z, se = np.arctanh(r), np.sqrt((1 + r**2 / 2) / (n - 3))
+                    lo, hi = np.tanh(z - z_crit * se), np.tanh(z + z_crit * se)
+                    t = r * np.sqrt((n - 2) / (1 - r**2))
+                pv = float(2 * sps.t.sf(abs(t), n - 2))
+            rows.append(
+                {
+                    "controller": controller,
+                    "parameter": p,
+                    "metric": metric,
+                    "spearman": r,
+                    "ci_low": lo,
+                    "ci_high": hi,
+                    "p_value": pv,
+                    "n": n,
+                }
+            )
+    return pd.DataFrame(rows, columns=SENSITIVITY_COLUMNS)
+
+
+def _saltelli_base(g: pd.DataFrame, names: list[str]) -> int:
+    """N of the Saltelli design (:mod:`jaxquad.sampling`) that one controller's rows hold.
+
+    Raises:
+        ValueError: naming what is not a Saltelli design over ``names``.
+    """
+    d = len(names)
+    samples = g["sample"].to_numpy()
+    if not np.array_equal(samples, np.arange(len(g))):
+        raise ValueError("not a Saltelli design: the samples are not exactly 0 .. n-1 once each")
+    base = saltelli_base_points(len(g), d)
+    if base is None:
+        raise ValueError(
+            f"not a Saltelli design over the {d} parameters {', '.join(names)}: {len(g)} samples "
+            f"is not N * (d + 2) = N * {d + 2} with N a power of 2 (sampler.method = 'saltelli'; "
+            "params must be all the study's uncertain parameters)"
+        )
+    x = g[names].to_numpy(np.float64).reshape(d + 2, base, d)
+    a, b = x[0], x[1]
+    for i in range(d):
+        expected = a.copy()
+        expected[:, i] = b[:, i]
+        if not np.array_equal(x[2 + i], expected, equal_nan=True):
+            raise ValueError(
+                f"not a Saltelli design over {', '.join(names)}: samples {(2 + i) * base} .. "
+                f"{(3 + i) * base - 1} are not block A with column {names[i]!r} from block B "
+                "(params must be all the study's uncertain parameters)"
+            )
+    return base
+
+
+def is_saltelli(results, params: list[str] | tuple[str, ...] | None = None) -> bool:
+    """Whether :func:`sobol` can analyse these results.
+
+    Args:
+        results: a :class:`jaxquad.study.Study` (checks its sampler and sample count), or a
+            results frame (checks that every controller's rows hold the blocks over ``params``).
+        params: for a frame, all the design's parameters (``list(study.uncertain_dict)``).
+    """
+    if hasattr(results, "sampler"):
+        d = len(results.uncertain)
+        return (
+            results.sampler.method == "saltelli"
+            and saltelli_base_points(results.sampler.samples, d) is not None
+        )
+    if params is None:
+        raise TypeError("is_saltelli: a results frame needs params (all the design's parameters)")
+    names = sorted(params)
+    if any(p not in results for p in names) or len(results) == 0:
+        return False
+    try:
+        for _, g in _groups(results):
+            _saltelli_base(g, names)
+    except ValueError:
+        return False
+    return True
+
+
+SOBOL_COLUMNS = (
+    "controller",
+    "parameter",
+    "metric",
+    "first_order",
+    "first_ci_low",
+    "first_ci_high",
+    "total_order",
+    "total_ci_low",
+    "total_ci_high",
+    "n_base",
+    "n_failed",
+)
+
+
+def _saltelli_2010(f_a: np.ndarray, f_b: np.ndarray, f_ab: np.ndarray) -> np.ndarray:
+    """First-order and total indices (2, d, ...) from f_A, f_B (..., N) and f_AB (d, ..., N).
+
+    Saltelli et al. (2010) Table 2 (b) and (f), the estimator of ``scipy.stats.sobol_indices``.
+    """
+    var = np.var(np.stack([f_a, f_b]), axis=(0, -1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        first = np.mean(f_b * (f_ab - f_a), axis=-1) / var
+        total = 0.5 * np.mean((f_a - f_ab) ** 2, axis=-1) / var
+    return np.stack([first, total])
+
+
+def sobol(
+    results: pd.DataFrame,
+    metric: str,
+    params: list[str] | tuple[str, ...],
+    *,
+    confidence: float = 0.95,
+    n_boot: int = 999,
+    seed: int = 0,
+    failure_value: float | None = None,
+) -> pd.DataFrame:
+    """Sobol' first-order and total indices of ``metric``, per controller, from a Saltelli design.
+
+    The blocks A, B, AB_i are read back from ``sample`` (layout in :mod:`jaxquad.sampling`);
+    the indices are ``scipy.stats.sobol_indices(func={"f_A", "f_B", "f_AB"})`` (Saltelli 2010
+    estimators). CIs are BCa bootstrap intervals over the N base points: the statistic and
+    method of ``SobolResult.bootstrap`` (tests/test_stats.py checks the statistic against it),
+    run through ``scipy.stats.bootstrap`` with ``rng=numpy.random.default_rng(seed)``, because
+    ``SobolResult.bootstrap`` draws from numpy's global state and so cannot be seeded without
+    changing other code's random numbers.
+
+    Failures: an index needs the metric at every point of the design, so a controller with
+    diverged or non-finite samples gets NaN indices (``n_failed`` says how many), unless
+    ``failure_value`` is given: those samples then take that value (a finite penalty, e.g. the
+    metric's worst valid value or the divergence bound), and the indices describe the
+    metric with failures scored as that value.
+
+    Args:
+        results: a sweep of a ``sampler.method = "saltelli"`` study.
+        metric: one metric column.
+        params: all the design's parameters (``list(study.uncertain_dict)``), in any order.
+        confidence: level of the CIs.
+        n_boot: bootstrap resamples.
+        seed: seed of the resamples.
+        failure_value: the value given to failed samples; None: NaN indices.
+
+    Returns:
+        One row per (controller, parameter): ``first_order``, ``first_ci_low``,
+        ``first_ci_high``, ``total_order``, ``total_ci_low``, ``total_ci_high``, ``n_base`` (N),
+        ``n_failed``.
+
+    Raises:
+        ValueError: the results are not a Saltelli design over ``params``.
+    """
+    _check_confidence(confidence)
+    names = sorted(params)
+    missing = [p for p in names if p not in results]
+    if missing:
+        raise ValueError(f"params: {', '.join(missing)} not columns of the results")
+    d = len(names)
+    rows = []
+    for controller, g in _groups(results):
+        base = _saltelli_base(g, names)
+        v, ok = _valid(g, metric)
+        n_failed = int((~ok).sum())
+        est = np.full((2, d), np.nan)
+        lo = hi = np.full((2, d), np.nan)
+        if n_failed == 0 or failure_value is not None:
+            v = np.where(ok, v, np.nan if failure_value is None else failure_value)
+            f = v.reshape(d + 2, base)
+            res = sps.sobol_indices(func={"f_A": f[:1], "f_B": f[1:2], "f_AB": f[2:, None]}, n=base)
+            est = np.stack([res.first_order, res.total_order]).reshape(2, d)
+            lo, hi = _sobol_ci(f, confidence, n_boot, seed)
+        for i, p in enumerate(names):
+            rows.append(
+                {
+                    "controller": controller,
+                    "parameter": p,
+                    "metric": metric,
+                    "first_order": est[0, i],
+                    "first_ci_low": lo[0, i],
+                    "first_ci_high": hi[0, i],
+                    "total_order": est[1, i],
+                    "total_ci_low": lo[1, i],
+                    "total_ci_high": hi[1, i],
+                    "n_base": base,
+                    "n_failed": n_failed,
+                }
+            )
+    return pd.DataFrame(rows, columns=SOBOL_COLUMNS)
+
+
+def _sobol_ci(f: np.ndarray, confidence: float, n_boot: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """BCa CIs (2, d) of the indices from the blocks f (d + 2, N), resampling base points."""
+    # Centred on the mean of A and B once, as scipy.stats.sobol_indices does (Sobol' and Levitan 1999).
+    f = f - f[:2].mean()
+    f_a, f_b, f_ab = f[0], f[1], f[2:]
+
+    def statistic(idx, axis=-1):
+        idx = np.moveaxis(np.asarray(idx, np.intp), axis, -1)
+        return _saltelli_2010(f_a[idx], f_b[idx], f_ab[:, idx])
+
+    with warnings.catch_warnings():  # a constant metric: degenerate bootstrap, NaN CIs
+        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", sps.DegenerateDataWarning)
+        boot = sps.bootstrap(
+            (np.arange(f.shape[1]),),
+            statistic,
+            vectorized=True,
+            method="BCa",
+            n_resamples=n_boot,
+            confidence_level=confidence,
+            rng=np.random.default_rng(seed),
+        )
+    return np.asarray(boot.confidence_interval.low), np.asarray(boot.confidence_interval.high)
+
+
+# ---------------------------------------------------------------------------
+# Convergence of the Monte Carlo estimate.
+
+CONVERGENCE_COLUMNS = ("controller", "metric", "n", "n_used", "mean", "ci_low", "ci_high")
+
+
+def convergence_points(n: int, *, count: int = 20, start: int = 8) -> np.ndarray:
+    """About ``count`` sample counts from min(start, n) to n on a geometric grid (ints, n last)."""
+    if n < 1:
+        return np.zeros(0, np.int64)
+    return np.unique(np.geomspace(min(start, n), n, count).round().astype(np.int64))
+
+
+def convergence(
+    results: pd.DataFrame,
+    metric: str,
+    *,
+    points: list[int] | np.ndarray | None = None,
+    confidence: float = 0.95,
+) -> pd.DataFrame:
+    """The running mean of ``metric`` and its CI over the first n samples, as n grows.
+
+    The CI is Student's t: mean +- t_{(1+confidence)/2, k-1} s / sqrt(k) over the k valid values
+    among samples 0 .. n-1. It is closed form, so a curve of many n costs no bootstrap, and its
+    width falls as 1 / sqrt(n), which is what the curve is there to show.
+
+    Args:
+        results: the sweep's results frame.
+        metric: one metric column.
+        points: the sample counts n; None: :func:`convergence_points` of each controller's count.
+        confidence: level of the CI.
+
+    Returns:
+        One row per (controller, n): ``n_used`` (valid among the first n), ``mean``, ``ci_low``,
+        ``ci_high`` (NaN with fewer than 2 valid values).
+    """
+    _check_confidence(confidence)
+    rows = []
+    for controller, g in _groups(results):
+        v, ok = _valid(g, metric)
+        grid = convergence_points(len(g)) if points is None else np.asarray(points, np.int64)
+        for n in grid:
+            x = v[:n][ok[:n]]
+            k = len(x)
+            mean = x.mean() if k else np.nan
+            lo = hi = np.nan
+            if k > 1:
+                half = sps.t.ppf((1 + confidence) / 2, k - 1) * x.std(ddof=1) / np.sqrt(k)
+                lo, hi = mean - half, mean + half
+            rows.append(
+                {
+                    "controller": controller,
+                    "metric": metric,
+                    "n": int(n),
+                    "n_used": k,
+                    "mean": mean,
+                    "ci_low": lo,
+                    "ci_high": hi,
+                }
+            )
+    return pd.DataFrame(rows, columns=CONVERGENCE_COLUMNS)

@@ -1,0 +1,244 @@
+"""jaxquad.report: the files of a tiny run's report, self-contained and escaped HTML (checked in headless
+Chromium when it is installed), the PDF's pages and text, and `jaxquad report`'s exit codes."""
+
+import os
+import re
+import shutil
+import subprocess
+
+import pytest
+from typer.testing import CliRunner
+
+from jaxquad.cli import app
+
+EVIL = "<script>alert(1)</script>"
+STUDY = f"""
+name = "tiny-report"
+description = "tiny {EVIL} & co"
+precision = "float32"
+[sampler]
+method = "sobol"
+samples = 16
+seed = 3
+[scenario]
+reference = "tracking"
+steps = 40
+[controllers.pid]
+type = "pid"
+[controllers.do-afmpc]
+type = "do-afmpc"
+[uncertain.inertia_x]
+dist = "uniform"
+low = 0.9
+high = 1.1
+relative = true
+[uncertain.inertia_z]
+dist = "uniform"
+low = 0.9
+high = 1.1
+relative = true
+[paper]
+source = "Table 4"
+[paper.tables.t4]
+title = "Table 4 <b>as printed</b>"
+columns = ["rmse_roll_rad", "rmse_yaw_rad"]
+units = ["deg", "deg"]
+pid = [0.0599, 0.0775]
+do-afmpc = [0.0251, 0.0332]
+[[paper.claims]]
+text = "DO-AFMPC roll RMSE 58% below PID {EVIL}"
+kind = "relative"
+metric = "rmse_roll_rad"
+controller = "do-afmpc"
+baseline = "pid"
+value = -0.58
+"""
+
+
+def _browser():
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        if shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    from jaxquad.report import build_report
+    from jaxquad.sweep import run_sweep
+
+    root = tmp_path_factory.mktemp("report")
+    study = root / "tiny.toml"
+    study.write_text(STUDY)
+    out = root / "run"
+    run_sweep(study, out=out, save_traces=2, progress=False)
+    return out, build_report(out)
+
+
+def test_report_files_exist(run):
+    out, paths = run
+    assert paths["html"] == out / "report.html" and paths["pdf"] == out / "report.pdf"
+    names = {p.name for k, p in paths.items() if k.startswith("figure:")}
+    assert {
+        "distributions.png",
+        "paired.png",
+        "sensitivity.png",
+        "scatter.png",
+        "convergence.png",
+        "traces.png",
+    } <= names
+    for p in paths.values():
+        assert p.is_file() and p.stat().st_size > 1000
+        assert p.read_bytes()[:4] in (b"\x89PNG", b"%PDF", b"<!DO")
+    assert not list(out.rglob("*.tmp"))
+
+
+def test_html_is_self_contained_and_escaped(run):
+    html = run[1]["html"].read_text()
+    # Nothing fetched: no http(s) or protocol-relative src/href, every image a data URI.
+    assert not re.search(r"""(src|href)\s*=\s*["']?\s*(https?:|//)""", html, re.I)
+    assert "<link" not in html and "@import" not in html and "url(" not in html
+    imgs = re.findall(r"<img\b[^>]*>", html)
+    assert len(imgs) >= 6
+    assert all(re.search(r'src="data:image/png;base64,[A-Za-z0-9+/=]+"', i) for i in imgs)
+    # Study-provided text is shown, escaped.
+    assert EVIL not in html and "<b>as printed</b>" not in html
+    assert "tiny &lt;script&gt;alert(1)&lt;/script&gt; &amp; co" in html
+    assert "Table 4 &lt;b&gt;as printed&lt;/b&gt;" in html
+    assert "<script" not in html
+    # The sections a reader looks for.
+    for text in (
+        "Provenance",
+        "Mean [95% CI] per controller",
+        "Paired comparison against do-afmpc",
+        "Sensitivity",
+        "Convergence",
+        "Time traces",
+        "Failures",
+        "The paper&#39;s claims",
+        "Interpretation defaults",
+    ):
+        assert text in html, text
+    assert re.search(r"(not reproduced|partly reproduced|reproduced)</td>", html)
+
+
+def test_pdf_pages_and_text(run):
+    pypdf = pytest.importorskip("pypdf")
+    reader = pypdf.PdfReader(run[1]["pdf"])
+    assert len(reader.pages) >= 12  # title, tables, one page per figure, study file, appendix
+    text = "\n".join(p.extract_text() for p in reader.pages)
+    for s in (
+        "jaxquad report: tiny-report",
+        "Provenance",
+        "Mean [95% CI] per controller",
+        "The paper's claims",
+        "Distributions per controller",
+        "interpretation defaults",
+        "seed",
+    ):
+        assert s in text, s
+    assert "reproduced" in text
+
+
+def test_html_renders_in_headless_chromium(run, tmp_path):
+    browser = _browser()
+    if browser is None:
+        if os.environ.get("JAXQUAD_REQUIRE_BROWSER") == "1":
+            pytest.fail(
+                "JAXQUAD_REQUIRE_BROWSER=1 but no chromium, chromium-browser or google-chrome on PATH"
+            )
+        pytest.skip("no chromium on PATH (set JAXQUAD_REQUIRE_BROWSER=1 to make this a failure)")
+    html = run[1]["html"].read_text()
+    # A probe, allowed by relaxing only the script part of the report's CSP: it records script errors,
+    # console errors and CSP violations (any attempt to fetch something) and, once loaded, how many
+    # images decoded, into attributes of <body> that --dump-dom prints.
+    probe = """<script>
+var errs = [];
+window.addEventListener('error', function (e) { errs.push('error: ' + e.message); }, true);
+document.addEventListener('securitypolicyviolation', function (e) { errs.push('csp: ' + e.blockedURI); });
+var ce = console.error;
+console.error = function () {
+  errs.push('console: ' + [].join.call(arguments, ' '));
+  ce.apply(console, arguments);
+};
+window.addEventListener('load', function () {
+  var imgs = [].slice.call(document.images);
+  var bad = imgs.filter(function (i) { return !(i.complete && i.naturalWidth > 0); });
+  document.body.setAttribute('data-images', imgs.length);
+  document.body.setAttribute('data-broken', bad.length);
+  document.body.setAttribute('data-errors', errs.join(' | ') || 'none');
+  document.body.setAttribute('data-width', document.documentElement.scrollWidth);
+  document.body.setAttribute('data-viewport', window.innerWidth);
+});
+</script>"""
+    assert "script-src 'none'" in html
+    probed = html.replace("script-src 'none'", "script-src 'unsafe-inline'").replace(
+        "<title>", probe + "<title>", 1
+    )
+    page = tmp_path / "probe.html"
+    page.write_text(probed)
+    common = [
+        browser,
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--hide-scrollbars",
+        "--allow-file-access-from-files",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        "--virtual-time-budget=10000",
+    ]
+    shots = {}
+    for label, width in (("desktop", 1280), ("phone", 390)):
+        # Headless Chromium lays a window out at least 500 px wide, so the page is shown in an iframe
+        # of exactly the width under test; the frame copies the probe's findings out for --dump-dom.
+        frame = tmp_path / f"frame-{label}.html"
+        frame.write_text(f"""<!DOCTYPE html><html><body style="margin:0">
+<iframe id="f" src="{page.name}" style="width:{width}px;height:2400px;border:0"></iframe>
+<script>
+(function poll() {{
+  var b = document.getElementById('f').contentDocument.body;
+  if (b && b.hasAttribute('data-images')) {{
+    for (var a of b.attributes) if (a.name.startsWith('data-')) document.body.setAttribute(a.name, a.value);
+  }} else setTimeout(poll, 50);
+}})();
+</script></body></html>""")
+        size = f"{max(width, 500)},2400"
+        dom = subprocess.run(
+            [*common, f"--window-size={size}", "--dump-dom", frame.as_uri()],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        body = re.search(r"<body([^>]*)>", dom.stdout)
+        assert body, dom.stderr[-2000:]
+        attrs = dict(re.findall(r'data-(\w+)="([^"]*)"', body.group(1)))
+        assert attrs.get("errors") == "none", attrs
+        assert int(attrs["images"]) >= 6 and attrs["broken"] == "0", attrs
+        # The page itself never scrolls sideways (wide tables scroll inside their own box).
+        assert int(attrs["viewport"]) == width and int(attrs["width"]) <= width, attrs
+        shots[label] = tmp_path / f"report-{label}.png"
+        subprocess.run(
+            [*common, f"--window-size={size}", f"--screenshot={shots[label]}", frame.as_uri()],
+            capture_output=True,
+            timeout=120,
+            check=True,
+        )
+        assert shots[label].read_bytes()[:4] == b"\x89PNG"
+    keep = os.environ.get("JAXQUAD_SCREENSHOT_DIR")
+    if keep:
+        for p in shots.values():
+            shutil.copy(p, keep)
+
+
+def test_report_command(run, tmp_path):
+    runner = CliRunner()
+    res = runner.invoke(app, ["report", str(tmp_path / "missing")])
+    assert res.exit_code == 2 and "is not a folder" in res.output
+    (tmp_path / "half").mkdir()
+    (tmp_path / "half" / "manifest.json").write_text('{"status": "interrupted"}')
+    res = runner.invoke(app, ["report", str(tmp_path / "half")])
+    assert res.exit_code == 2 and "missing study.toml, results.parquet" in res.output
+    for f in ("study.toml", "results.parquet"):
+        shutil.copy(run[0] / f, tmp_path / "half" / f)
+    res = runner.invoke(app, ["report", str(tmp_path / "half")])
+    assert res.exit_code == 2 and "not finished" in res.output and "--resume" in res.output
