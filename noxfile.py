@@ -1,5 +1,7 @@
 """Developer sessions: `nox -s tests`, `nox -s lint`, `nox -s bench`."""
 
+from pathlib import Path
+
 import nox
 
 nox.options.sessions = ["lint", "tests"]
@@ -21,9 +23,35 @@ def lint(session: nox.Session) -> None:
     session.run("ruff", "format", "--check", "jaxquad", "tests", "benchmarks", "noxfile.py")
 
 
+#: ``nox -s bench -- --quick``: every benchmark at small sizes, to check the harness (not the figures).
+QUICK = {
+    "bench_closed_loop.py": ["--batch", "256", "--steps", "30", "--repeats", "2"],
+    "bench_baseline.py": ["--batch", "256", "--steps", "30", "--repeats", "2"],
+    "bench_profile.py": ["--samples", "256", "--steps", "30", "--repeats", "2"],
+    "bench_memory.py": ["--samples", "1000", "--consolidate", "1000", "10000", "--chunk-size", "256"],
+    "bench_sweep.py": ["--samples", "1000", "--devices", "1"],
+}
+
+
 @nox.session
 def bench(session: nox.Session) -> None:
-    """Benchmarks; results land in reports/."""
+    """Issue 5's benchmarks at its sizes (about an hour on 2 cores; the 1M-sample memory case is most
+    of it), on an otherwise idle machine; results land in reports/. ``-- --quick``: small sizes."""
     session.install("-e", ".[bench]")
-    session.run("python", "benchmarks/bench_closed_loop.py", *session.posargs)
-    session.run("python", "benchmarks/bench_sweep.py")
+    quick = "--quick" in session.posargs
+    # Quick figures are not the issue's: they go to nox's temporary folder, not reports/.
+    out = Path(session.create_tmp()) if quick else Path("reports")
+    for script, small in QUICK.items():
+        name = script.removesuffix(".py").replace("_", "-")
+        session.run(
+            "python", f"benchmarks/{script}", *(small if quick else []), "--out", str(out / f"{name}.json")
+        )
+    session.run(
+        "python",
+        "benchmarks/bench_profile.py",
+        "--dtype",
+        "float64",
+        *(QUICK["bench_profile.py"] if quick else []),
+        "--out",
+        str(out / "bench-profile-float64.json"),
+    )

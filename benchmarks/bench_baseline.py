@@ -1,0 +1,108 @@
+"""jaxquad against a plain Python/numpy closed loop with an established QP solver (issue 5).
+
+The baseline (``benchmarks/baseline_numpy.py``) is the same DO-AFMPC closed loop, one plant at a
+time, with OSQP (set up once, ``update`` + warm start per sample) and, for comparison, DAQP
+(``Model`` set up once, ``update`` per sample); ``tests/test_baseline.py`` checks that it computes
+the same trajectory as ``jaxquad.simulate``. Its time per step includes the solver setup of each
+loop (once per loop, as a user pays it), amortised over the loop's steps.
+
+In the same run: jaxquad's unbatched jitted loop and its vmapped batch (float32 and float64, one
+device and sharded over all), compile time excluded. The ratios ``baseline us/step / jaxquad
+us/step`` go to reports/bench-baseline.json, against each solver and against the faster one.
+
+    python benchmarks/bench_baseline.py [--steps 150] [--repeats 5] [--batch 10000] [--devices 1 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_closed_loop as cl  # noqa: E402  (sets up JAX: x64 available, one CPU device per core)
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from baseline_numpy import run_baseline  # noqa: E402
+
+from jaxquad.storage import write_atomic  # noqa: E402
+
+
+def bench_baseline(solver: str, steps: int, repeats: int, controller: str = "do-afmpc") -> dict:
+    ctrl, scen, pl = cl.closed_loop_inputs(controller, np.float64, None, steps)
+    run_baseline(ctrl, scen, pl, solver=solver)  # warm-up: imports, first allocations
+    times, iters = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        traj = run_baseline(ctrl, scen, pl, solver=solver)
+        times.append(time.perf_counter() - t0)
+        iters = traj.qp_iterations
+    median = statistics.median(times)
+    return {
+        "solver": solver,
+        "controller": controller,
+        "dtype": "float64",
+        "steps": steps,
+        "median_run_s": median,
+        "runs_s": times,
+        "us_per_step": median / steps * 1e6,
+        "qp_iterations_mean": float(np.mean(iters)),
+        "qp_iterations_max": int(np.max(iters)),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--batch", type=int, default=10_000)
+    ap.add_argument("--devices", type=int, nargs="+", default=sorted({1, jax.local_device_count()}))
+    ap.add_argument("--solvers", nargs="+", default=["osqp", "daqp"])
+    ap.add_argument("--out", type=Path, default=Path("reports/bench-baseline.json"))
+    args = ap.parse_args()
+
+    baselines = []
+    for solver in args.solvers:
+        b = bench_baseline(solver, args.steps, args.repeats)
+        baselines.append(b)
+        print(
+            f"baseline numpy + {solver:<5} float64 1 loop   {b['us_per_step']:10.1f} us/step   "
+            f"QP iterations mean {b['qp_iterations_mean']:.1f}, max {b['qp_iterations_max']}",
+            flush=True,
+        )
+    best = min(baselines, key=lambda b: b["us_per_step"])
+    cases = []
+    for dtype in (np.float32, np.float64):
+        cases.append(cl.bench_case("do-afmpc", dtype, None, args.steps, args.repeats))
+        for devices in args.devices:
+            if args.batch % devices == 0:
+                cases.append(
+                    cl.bench_case("do-afmpc", dtype, args.batch, args.steps, args.repeats, devices=devices)
+                )
+    for c in cases:
+        c["speedup"] = {b["solver"]: b["us_per_step"] / c["us_per_step"] for b in baselines}
+        c["speedup_vs_fastest_baseline"] = best["us_per_step"] / c["us_per_step"]
+        kind = "1 loop, unbatched" if not c["batched"] else f"vmap x{c['batch']}, {c['devices']} dev"
+        ratios = "  ".join(f"x{v:9.1f} vs {k}" for k, v in c["speedup"].items())
+        print(
+            f"jaxquad do-afmpc {c['dtype']:<8} {kind:<22} {c['us_per_step']:9.3f} us/step   {ratios}",
+            flush=True,
+        )
+    record = {
+        **cl.machine_record(),
+        "repeats": args.repeats,
+        "baselines": baselines,
+        "fastest_baseline": best["solver"],
+        "jaxquad_cases": cases,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(args.out, json.dumps(record, indent=2).encode())
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
