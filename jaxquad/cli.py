@@ -230,6 +230,150 @@ def report_command(
     _write_report(run_dir)
 
 
+class Objective(StrEnum):
+    mean = "mean"
+    p95 = "p95"
+    cvar = "cvar"
+
+
+@app.command()
+def tune(
+    study: Annotated[Path, typer.Argument(help="Study file (TOML): its plants, scenario, controllers.")],
+    params: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--params",
+            help="Parameters to tune (repeat the option): MPC family q, w, observer_lambda, sigma_deg "
+            "(default q and w); pid kp, ki, kd (default all three).",
+        ),
+    ] = None,
+    objective: Annotated[
+        Objective,
+        typer.Option(help="Risk of the per-sample cost J = sum of squared per-axis RMSE over the batch."),
+    ] = Objective.mean,
+    controller: Annotated[
+        str | None, typer.Option(help="The study's controller to tune. Default: do-afmpc, else the first.")
+    ] = None,
+    train_samples: Annotated[int, typer.Option(help="Plants in the training batch.")] = 64,
+    test_samples: Annotated[int, typer.Option(help="Plants in the held-out batch.")] = 256,
+    steps: Annotated[int, typer.Option(help="Optimiser (Adam) steps.")] = 40,
+    learning_rate: Annotated[float, typer.Option(help="Adam step, in log (or atanh) coordinates.")] = 0.05,
+    clip: Annotated[float, typer.Option(help="Global-norm gradient clipping threshold.")] = 1.0,
+    gradient_window: Annotated[
+        int, typer.Option(help="Truncated backpropagation window, samples (see README, Gradients).")
+    ] = 10,
+    seed: Annotated[int | None, typer.Option(help="Training design seed. Default: the study's.")] = None,
+    test_seed: Annotated[int | None, typer.Option(help="Held-out design seed. Default: seed + 1.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Output folder. Default: runs/<study>/tuning.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Tune controller gains by gradient descent through the closed loop, judged on held-out plants.
+
+    Adam on a training batch of the study's sampled plants; the gradient of the objective comes from
+    jax.grad through the vmapped closed loop (the QP differentiated implicitly). Writes OUT/tuned.toml
+    (the tuned controller as a study table), OUT/tuned-study.toml (the study plus that controller),
+    OUT/curve.csv and learning-curve.png, OUT/heldout/ (a sweep of the original and the tuned
+    controller on new plants, with its report) and OUT/summary.json. Bad options exit with code 2.
+    """
+    from jaxquad.study import StudyError
+    from jaxquad.sweep import use_cpu_devices
+    from jaxquad.tune import run_tune
+
+    use_cpu_devices()
+    try:
+        result = run_tune(
+            study,
+            controller=controller,
+            params=params,
+            objective=Objective(objective).value,
+            train_samples=train_samples,
+            test_samples=test_samples,
+            steps=steps,
+            learning_rate=learning_rate,
+            clip=clip,
+            gradient_window=gradient_window,
+            seed=seed,
+            test_seed=test_seed,
+            out=out,
+            progress=progress,
+        )
+    except StudyError as e:
+        typer.echo(f"Error: {e}", err=True)
+        raise typer.Exit(2) from None
+    before, after = result.heldout_objective_before, result.heldout_objective_after
+    typer.echo(f"tuned {result.controller} -> {result.tuned_name}")
+    for p in result.before:
+        typer.echo(f"  {p}: {_fmt(result.before[p])} -> {_fmt(result.after[p])}")
+    change = (after / before - 1) * 100 if before else float("nan")
+    typer.echo(f"held-out {objective.value} J: {before:.6g} -> {after:.6g} rad^2 ({change:+.1f}%)")
+    typer.echo(f"output: {result.out}")
+    _write_report(result.out / "heldout", after_sweep=True)
+
+
+@app.command("worst-case")
+def worst_case(
+    study: Annotated[Path, typer.Argument(help="Study file (TOML): its uncertain parameters are the box.")],
+    controller: Annotated[
+        str | None, typer.Option(help="The study's controller. Default: do-afmpc, else the first.")
+    ] = None,
+    samples: Annotated[int | None, typer.Option(help="Monte Carlo samples. Default: the study's.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Design seed. Default: the study's.")] = None,
+    starts: Annotated[int, typer.Option(help="Searches, started from the worst samples.")] = 4,
+    steps: Annotated[int, typer.Option(help="Gradient-ascent steps per start.")] = 20,
+    learning_rate: Annotated[float, typer.Option(help="Adam step in unit-box coordinates.")] = 0.05,
+    gradient_window: Annotated[
+        int, typer.Option(help="Truncated backpropagation window, samples (see README, Gradients).")
+    ] = 10,
+    out: Annotated[Path | None, typer.Option(help="Output folder. Default: runs/<study>/worst-case.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Search the study's uncertainty box for the plant and disturbance that one controller handles worst.
+
+    A Monte Carlo over the study's design scores every sample by J (sum of squared per-axis RMSE); then
+    projected gradient ascent (Adam, clipped to the box) runs from the worst samples that stayed within
+    bounds, over the inertias, disturbance amplitude / frequency / phase and initial attitude the study
+    samples. Prints the worst sampled case against the worst found and the closed loops each needed;
+    writes OUT/cases.csv, curve.csv and summary.json. Bad options exit with code 2.
+    """
+    from jaxquad.study import StudyError
+    from jaxquad.sweep import use_cpu_devices
+    from jaxquad.worstcase import run_worst_case
+
+    use_cpu_devices()
+    try:
+        r = run_worst_case(
+            study,
+            controller=controller,
+            samples=samples,
+            seed=seed,
+            starts=starts,
+            steps=steps,
+            learning_rate=learning_rate,
+            gradient_window=gradient_window,
+            out=out,
+            progress=progress,
+        )
+    except StudyError as e:
+        typer.echo(f"Error: {e}", err=True)
+        raise typer.Exit(2) from None
+    sims = r.simulations
+    typer.echo(
+        f"{r.controller}: worst of {sims['monte_carlo']} sampled: J = {r.worst_sampled['cost']:.6g} rad^2"
+    )
+    typer.echo(
+        f"worst found by {sims['search_gradient']} gradient and {sims['search_forward']} forward "
+        f"evaluations: J = {r.worst_found['cost']:.6g} rad^2 at "
+        + ", ".join(f"{k} = {v:.6g}" for k, v in r.worst_found["params"].items())
+    )
+    typer.echo(f"output: {r.out}")
+
+
+def _fmt(v) -> str:
+    import numpy as np
+
+    return np.array2string(np.atleast_1d(np.asarray(v)), precision=4, separator=", ")
+
+
 def main() -> None:
     app()
 

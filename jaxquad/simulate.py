@@ -128,6 +128,7 @@ def simulate(
     plant: Plant,
     *,
     probe: Callable[[Any, Array, Array], Any] | None = None,
+    gradient_window: int | None = None,
 ) -> SimResult:
     """Run one closed loop; jit and vmap it from outside.
 
@@ -138,6 +139,13 @@ def simulate(
         probe: optional ``(controller_state, x, reference_preview) -> pytree``
             evaluated before each control step and returned stacked, e.g. the
             MPC's QP (``controller.qp_problem``) for offline checks. Static.
+        gradient_window: truncated backpropagation through time (static). Every
+            ``gradient_window`` samples the carried plant and controller states
+            pass no gradient back, so a derivative sees the parameters' effect
+            within each window only. None (default): the full derivative. The
+            forward values are unchanged either way. Long closed loops of these
+            saturated, switching controllers can have sensitivities that grow
+            by orders of magnitude per 10 s; see the README, "Gradients through the closed loop".
 
     Returns:
         SimResult with the trajectory and its metrics.
@@ -149,6 +157,11 @@ def simulate(
 
     def body(carry, k):
         x, ctrl_state, alive = carry
+        if gradient_window is not None:
+            cut = (k > 0) & (k % gradient_window == 0)
+            x, ctrl_state = jax.tree_util.tree_map(
+                lambda v: jnp.where(cut, jax.lax.stop_gradient(v), v), (x, ctrl_state)
+            )
         t = k * dt
         preview = scenario.reference((k + preview_offsets) * dt)
         measured = scenario.measure(x, k)

@@ -344,3 +344,34 @@ def traces(tr, worst: dict[str, tuple[int, bool]], controllers):
     ]
     fig.legend(handles=handles, loc="outside lower center", ncol=3)
     return fig
+
+
+@styled
+def learning_curve(curve, objective: str):
+    """Training objective and gradient norm per optimiser step of a tuning run."""
+    fig = new_figure(3.0)
+    a, b = fig.subplots(1, 2)
+    a.plot(curve["step"], curve["objective"], "-o", ms=3, color=PALETTE[0])
+    a.set_xlabel("optimiser step [-]")
+    a.set_ylabel(f"{objective} of J [rad^2]")
+    a.set_title("training objective")
+    b.semilogy(curve["step"], curve["grad_norm"], "-o", ms=3, color=PALETTE[1])
+    b.set_xlabel("optimiser step [-]")
+    b.set_ylabel("gradient norm, before clipping [-]")
+    b.set_title("gradient health")
+    return fig
+
+
+@styled
+def search_curves(curve):
+    """Cost J per ascent step of each worst-case search start (batched evaluation)."""
+    fig = new_figure(3.0)
+    ax = fig.subplots()
+    for i, (start, g) in enumerate(curve.groupby("start", sort=True)):
+        ax.plot(
+            g["step"], g["cost"], "-o", ms=3, color=PALETTE[i % len(PALETTE)], label=f"from sample {start}"
+        )
+    ax.set_xlabel("ascent step [-]")
+    ax.set_ylabel("cost J [rad^2]")
+    ax.legend(loc="best")
+    return fig

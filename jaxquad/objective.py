@@ -1,0 +1,60 @@
+"""Scalar closed-loop objectives for gradients: a per-sample tracking cost and its batch risk measures.
+
+Pure JAX, differentiable (``jax.grad``) wherever the closed loop is. Used by
+:mod:`jaxquad.tune` (minimised over controller parameters) and
+:mod:`jaxquad.worstcase` (maximised over uncertain parameters).
+
+Per-sample cost: ``J = sum over roll, pitch, yaw of RMSE^2`` (rad^2), the mean
+squared tracking error summed over the axes; smooth everywhere, unlike the
+RMSE norm at zero. A diverged run's metrics cover only its valid samples, so
+its J could be *small*; it is replaced by :data:`DIVERGED_COST`, a constant
+(no gradient) above the cost of any run that stays within its bounds while
+tracking references of up to 1 rad (errors below 1.5 + 1 rad on roll and
+pitch and pi on yaw: J < 2 * 2.5^2 + pi^2 = 22.4). Optimisers are thereby
+pushed away from divergence, never towards it, and the count of diverged
+samples is reported beside the value.
+
+Risk measures over a batch of J (``kind``):
+
+- ``mean``;
+- ``p95``: the 95% quantile, ``jnp.quantile`` with linear interpolation
+  (its gradient flows to the two order statistics it interpolates);
+- ``cvar``: conditional value at risk at 95%, the mean of the worst
+  ``ceil(0.05 n)`` costs (at least one), by a sort (gradient to those samples).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from jaxquad.metrics import Metrics
+
+OBJECTIVES = ("mean", "p95", "cvar")
+#: Tail level of the p95 and CVaR objectives.
+LEVEL = 0.95
+#: Cost of a diverged run (rad^2), above any run within its bounds (see the module docstring).
+DIVERGED_COST = 25.0
+
+
+def tracking_cost(metrics: Metrics) -> Array:
+    """Per-sample cost J (rad^2); :data:`DIVERGED_COST` for a diverged run."""
+    j = jnp.sum(metrics.rmse_rad**2, axis=-1)
+    penalty = jnp.asarray(DIVERGED_COST, j.dtype)
+    return jnp.where(metrics.diverged | ~jnp.isfinite(j), penalty, j)
+
+
+def risk(costs: Array, kind: str) -> Array:
+    """The batch objective of per-sample ``costs`` (n,); ``kind`` in :data:`OBJECTIVES` (static)."""
+    if kind == "mean":
+        return jnp.mean(costs)
+    if kind == "p95":
+        return jnp.quantile(costs, LEVEL)
+    if kind == "cvar":
+        # (1 - 0.95) * 40 is 2.0000000000000018 in floating point: round before the ceiling.
+        k = max(1, math.ceil(round((1 - LEVEL) * costs.shape[0], 9)))
+        return jnp.mean(jax.lax.top_k(costs, k)[0])
+    raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}; got {kind!r}")

@@ -1,0 +1,211 @@
+"""Gain tuning, worst-case search, their objectives and the truncated gradient.
+
+References: numpy for the risk measures; an independent re-simulation (the plain unbatched loop) for
+every cost the searches report; the study file parser for the tuned controller they write.
+"""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from jaxquad import tune as tn
+from jaxquad import worstcase as wc
+from jaxquad._pytree import replace
+from jaxquad.cli import app
+from jaxquad.controllers import make_controller
+from jaxquad.objective import DIVERGED_COST, risk, tracking_cost
+from jaxquad.scenario import paper_scenario
+from jaxquad.simulate import plant, simulate
+from jaxquad.study import StudyError, load_study
+from jaxquad.sweep import build_inputs
+
+PID_STUDY = """
+name = "tune-pid"
+precision = "float32"
+[sampler]
+method = "sobol"
+samples = 8
+seed = 3
+[scenario]
+reference = "tracking"
+steps = 40
+[controllers.pid]
+type = "pid"
+# 0.7 x the default pole-placement gains (README, PID): slower, with a larger tracking error.
+kp = [0.1827, 0.1827, 0.3465]
+ki = [0.137, 0.137, 0.26]
+kd = [0.1218, 0.1218, 0.231]
+[uncertain.inertia_x]
+dist = "uniform"
+low = 0.9
+high = 1.1
+relative = true
+[uncertain.inertia_z]
+dist = "uniform"
+low = 0.9
+high = 1.1
+relative = true
+"""
+
+DISTURBANCE_STUDY = """
+name = "wc-disturbance"
+precision = "float32"
+[sampler]
+method = "random"
+samples = 16
+seed = 5
+[scenario]
+reference = "hover"
+steps = 40
+[scenario.disturbance]
+amplitude = 0.05
+frequency_hz = 0.1
+[controllers.mpc]
+type = "mpc"
+[uncertain.disturbance_amplitude]
+dist = "uniform"
+low = 0.5
+high = 1.5
+relative = true
+[uncertain.x0_roll]
+dist = "normal"
+mean = 0.0
+std = 0.02
+"""
+
+
+def test_risk_measures_match_numpy_and_have_the_expected_gradients():
+    costs = np.random.default_rng(0).exponential(size=40)
+    assert float(risk(jnp.asarray(costs), "mean")) == pytest.approx(costs.mean(), rel=1e-6)
+    assert float(risk(jnp.asarray(costs), "p95")) == pytest.approx(np.quantile(costs, 0.95), rel=1e-6)
+    top = np.sort(costs)[-2:]  # ceil(0.05 * 40) = 2 worst
+    assert float(risk(jnp.asarray(costs), "cvar")) == pytest.approx(top.mean(), rel=1e-6)
+    grad = np.asarray(jax.grad(lambda c: risk(c, "cvar"))(jnp.asarray(costs)))
+    expected = np.where(np.isin(costs, top), 0.5, 0.0)
+    np.testing.assert_allclose(grad, expected)
+    with pytest.raises(ValueError, match="mean, p95, cvar"):
+        risk(jnp.asarray(costs), "median")
+
+
+def test_tracking_cost_penalises_divergence():
+    ctrl = make_controller("pid")
+    scen = paper_scenario("tracking", steps=20)
+    good = simulate(ctrl, scen, plant([0.029, 0.029, 0.055])).metrics
+    bad = simulate(ctrl, scen, plant([0.029, 1e-5, 0.055])).metrics  # absurd pitch inertia
+    assert bool(bad.diverged) and not bool(good.diverged)
+    assert float(tracking_cost(bad)) == DIVERGED_COST
+    assert float(tracking_cost(good)) == pytest.approx(float(jnp.sum(good.rmse_rad**2)))
+
+
+def test_gradient_window_keeps_values_and_is_exact_when_longer_than_the_run():
+    ctrl = make_controller("do-afmpc")
+    scen = paper_scenario("tracking", steps=20)
+    pl = plant([0.03, 0.028, 0.055])
+
+    def cost(q, window):
+        run = simulate(replace(ctrl, q=q), scen, pl, gradient_window=window)
+        return jnp.sum(run.metrics.rmse_rad**2)
+
+    full = jax.grad(lambda q: cost(q, None))(ctrl.q)
+    long = jax.grad(lambda q: cost(q, 20))(ctrl.q)
+    short_value, short = jax.value_and_grad(lambda q: cost(q, 5))(ctrl.q)
+    np.testing.assert_array_equal(full, long)
+    assert float(short_value) == pytest.approx(float(cost(ctrl.q, None)), rel=1e-12)  # other program
+    assert not np.allclose(short, full)  # truncation changes the derivative, not the value
+
+
+def write(tmp_path, text, name="study.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.slow
+def test_tuning_lowers_the_held_out_objective_without_recompiling(tmp_path):
+    path = write(tmp_path, PID_STUDY)
+    before = tn.TRACE_COUNT["n"]
+    r = tn.run_tune(path, train_samples=8, test_samples=16, steps=12, learning_rate=0.15,
+                    out=tmp_path / "t", progress=False)  # fmt: skip
+    assert tn.TRACE_COUNT["n"] - before == 1  # one trace of value_and_grad for all 13 evaluations
+    # Deliberately weak gains: the held-out objective (new plants, another seed) must fall clearly.
+    assert r.heldout_objective_after < 0.8 * r.heldout_objective_before
+    assert r.curve["objective"].iloc[-1] < r.curve["objective"].iloc[0]
+    assert all(np.all(v > 0) for v in r.after.values())
+    summary = json.loads((r.out / "summary.json").read_text())
+    assert summary["test_seed"] == summary["seed"] + 1 == 4
+    # The tuned study loads, and its tuned controller carries the tuned gains.
+    tuned = load_study(r.out / "tuned-study.toml")
+    assert tuned.controller_names == ("pid", "pid-tuned")
+    opts = tuned.controller("pid-tuned").option_dict
+    np.testing.assert_allclose(opts["kp"], r.after["kp"], rtol=1e-12)
+    # The held-out sweep is an ordinary run folder with both controllers on the same samples.
+    held = r.heldout
+    assert sorted(held.controller.unique()) == ["pid", "pid-tuned"] and len(held) == 32
+    assert (r.out / "learning-curve.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [
+        ({"params": ["q"]}, "--params: 'q' cannot be tuned on pid (pid); allowed: kp, ki, kd"),
+        ({"objective": "median"}, "--objective: must be one of mean, p95, cvar"),
+        ({"controller": "lqr"}, "--controller: 'lqr' is not in the study; allowed: pid"),
+        ({"seed": 2, "test_seed": 2}, "--test-seed: must differ from --seed"),
+        ({"learning_rate": -1.0}, "--learning-rate: must be a positive number"),
+        ({"train_samples": 1}, "--train-samples: must be >= 2"),
+    ],
+)
+def test_tune_rejects_bad_options_before_writing(tmp_path, kwargs, message):
+    path = write(tmp_path, PID_STUDY)
+    with pytest.raises(StudyError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        tn.run_tune(path, out=tmp_path / "t", progress=False, **kwargs)
+    assert not (tmp_path / "t").exists()
+
+
+def test_cli_tune_and_worst_case_exit_2_on_bad_options(tmp_path):
+    path = write(tmp_path, PID_STUDY)
+    runner = CliRunner()
+    res = runner.invoke(app, ["tune", str(path), "--params", "zeta", "--out", str(tmp_path / "t")])
+    assert res.exit_code == 2 and "allowed: kp, ki, kd" in res.output and not (tmp_path / "t").exists()
+    res = runner.invoke(app, ["worst-case", str(path), "--starts", "0", "--out", str(tmp_path / "w")])
+    assert res.exit_code == 2 and "--starts: must be >= 1" in res.output and not (tmp_path / "w").exists()
+
+
+def test_search_box_follows_the_distributions(tmp_path):
+    study = load_study(write(tmp_path, DISTURBANCE_STUDY))
+    box = wc.search_box(study)
+    assert box["disturbance_amplitude"] == pytest.approx((0.025, 0.075))
+    assert box["x0_roll"] == pytest.approx((-0.06, 0.06))  # normal: mean +- 3 std
+
+
+@pytest.mark.slow
+def test_worst_case_search_beats_its_starts(tmp_path):
+    path = write(tmp_path, DISTURBANCE_STUDY)
+    before = wc.TRACE_COUNT["n"]
+    r = wc.run_worst_case(path, starts=2, steps=10, learning_rate=0.1, out=tmp_path / "w", progress=False)
+    assert wc.TRACE_COUNT["n"] - before <= 2  # value_and_grad and the per-start cost, traced once each
+    cases = r.cases
+    # Never worse than where it started (both scored by the same unbatched loop) ...
+    assert np.all(cases["found_cost"] >= cases["start_cost"])
+    # ... and here clearly worse: at hover a larger disturbance amplitude is a larger error.
+    assert r.worst_found["cost"] >= 1.1 * cases["start_cost"].max()
+    box = wc.search_box(load_study(path))
+    for k, (lo, hi) in box.items():
+        assert np.all((cases[f"found_{k}"] >= lo - 1e-9) & (cases[f"found_{k}"] <= hi + 1e-9))
+    # The reported cost is what the sweep's own input builder and the plain loop give at the
+    # reported parameters (an independent construction of the same closed loop).
+    study = load_study(path)
+    design = {k: np.array([v]) for k, v in r.worst_found["params"].items()}
+    one = jax.tree_util.tree_map(lambda v: v[0], build_inputs(study, "mpc", design, np.array([0])))
+    again = float(jax.jit(lambda *a: tracking_cost(simulate(*a).metrics))(*one))
+    assert again == pytest.approx(r.worst_found["cost"], rel=1e-5)
+    assert r.simulations == {
+        "monte_carlo": 16,
+        "search_forward": 22,
+        "search_gradient": 20,
+        "verification": 4,
+    }
