@@ -18,10 +18,11 @@ from jaxquad._pytree import replace
 from jaxquad.cli import app
 from jaxquad.controllers import make_controller
 from jaxquad.objective import DIVERGED_COST, risk, tracking_cost
+from jaxquad.report import build_report
 from jaxquad.scenario import paper_scenario
 from jaxquad.simulate import plant, simulate
 from jaxquad.study import StudyError, load_study
-from jaxquad.sweep import build_inputs
+from jaxquad.sweep import build_inputs, run_sweep
 
 PID_STUDY = """
 name = "tune-pid"
@@ -127,9 +128,10 @@ def write(tmp_path, text, name="study.toml"):
 @pytest.mark.slow
 def test_tuning_lowers_the_held_out_objective_without_recompiling(tmp_path):
     path = write(tmp_path, PID_STUDY)
+    run_sweep(path, out=tmp_path / "run", progress=False)  # tuning kept in a run folder: reported
     before = tn.TRACE_COUNT["n"]
     r = tn.run_tune(path, train_samples=8, test_samples=16, steps=12, learning_rate=0.15,
-                    out=tmp_path / "t", progress=False)  # fmt: skip
+                    out=tmp_path / "run" / "tuning", progress=False)  # fmt: skip
     assert tn.TRACE_COUNT["n"] - before == 1  # one trace of value_and_grad for all 13 evaluations
     # Deliberately weak gains: the held-out objective (new plants, another seed) must fall clearly.
     assert r.heldout_objective_after < 0.8 * r.heldout_objective_before
@@ -146,6 +148,10 @@ def test_tuning_lowers_the_held_out_objective_without_recompiling(tmp_path):
     held = r.heldout
     assert sorted(held.controller.unique()) == ["pid", "pid-tuned"] and len(held) == 32
     assert (r.out / "learning-curve.png").stat().st_size > 10_000
+    paths = build_report(tmp_path / "run")
+    html = paths["html"].read_text()
+    assert "Gain tuning of pid" in html and "held-out batch" in html
+    assert paths["figure:tuning-learning-curve"].stat().st_size > 10_000
 
 
 @pytest.mark.parametrize(
@@ -185,8 +191,10 @@ def test_search_box_follows_the_distributions(tmp_path):
 @pytest.mark.slow
 def test_worst_case_search_beats_its_starts(tmp_path):
     path = write(tmp_path, DISTURBANCE_STUDY)
+    run_sweep(path, out=tmp_path / "run", progress=False)
     before = wc.TRACE_COUNT["n"]
-    r = wc.run_worst_case(path, starts=2, steps=10, learning_rate=0.1, out=tmp_path / "w", progress=False)
+    out = tmp_path / "run" / "worst-case"
+    r = wc.run_worst_case(path, starts=2, steps=10, learning_rate=0.1, out=out, progress=False)
     assert wc.TRACE_COUNT["n"] - before <= 2  # value_and_grad and the per-start cost, traced once each
     cases = r.cases
     # Never worse than where it started (both scored by the same unbatched loop) ...
