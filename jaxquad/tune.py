@@ -289,7 +289,9 @@ def _tune(
         + f"\n# Added by `jaxquad tune` ({time.strftime('%Y-%m-%d')}).\n{fragment}".encode(),
     )
     write_csv_atomic(curve, out / "curve.csv")
-    _learning_curve_figure(curve, objective, out / "learning-curve.png")
+    from jaxquad.report import figures
+
+    write_atomic(out / "learning-curve.png", figures.png_bytes(figures.learning_curve(curve, objective)))
 
     # Held-out batch: a sweep of the original and the tuned controller on new plants (another seed).
     heldout = run_sweep(
@@ -378,28 +380,6 @@ def _controller_table(study: Study, controller: str, name: str, tuned: dict) -> 
         lines.append(f"model = {_toml_value(spec.model)}")
     lines += [f"{k} = {_toml_value(v)}" for k, v in sorted(options.items())]
     return "\n".join(lines) + "\n"
-
-
-def _learning_curve_figure(curve: pd.DataFrame, objective: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from jaxquad.plots import PALETTE, save_figure_atomically
-
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
-    a.plot(curve["step"], curve["objective"], color=PALETTE[0], marker="o", ms=3)
-    a.set_xlabel("optimiser step")
-    a.set_ylabel(f"training objective ({objective} of J) [rad$^2$]")
-    a.grid(alpha=0.3)
-    b.semilogy(curve["step"], curve["grad_norm"], color=PALETTE[1], marker="o", ms=3)
-    b.set_xlabel("optimiser step")
-    b.set_ylabel("gradient norm (before clipping)")
-    b.grid(alpha=0.3, which="both")
-    fig.suptitle("Gain tuning: learning curve")
-    save_figure_atomically(fig, path)
-    plt.close(fig)
 
 
 class _bar:

@@ -1,11 +1,13 @@
 """Gradients of closed-loop metrics through the whole loop (QP by implicit differentiation) against
 central finite differences in float64.
 
-Reference: the jitted forward loop re-run on perturbed parameters, at two step sizes. The points are
-smooth ones (the difference quotients at h and h/10 agree to 1e-6 relative, so no active-set switch,
-horizon change or saturation edge lies within h). Tolerance 1e-5 relative (+1e-9 absolute): the QP
-solves to 1e-12 on a frozen active set and a 30-step loop amplifies that by ~1e2, so the quotient's
-error is ~1e-7; a missing chain-rule term gives O(1) errors.
+Reference: the jitted forward loop re-run on perturbed parameters, at two step sizes, at several
+points (two plants, the tracking and the hover-disturbance scenario). The points are smooth ones: the
+quotients at h and h/10 agree to 1e-5 relative, so no active-set switch, horizon change or saturation
+edge lies within h (these loops are rough at small scales, README "Gradients through the closed
+loop": a jump gives O(1) disagreement). Steps are 1e-5 of max(|value|, 0.1), relative for the small
+inertias; the quotient's noise then comes from the QP's 1e-6 tolerance on non-polished solves and stays
+below 1e-6 relative. Tolerance 1e-5 relative (+1e-9 absolute); a missing chain-rule term gives O(1).
 """
 
 import dataclasses
@@ -72,12 +74,20 @@ def central_difference(forward, args, slot, path, value, i, h):
     return (out[0] - out[1]) / (2 * h)
 
 
-@pytest.mark.parametrize("controller", sorted(CASES))
-def test_closed_loop_gradients_match_central_differences(controller):
+@pytest.mark.parametrize(
+    "controller,scenario,inertia_scale,amplitude",
+    [
+        ("do-afmpc", "tracking", [1.05, 1.05, 1.05], 0.05),
+        ("do-afmpc", "hover-disturbance", [0.93, 1.02, 0.96], 0.08),
+        ("pid", "tracking", [1.05, 1.05, 1.05], 0.05),
+        ("pid", "hover-disturbance", [0.93, 1.02, 0.96], 0.08),
+    ],
+)
+def test_closed_loop_gradients_match_central_differences(controller, scenario, inertia_scale, amplitude):
     dtype = jnp.float64
     ctrl = make_controller(controller, dtype=dtype)
-    scen = paper_scenario("tracking", disturbance_amplitude=0.05, steps=STEPS, dtype=dtype)
-    pl = plant(np.array([0.029, 0.029, 0.055]) * 1.05, dtype=dtype)
+    scen = paper_scenario(scenario, disturbance_amplitude=amplitude, steps=STEPS, dtype=dtype)
+    pl = plant(np.array([0.029, 0.029, 0.055]) * np.array(inertia_scale), dtype=dtype)
     args = [ctrl, pl, scen]
     grads = jax.jit(jax.grad(tracking_cost, argnums=(0, 1, 2), allow_int=True))(*args)
     forward = jax.jit(tracking_cost)
@@ -87,8 +97,8 @@ def test_closed_loop_gradients_match_central_differences(controller):
         value = np.asarray(get_leaf(args[slot], path), np.float64)
         grad = np.asarray(get_leaf(grads[slot], path)).ravel()
         for i in range(value.size):
-            h = 1e-5 * max(1.0, abs(value.flat[i]))
+            h = 1e-5 * max(abs(value.flat[i]), 0.1)  # inertias are ~0.03: a step relative to them
             fd = central_difference(forward, args, slot, path, value, i, h)
             fd_fine = central_difference(forward, args, slot, path, value, i, h / 10)
-            assert abs(fd - fd_fine) <= 1e-6 * abs(fd) + 1e-10, (spec, i, "not a smooth point")
+            assert abs(fd - fd_fine) <= 1e-5 * abs(fd) + 1e-10, (spec, i, "not a smooth point")
             assert abs(grad[i] - fd) <= 1e-5 * abs(fd) + 1e-9, (spec, i, grad[i], fd)

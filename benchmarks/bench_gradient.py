@@ -1,0 +1,100 @@
+"""Cost of a gradient through the closed loop relative to the forward evaluation (issue 6).
+
+A batch of ``--batch`` DO-AFMPC closed loops (default 256, 150 samples each, the paper-inertia plants,
+float32): the objective is the mean over the batch of J = sum of squared per-axis RMSE, and its
+gradient with respect to Q, W and Lambda comes from ``jax.value_and_grad`` (the QP by implicit
+differentiation), with the default truncation window of ``jaxquad tune`` and without truncation.
+Medians of ``--repeats`` runs after a warm-up; compile times on their own.
+
+    python benchmarks/bench_gradient.py [--batch 256] [--repeats 5] [--devices 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import statistics
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _median_time(fn, args, repeats):
+    import jax
+
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--out", type=Path, default=ROOT / "reports" / "bench-gradient.json")
+    args = ap.parse_args()
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxquad._pytree import replace
+    from jaxquad.objective import risk, tracking_cost
+    from jaxquad.simulate import simulate
+    from jaxquad.storage import write_atomic
+    from jaxquad.study import load_study
+    from jaxquad.tune import DEFAULT_GRADIENT_WINDOW, _batch
+
+    study = load_study(ROOT / "studies" / "paper-inertia.toml")
+    ctrl, scen, plant = _batch(study, "do-afmpc", args.batch, study.sampler.seed)
+    theta = {"q": ctrl.q[0], "w": ctrl.w[0], "observer_lambda": ctrl.observer_lambda[0]}
+
+    def objective(theta, window):
+        n = args.batch
+        c = replace(ctrl, **{k: jnp.broadcast_to(v, (n, *v.shape)) for k, v in theta.items()})
+        run = functools.partial(simulate, gradient_window=window)
+        return risk(tracking_cost(jax.vmap(run)(c, scen, plant).metrics), "mean")
+
+    cases = {
+        "forward": jax.jit(functools.partial(objective, window=None)),
+        f"value_and_grad, window {DEFAULT_GRADIENT_WINDOW}": jax.jit(
+            jax.value_and_grad(functools.partial(objective, window=DEFAULT_GRADIENT_WINDOW))
+        ),
+        "value_and_grad, full": jax.jit(jax.value_and_grad(functools.partial(objective, window=None))),
+    }
+    rows = []
+    for name, fn in cases.items():
+        t0 = time.perf_counter()
+        fn.lower(theta).compile()
+        compile_s = time.perf_counter() - t0
+        run_s = _median_time(fn, (theta,), args.repeats)
+        rows.append({"case": name, "compile_s": compile_s, "run_s": run_s})
+    forward = rows[0]["run_s"]
+    for r in rows:
+        r["ratio_to_forward"] = r["run_s"] / forward
+        print(
+            f"{r['case']:32s} compile {r['compile_s']:6.2f} s   run {r['run_s'] * 1e3:9.1f} ms   "
+            f"x{r['ratio_to_forward']:.2f} the forward evaluation",
+            flush=True,
+        )
+    record = {
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "batch": args.batch,
+        "steps": int(scen.steps),
+        "controller": "do-afmpc",
+        "precision": study.precision,
+        "repeats": args.repeats,
+        "results": rows,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(args.out, json.dumps(record, indent=2).encode())
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
