@@ -26,6 +26,7 @@ Host side: numpy and pandas live here and in storage/summary, never below.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import statistics
@@ -288,6 +289,20 @@ def run_chunk(
 # Executors.
 
 
+@contextlib.contextmanager
+def study_precision(study: Study):
+    """``jax_enable_x64`` as the study's precision asks, restored afterwards: running a study must not
+    change the caller's JAX configuration."""
+    import jax
+
+    before = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", study.precision == "float64")
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_x64", before)
+
+
 def _chunks(n: int, chunk_size: int) -> list[np.ndarray]:
     return [np.arange(s, min(s + chunk_size, n)) for s in range(0, n, chunk_size)]
 
@@ -361,28 +376,27 @@ def run_sweep(
 
     todo = [(c, i) for c in names for i in range(len(chunks)) if not run.done(c, i)]
     status = "interrupted"
-    x64_before = jax.config.jax_enable_x64  # restored below: a sweep must not change the caller's JAX
     try:
-        total = len(names) * n
-        done = total - sum(len(chunks[i]) for _, i in todo)
-        with _progress(progress, total=total, done=done, label=study.name) as bar:
-            for c, i in todo:
-                run.write_chunk(c, i, run_chunk(study, c, design, chunks[i], chunk_size, devices))
-                bar(len(chunks[i]))
-        results = run.read_chunks(names, len(chunks))
-        results = results.sort_values(["controller", "sample"], kind="stable").reset_index(drop=True)
-        write_parquet_atomic(results, out / "results.parquet")
-        write_csv_atomic(summarise(results), out / "summary.csv")
-        if study.timing.enabled:
-            write_csv_atomic(time_per_step(study), out / "timing.csv")
-        if save_traces:
-            kept = traces(study, design, results, save_traces, chunk_size)
-            write_parquet_atomic(kept, out / "traces.parquet")
-        status = "complete"
-        results.attrs["out"] = str(out)
-        return results
+        with study_precision(study):
+            total = len(names) * n
+            done = total - sum(len(chunks[i]) for _, i in todo)
+            with _progress(progress, total=total, done=done, label=study.name) as bar:
+                for c, i in todo:
+                    run.write_chunk(c, i, run_chunk(study, c, design, chunks[i], chunk_size, devices))
+                    bar(len(chunks[i]))
+            results = run.read_chunks(names, len(chunks))
+            results = results.sort_values(["controller", "sample"], kind="stable").reset_index(drop=True)
+            write_parquet_atomic(results, out / "results.parquet")
+            write_csv_atomic(summarise(results), out / "summary.csv")
+            if study.timing.enabled:
+                write_csv_atomic(time_per_step(study), out / "timing.csv")
+            if save_traces:
+                kept = traces(study, design, results, save_traces, chunk_size)
+                write_parquet_atomic(kept, out / "traces.parquet")
+            status = "complete"
+            results.attrs["out"] = str(out)
+            return results
     finally:
-        jax.config.update("jax_enable_x64", x64_before)
         run.finish(status)
 
 

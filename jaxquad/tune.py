@@ -209,17 +209,13 @@ def run_tune(
     if (out / "summary.json").exists():
         raise StudyError(f"--out: {out} already holds a tuning run; choose another folder or remove it")
 
-    import jax
+    from jaxquad.sweep import study_precision
 
-    x64_before = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", study.precision == "float64")
-    try:
+    with study_precision(study):
         return _tune(
             study, path, controller, tuned_name, params, objective, train_samples, test_samples, steps,
             learning_rate, clip, gradient_window, seed, test_seed, out, progress,
         )  # fmt: skip
-    finally:
-        jax.config.update("jax_enable_x64", x64_before)
 
 
 def _tune(

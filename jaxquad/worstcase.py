@@ -161,14 +161,10 @@ def run_worst_case(
     if (out / "summary.json").exists():
         raise StudyError(f"--out: {out} already holds a worst-case run; choose another folder or remove it")
 
-    import jax
+    from jaxquad.sweep import study_precision
 
-    x64_before = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", study.precision == "float64")
-    try:
+    with study_precision(study):
         return _search(study, controller, box, starts, steps, learning_rate, gradient_window, out, progress)
-    finally:
-        jax.config.update("jax_enable_x64", x64_before)
 
 
 def _costs(study: Study, controller: str, design: dict, indices: np.ndarray) -> np.ndarray:
