@@ -14,23 +14,15 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import statistics
+import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_closed_loop as cl  # noqa: E402  (sets up JAX, and its timer)
+
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _median_time(fn, args, repeats):
-    import jax
-
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def main() -> None:
@@ -72,7 +64,7 @@ def main() -> None:
         t0 = time.perf_counter()
         fn.lower(theta).compile()
         compile_s = time.perf_counter() - t0
-        run_s = _median_time(fn, (theta,), args.repeats)
+        run_s, _ = cl.time_runs(fn, (theta,), args.repeats)
         rows.append({"case": name, "compile_s": compile_s, "run_s": run_s})
     forward = rows[0]["run_s"]
     for r in rows:

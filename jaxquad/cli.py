@@ -46,6 +46,17 @@ def _bad(param: str, message: str) -> typer.BadParameter:
     return typer.BadParameter(message, param_hint=param)
 
 
+def _run_study(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``; a bad study or option (StudyError, naming the key) exits with code 2."""
+    from jaxquad.study import StudyError
+
+    try:
+        return fn(*args, **kwargs)
+    except StudyError as e:
+        typer.echo(f"Error: {e}", err=True)
+        raise typer.Exit(2) from None
+
+
 @app.command()
 def simulate(
     controller: Annotated[ControllerName, typer.Option(help="Controller under test.")] = "do-afmpc",
@@ -160,13 +171,13 @@ def sweep(
     OUT/manifest.json and the study file, then prints a summary table. Ctrl-C or kill loses no
     finished chunk: rerun with --resume. A bad study file exits with code 2 and writes nothing.
     """
-    from jaxquad.study import StudyError
     from jaxquad.summary import summarise, table
     from jaxquad.sweep import run_sweep, use_cpu_devices
 
     use_cpu_devices(devices)  # before JAX's first operation; asking for more than exist errors below
     try:
-        results = run_sweep(
+        results = _run_study(
+            run_sweep,
             study,
             samples=samples,
             seed=seed,
@@ -178,9 +189,6 @@ def sweep(
             devices=devices,
             progress=progress,
         )
-    except StudyError as e:
-        typer.echo(f"Error: {e}", err=True)
-        raise typer.Exit(2) from None
     except KeyboardInterrupt:
         typer.echo("Interrupted: finished chunks are kept; rerun with --resume to continue.", err=True)
         raise typer.Exit(130) from None
@@ -275,31 +283,27 @@ def tune(
     OUT/curve.csv and learning-curve.png, OUT/heldout/ (a sweep of the original and the tuned
     controller on new plants, with its report) and OUT/summary.json. Bad options exit with code 2.
     """
-    from jaxquad.study import StudyError
     from jaxquad.sweep import use_cpu_devices
     from jaxquad.tune import run_tune
 
     use_cpu_devices()
-    try:
-        result = run_tune(
-            study,
-            controller=controller,
-            params=params,
-            objective=Objective(objective).value,
-            train_samples=train_samples,
-            test_samples=test_samples,
-            steps=steps,
-            learning_rate=learning_rate,
-            clip=clip,
-            gradient_window=gradient_window,
-            seed=seed,
-            test_seed=test_seed,
-            out=out,
-            progress=progress,
-        )
-    except StudyError as e:
-        typer.echo(f"Error: {e}", err=True)
-        raise typer.Exit(2) from None
+    result = _run_study(
+        run_tune,
+        study,
+        controller=controller,
+        params=params,
+        objective=Objective(objective).value,
+        train_samples=train_samples,
+        test_samples=test_samples,
+        steps=steps,
+        learning_rate=learning_rate,
+        clip=clip,
+        gradient_window=gradient_window,
+        seed=seed,
+        test_seed=test_seed,
+        out=out,
+        progress=progress,
+    )
     before, after = result.heldout_objective_before, result.heldout_objective_after
     typer.echo(f"tuned {result.controller} -> {result.tuned_name}")
     for p in result.before:
@@ -335,27 +339,23 @@ def worst_case(
     samples. Prints the worst sampled case against the worst found and the closed loops each needed;
     writes OUT/cases.csv, curve.csv and summary.json. Bad options exit with code 2.
     """
-    from jaxquad.study import StudyError
     from jaxquad.sweep import use_cpu_devices
     from jaxquad.worstcase import run_worst_case
 
     use_cpu_devices()
-    try:
-        r = run_worst_case(
-            study,
-            controller=controller,
-            samples=samples,
-            seed=seed,
-            starts=starts,
-            steps=steps,
-            learning_rate=learning_rate,
-            gradient_window=gradient_window,
-            out=out,
-            progress=progress,
-        )
-    except StudyError as e:
-        typer.echo(f"Error: {e}", err=True)
-        raise typer.Exit(2) from None
+    r = _run_study(
+        run_worst_case,
+        study,
+        controller=controller,
+        samples=samples,
+        seed=seed,
+        starts=starts,
+        steps=steps,
+        learning_rate=learning_rate,
+        gradient_window=gradient_window,
+        out=out,
+        progress=progress,
+    )
     sims = r.simulations
     typer.echo(
         f"{r.controller}: worst of {sims['monte_carlo']} sampled: J = {r.worst_sampled['cost']:.6g} rad^2"
