@@ -2,9 +2,16 @@
 
 Each case runs in a fresh process (so peak RSS, from ``resource.getrusage``, is that case's own and
 compile time is included as a user sees it), at 1,000 and 10,000 samples, on 1 and on 2 CPU devices
-(one per core; a chunk's 64-lane blocks are sharded over them).
+(one per core; a chunk's 64-lane blocks are sharded over them), and optionally on a dask
+``LocalCluster`` of N single-threaded worker processes with one CPU device each (``--cluster N``:
+the overhead of ``--scheduler`` against the local sweep, same machine, same run).
+
+On a GPU machine (``pip install -e ".[gpu,bench]"``) the local cases run on the GPU(s), the
+devices JAX finds first; give wide blocks and large chunks, e.g.
+``--devices 1 --lanes 4096 --chunk-size 8192``. The JSON records the device kind.
 
     python benchmarks/bench_sweep.py [--samples 1000 10000] [--devices 1 2] [--chunk-size 256]
+        [--lanes 64] [--cluster 2 | --cluster]
 """
 
 from __future__ import annotations
@@ -23,15 +30,33 @@ from jaxquad.storage import write_atomic
 ROOT = Path(__file__).resolve().parent.parent
 CASE = """
 import json, resource, sys, time
+import jax
 from jaxquad.sweep import run_sweep, use_cpu_devices
-assert use_cpu_devices({devices}) == {devices}
+use_cpu_devices({devices})  # before JAX's first operation; CPU devices only, GPUs are as found
+assert jax.local_device_count() >= {devices}
 t0 = time.perf_counter()
 df = run_sweep({study!r}, samples={samples}, out={out!r}, chunk_size={chunk}, devices={devices},
-               controllers=["do-afmpc"], progress=False)
+               lanes={lanes}, controllers=["do-afmpc"], progress=False)
 wall = time.perf_counter() - t0
 self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 print(json.dumps({{"wall_s": wall, "rows": len(df), "diverged": int(df["diverged"].sum()),
-                   "peak_rss_mib": self_kb / 1024}}))
+                   "peak_rss_mib": self_kb / 1024, "device_kind": jax.devices()[0].device_kind}}))
+"""
+CLUSTER_CASE = """
+import json, time
+from distributed import LocalCluster
+from jaxquad.sweep import run_sweep
+if __name__ == "__main__":
+    # Started (and its workers' imports done) before the clock starts, as a running cluster would be.
+    with LocalCluster(n_workers={workers}, threads_per_worker=1, processes=True, dashboard_address=None,
+                      env={{"JAX_NUM_CPU_DEVICES": "1"}}) as cl:
+        cl.wait_for_workers({workers})
+        t0 = time.perf_counter()
+        df = run_sweep({study!r}, samples={samples}, out={out!r}, chunk_size={chunk}, lanes={lanes},
+                       scheduler=cl.scheduler_address, controllers=["do-afmpc"], progress=False)
+        wall = time.perf_counter() - t0
+    print(json.dumps({{"wall_s": wall, "rows": len(df), "diverged": int(df["diverged"].sum()),
+                       "device_kind": "cpu"}}))
 """
 
 
@@ -40,24 +65,43 @@ def main() -> None:
     ap.add_argument("--samples", type=int, nargs="+", default=[1000, 10000])
     ap.add_argument("--devices", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--chunk-size", type=int, default=256)
+    ap.add_argument("--lanes", type=int, default=64)
+    ap.add_argument(
+        "--cluster", type=int, nargs="*", default=[2], help="LocalCluster worker counts (none: skip)"
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "reports" / "bench-sweep.json")
     args = ap.parse_args()
     study = str(ROOT / "studies" / "paper-inertia.toml")
     results = []
+    cases = [("local", w) for w in args.devices] + [("cluster", w) for w in args.cluster]
     for n in args.samples:
-        for w in args.devices:
+        for kind, w in cases:
             with tempfile.TemporaryDirectory() as tmp:
-                code = CASE.format(
-                    study=study, samples=n, out=str(Path(tmp) / "run"), chunk=args.chunk_size, devices=w
+                fields = dict(
+                    study=study,
+                    samples=n,
+                    out=str(Path(tmp) / "run"),
+                    chunk=args.chunk_size,
+                    lanes=args.lanes,
                 )
-                out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+                # A file, not -c: a cluster's worker processes are spawned and re-import __main__.
+                script = Path(tmp) / "case.py"
+                if kind == "local":
+                    script.write_text(CASE.format(devices=w, **fields))
+                else:
+                    script.write_text(CLUSTER_CASE.format(workers=w, **fields))
+                out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True)
+                if out.returncode:
+                    sys.exit(f"{kind} case with {w} failed:\n{out.stderr[-3000:]}")
             r = json.loads(out.stdout.strip().splitlines()[-1])
-            r.update(samples=n, devices=w, chunk_size=args.chunk_size, samples_per_s=n / r["wall_s"])
+            r.update(samples=n, mode=kind, chunk_size=args.chunk_size, lanes=args.lanes)
+            r.update({"devices" if kind == "local" else "workers": w, "samples_per_s": n / r["wall_s"]})
             results.append(r)
+            what = f"{w} device(s)" if kind == "local" else f"cluster of {w} worker(s)"
+            rss = f"  peak RSS {r['peak_rss_mib']:.0f} MiB" if "peak_rss_mib" in r else ""
             print(
-                f"paper-inertia do-afmpc  {n:>6} samples  {w} device(s)  {r['wall_s']:7.1f} s  "
-                f"{r['samples_per_s']:7.1f} samples/s (compile included)  peak RSS "
-                f"{r['peak_rss_mib']:.0f} MiB",
+                f"paper-inertia do-afmpc  {n:>6} samples  {what}  {r['wall_s']:7.1f} s  "
+                f"{r['samples_per_s']:7.1f} samples/s (compile included)  {r['device_kind']}{rss}",
                 flush=True,
             )
     record = {"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "cpu_count": os.cpu_count(), "results": results}

@@ -159,6 +159,21 @@ def sweep(
             show_default=False,
         ),
     ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(
+            help="Run the chunks on a dask.distributed cluster, e.g. tcp://127.0.0.1:8786 (needs "
+            "jaxquad[cluster]). Chunks are stored here as they finish; results equal a local run.",
+            show_default=False,
+        ),
+    ] = None,
+    lanes: Annotated[
+        int,
+        typer.Option(
+            help="Samples per vmapped block: 64 suits CPUs, a GPU wants thousands (e.g. 4096). "
+            "Results depend on it in the last bits only.",
+        ),
+    ] = 64,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     report: Annotated[
         bool, typer.Option(help="Write OUT/report.html, report.pdf and figures/ at the end (jaxquad report).")
@@ -187,6 +202,8 @@ def sweep(
             controllers=controllers,
             save_traces=save_traces,
             devices=devices,
+            scheduler=scheduler,
+            lanes=lanes,
             progress=progress,
         )
     except KeyboardInterrupt:

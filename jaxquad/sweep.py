@@ -38,7 +38,7 @@ import pandas as pd
 
 from jaxquad.sampling import draw_design
 from jaxquad.storage import RunDir, study_bytes, write_csv_atomic, write_parquet_atomic
-from jaxquad.study import NOMINAL_INERTIA, Study, load_study
+from jaxquad.study import NOMINAL_INERTIA, Study, StudyError, load_study
 from jaxquad.summary import summarise
 
 AXES = ("roll", "pitch", "yaw")
@@ -67,8 +67,17 @@ def _noisy(study: Study) -> bool:
     return sampled or any(v > 0 for v in study.scenario.noise_std)
 
 
-def build_inputs(study: Study, controller: str, design: dict[str, np.ndarray], indices: np.ndarray):
-    """(controller, scenario, plant) pytrees with a leading batch axis, for samples ``indices``."""
+def build_inputs(
+    study: Study,
+    controller: str,
+    design: dict[str, np.ndarray],
+    indices: np.ndarray,
+    *,
+    keys_for: np.ndarray | None = None,
+):
+    """(controller, scenario, plant) pytrees with a leading batch axis, for rows ``indices`` of
+    ``design``. Sample i's noise key is ``fold_in(PRNGKey(seed), i)`` with i from ``keys_for``
+    (default ``indices``: the design is the whole study's)."""
     import jax
     import jax.numpy as jnp
 
@@ -108,7 +117,8 @@ def build_inputs(study: Study, controller: str, design: dict[str, np.ndarray], i
         phase=f(three(phase)),
     )
     base_key = jax.random.PRNGKey(study.sampler.seed)
-    keys = jax.vmap(lambda i: jax.random.fold_in(base_key, i))(jnp.asarray(indices, jnp.uint32))
+    numbers = indices if keys_for is None else keys_for
+    keys = jax.vmap(lambda i: jax.random.fold_in(base_key, i))(jnp.asarray(numbers, jnp.uint32))
     scenario = Scenario(
         reference=ref,
         disturbance=disturbance,
@@ -175,25 +185,27 @@ _JITTED: dict = {}
 #: identical whatever the chunk size (tests/test_sweep.py). Wider blocks run
 #: faster (measured: 64 lanes ~0.65x the throughput of one 256-wide vmap),
 #: but pad small sweeps more; changing LANES changes results in the last bits.
+#: The default suits CPUs; a GPU wants thousands of lanes per block (``--lanes``,
+#: recorded with the run's settings so a resumed sweep keeps it).
 LANES = 64
 
 
-def padded_size(chunk_size: int, devices: int = 1) -> int:
-    """The batch a chunk of ``chunk_size`` samples actually runs: whole LANES blocks, a multiple of
-    ``devices`` of them."""
-    return -(-chunk_size // (LANES * devices)) * LANES * devices
+def padded_size(chunk_size: int, devices: int = 1, lanes: int = LANES) -> int:
+    """The batch a chunk of ``chunk_size`` samples actually runs: whole blocks of ``lanes``, a
+    multiple of ``devices`` of them."""
+    return -(-chunk_size // (lanes * devices)) * lanes * devices
 
 
-def chunk_devices(chunk_size: int, devices: int) -> int:
+def chunk_devices(chunk_size: int, devices: int, lanes: int = LANES) -> int:
     """Devices a chunk is sharded over: no more than it has blocks, so small chunks are not padded."""
-    return max(1, min(devices, -(-chunk_size // LANES)))
+    return max(1, min(devices, -(-chunk_size // lanes)))
 
 
-def batch_function(with_trajectory: bool = False, devices: int = 1):
-    """jit(lax.map(vmap(simulate + certificate))) over blocks of LANES samples, sharded over the
+def batch_function(with_trajectory: bool = False, devices: int = 1, lanes: int = LANES):
+    """jit(lax.map(vmap(simulate + certificate))) over blocks of ``lanes`` samples, sharded over the
     first ``devices`` local devices; compiled once per controller pytree structure and chunk size.
-    Inputs have a leading axis, a multiple of LANES * devices."""
-    key = (with_trajectory, devices)
+    Inputs have a leading axis, a multiple of lanes * devices."""
+    key = (with_trajectory, devices, lanes)
     if key not in _JITTED:
         import jax
 
@@ -202,7 +214,7 @@ def batch_function(with_trajectory: bool = False, devices: int = 1):
             return _one(*args, with_trajectory=with_trajectory)
 
         def batched(*args):
-            blocks = jax.tree_util.tree_map(lambda v: v.reshape((-1, LANES, *v.shape[1:])), args)
+            blocks = jax.tree_util.tree_map(lambda v: v.reshape((-1, lanes, *v.shape[1:])), args)
             out = jax.lax.map(lambda b: jax.vmap(traced)(*b), blocks)
             return jax.tree_util.tree_map(lambda v: v.reshape((-1, *v.shape[2:])), out)
 
@@ -253,32 +265,40 @@ def _columns(metrics, cert) -> dict[str, np.ndarray]:
     return out
 
 
+def design_rows(design: dict[str, np.ndarray], indices: np.ndarray) -> dict[str, np.ndarray]:
+    """The rows ``indices`` of a design (what one chunk needs of it)."""
+    return {k: v[indices] for k, v in design.items()}
+
+
 def run_chunk(
     study: Study,
     controller: str,
-    design: dict[str, np.ndarray],
+    rows: dict[str, np.ndarray],
     indices: np.ndarray,
     chunk_size: int,
     devices: int = 1,
+    lanes: int = LANES,
 ) -> pd.DataFrame:
-    """Rows of one chunk: ``indices`` (at most chunk_size samples), padded to a whole number of
-    blocks per device, and run."""
+    """Rows of one chunk: samples ``indices`` (at most chunk_size) with their design ``rows``, padded
+    to a whole number of blocks per device, and run. A pure function of its arguments, here or on a
+    cluster worker (:mod:`jaxquad.cluster`)."""
     import jax
 
     jax.config.update("jax_enable_x64", study.precision == "float64")
     n = len(indices)
-    devices = chunk_devices(chunk_size, devices)
-    size = padded_size(chunk_size, devices)
-    padded = np.concatenate([indices, np.full(size - n, indices[-1])]).astype(np.int64)
-    args = build_inputs(study, controller, design, padded)
-    metrics, cert, _ = batch_function(devices=devices)(*args)
+    devices = chunk_devices(chunk_size, devices, lanes)
+    size = padded_size(chunk_size, devices, lanes)
+    # Padding repeats the last sample (its design row and its noise key), and is dropped below.
+    pad = np.concatenate([np.arange(n), np.full(size - n, n - 1)])
+    args = build_inputs(study, controller, rows, pad, keys_for=np.asarray(indices)[pad])
+    metrics, cert, _ = batch_function(devices=devices, lanes=lanes)(*args)
     cols = {k: v[:n] for k, v in _columns(metrics, cert).items()}
     df = pd.DataFrame(
         {
             "controller": controller,
             "controller_type": study.controller(controller).type,
-            "sample": indices.astype(np.int64),
-            **{k: v[indices] for k, v in design.items()},
+            "sample": np.asarray(indices, np.int64),
+            **rows,
             **cols,
         }
     )
@@ -318,6 +338,8 @@ def run_sweep(
     controllers: list[str] | None = None,
     save_traces: int = 0,
     devices: int | None = None,
+    scheduler: str | None = None,
+    lanes: int = LANES,
     progress: bool = True,
 ) -> pd.DataFrame:
     """Run a study; return its results (one row per (controller, sample)).
@@ -333,7 +355,12 @@ def run_sweep(
             diverged first) in ``traces.parquet``.
         devices: local JAX devices each chunk is sharded over (default all; results do not depend
             on it). On CPU there is one device unless :func:`use_cpu_devices` ran first, which the
-            CLI does.
+            CLI does. Not used with ``scheduler``: each worker shards over all of its own devices.
+        scheduler: address of a ``dask.distributed`` scheduler (``tcp://HOST:PORT``); the chunks run
+            as tasks on its workers and are stored here as they finish (:mod:`jaxquad.cluster`).
+            Results are those of a local run.
+        lanes: samples per vmapped block (default 64, right for CPUs; thousands on a GPU). Results
+            do not depend on the chunk size or device count, but do, in the last bits, on this.
         progress: show a rich progress bar.
 
     Raises:
@@ -348,9 +375,15 @@ def run_sweep(
 
     _check_int("--chunk-size", chunk_size, 1, 1_000_000)
     _check_int("--save-traces", save_traces, 0, study.sampler.samples)
+    _check_int("--lanes", lanes, 1, 65536)
     import jax
 
     available = jax.local_device_count()
+    if scheduler is not None and devices is not None:
+        raise StudyError(
+            "--devices: applies to a local sweep; with --scheduler each worker uses all of its own "
+            "devices (set JAX_NUM_CPU_DEVICES when starting a worker to choose)"
+        )
     devices = available if devices is None else _check_int("--devices", devices, 1, available)
     out = Path(out) if out is not None else Path("runs") / study.name
     design = draw_design(study)
@@ -365,24 +398,44 @@ def run_sweep(
         "chunk_size": chunk_size,
         "controllers": names,
         "precision": study.precision,
+        "lanes": lanes,
     }
     run = RunDir(out, settings)
-    run.open(study_bytes(study, path), resume=resume)
+    client = None
+    if scheduler is not None:
+        from jaxquad import cluster
+
+        client = cluster.connect(scheduler)  # before anything is written: a bad address exits 2
+    try:
+        run.open(study_bytes(study, path), resume=resume)
+    except BaseException:
+        if client is not None:
+            client.close()
+        raise
     run.manifest["settings_info"] = {
         "devices": devices,
         "device_kind": jax.local_devices()[0].device_kind,
         "study_name": study.name,
     }
+    if client is not None:
+        run.manifest["settings_info"].update(devices=None, cluster=cluster.describe(client))
 
     todo = [(c, i) for c in names for i in range(len(chunks)) if not run.done(c, i)]
+    if client is None:
+        finished = (
+            (c, i, run_chunk(study, c, design_rows(design, chunks[i]), chunks[i], chunk_size, devices, lanes))
+            for c, i in todo
+        )
+    else:
+        finished = cluster.run_chunks(client, study, design, chunks, todo, chunk_size, lanes)
     status = "interrupted"
     try:
         with study_precision(study):
             total = len(names) * n
             done = total - sum(len(chunks[i]) for _, i in todo)
             with _progress(progress, total=total, done=done, label=study.name) as bar:
-                for c, i in todo:
-                    run.write_chunk(c, i, run_chunk(study, c, design, chunks[i], chunk_size, devices))
+                for c, i, rows in finished:
+                    run.write_chunk(c, i, rows)
                     bar(len(chunks[i]))
             results = run.read_chunks(names, len(chunks))
             results = results.sort_values(["controller", "sample"], kind="stable").reset_index(drop=True)
@@ -391,13 +444,16 @@ def run_sweep(
             if study.timing.enabled:
                 write_csv_atomic(time_per_step(study), out / "timing.csv")
             if save_traces:
-                kept = traces(study, design, results, save_traces, chunk_size)
+                kept = traces(study, design, results, save_traces, chunk_size, lanes)
                 write_parquet_atomic(kept, out / "traces.parquet")
             status = "complete"
             results.attrs["out"] = str(out)
             return results
     finally:
         run.finish(status)
+        if client is not None:
+            finished.close()  # cancels what is still queued on the cluster
+            client.close()
 
 
 class _progress:
@@ -489,7 +545,9 @@ def time_per_step(study: Study) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def traces(study: Study, design, results: pd.DataFrame, count: int, chunk_size: int) -> pd.DataFrame:
+def traces(
+    study: Study, design, results: pd.DataFrame, count: int, chunk_size: int, lanes: int = LANES
+) -> pd.DataFrame:
     """Time series of the ``count`` worst samples per controller, rerun through a padded chunk."""
     import jax  # noqa: F401
 
@@ -498,9 +556,10 @@ def traces(study: Study, design, results: pd.DataFrame, count: int, chunk_size: 
         norm = np.sqrt(sum(g[f"rmse_{a}_rad"].to_numpy(float) ** 2 for a in AXES))
         order = np.lexsort((-np.nan_to_num(norm, nan=np.inf), ~g["diverged"].to_numpy(bool)))
         picked = np.sort(g["sample"].to_numpy()[order[:count]])
-        size = padded_size(max(chunk_size, len(picked)))
+        size = padded_size(max(chunk_size, len(picked)), 1, lanes)
         padded = np.concatenate([picked, np.full(size - len(picked), picked[-1])])
-        _, _, traj = batch_function(with_trajectory=True)(*build_inputs(study, c, design, padded))
+        fn = batch_function(with_trajectory=True, lanes=lanes)
+        _, _, traj = fn(*build_inputs(study, c, design, padded))
         for j, s in enumerate(picked):
             t = np.asarray(traj.t[j])
             x = np.asarray(traj.x[j])

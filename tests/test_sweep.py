@@ -293,3 +293,33 @@ def test_cli_runs_prints_a_summary_and_refuses_a_changed_study_on_resume(tmp_pat
     fresh = tmp_path / "devices"
     bad = runner.invoke(app, ["sweep", str(path), "--out", str(fresh), "--devices", "0", "--no-progress"])
     assert bad.exit_code == 2 and "--devices: must be >= 1" in bad.output and not fresh.exists()
+
+
+def test_block_width_is_a_setting_results_agree_to_rounding_and_resume_keeps_it(tmp_path):
+    path = write_study(tmp_path, samples=40)
+    narrow = sweep(path, tmp_path / "16", chunk_size=40, lanes=16)  # 3 blocks of 16 per controller
+    again = sweep(path, tmp_path / "16b", chunk_size=16, lanes=16)  # 3 chunks of one block
+    pd.testing.assert_frame_equal(narrow, again, check_exact=True)
+    wide = sweep(path, tmp_path / "64", chunk_size=40)
+    rmse = [f"rmse_{a}_rad" for a in sw.AXES]
+    rel = lambda c: np.abs(
+        narrow.loc[narrow.controller == c, rmse].to_numpy() / wide.loc[wide.controller == c, rmse].to_numpy()
+        - 1
+    )
+    # Another width rounds differently in float32 (a few ulps per operation). PID is a smooth map
+    # of its inputs: 25 steps stay within 1e-6. DO-AFMPC's horizon switches and QP active sets can
+    # turn an ulp into a different discrete choice (measured on 200 samples: median 3e-7, max 1%
+    # on one sample), so most samples agree to 1e-4 and the study's mean to 1e-3.
+    assert rel("pid").max() < 1e-6
+    assert np.median(rel("do-afmpc")) < 1e-4
+    np.testing.assert_allclose(
+        narrow.loc[narrow.controller == "do-afmpc", rmse].mean(),
+        wide.loc[wide.controller == "do-afmpc", rmse].mean(),
+        rtol=1e-3,
+    )
+    manifest = json.loads((tmp_path / "16" / "manifest.json").read_text())
+    assert manifest["settings"]["lanes"] == 16
+    with pytest.raises(sw.StudyError, match="lanes"):
+        sweep(path, tmp_path / "16", chunk_size=40, resume=True)  # resumed with the default 64
+    result = CliRunner().invoke(app, ["sweep", str(path), "--out", str(tmp_path / "x"), "--lanes", "0"])
+    assert result.exit_code == 2 and "--lanes" in result.output and not (tmp_path / "x").exists()

@@ -1,0 +1,131 @@
+"""``jaxquad sweep --scheduler``: a dask LocalCluster (two worker processes on loopback) against the
+local run, bit for bit; one compilation per controller per worker; a worker killed mid-sweep; a
+killed client resumed on the cluster; bad options exit 2 and write nothing."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pandas as pd
+import pytest
+from distributed import Client, LocalCluster
+from test_sweep import sweep, write_study
+from typer.testing import CliRunner
+
+from jaxquad import cluster as jq_cluster
+from jaxquad.cli import app
+
+pytestmark = pytest.mark.slow
+
+
+def local_cluster():
+    # Processes, not threads: each worker has its own JAX runtime and jit cache, as on a real cluster.
+    return LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+
+
+def trace_counts(client) -> list[int]:
+    return sorted(client.run(lambda: __import__("jaxquad.sweep").sweep.TRACE_COUNT["n"]).values())
+
+
+def test_a_local_cluster_gives_the_results_of_a_local_run_bit_for_bit(tmp_path):
+    path = write_study(tmp_path, samples=100)
+    with local_cluster() as cl, Client(cl) as client:
+        remote = sweep(path, tmp_path / "remote", chunk_size=32, devices=None, scheduler=cl.scheduler_address)
+        # Two controllers, four chunks each: every worker traced each controller it ran at most once.
+        counts = trace_counts(client)
+        assert sum(counts) >= 2 and max(counts) <= 2
+        workers = sorted(client.scheduler_info()["workers"])
+    local = sweep(path, tmp_path / "local", chunk_size=32)
+    pd.testing.assert_frame_equal(remote, local, check_exact=True)
+    on_disk = pd.read_parquet(tmp_path / "remote" / "results.parquet")
+    pd.testing.assert_frame_equal(on_disk, local, check_exact=True)
+    manifest = json.loads((tmp_path / "remote" / "manifest.json").read_text())
+    assert manifest["status"] == "complete"
+    assert manifest["settings_info"]["cluster"] == {"scheduler": cl.scheduler_address, "workers": workers}
+    assert sorted(p.name for p in (tmp_path / "remote" / "chunks").iterdir()) == sorted(
+        f"{c}-{i:06d}.parquet" for c in ("do-afmpc", "pid") for i in range(4)
+    )
+
+
+def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
+    path = write_study(tmp_path, samples=160)
+    out = tmp_path / "remote"
+    kw = {"chunk_size": 16, "controllers": ["do-afmpc"]}
+    with local_cluster() as cl, Client(cl) as client:
+        result, errors = {}, []
+
+        def run():
+            try:
+                result["df"] = sweep(path, out, devices=None, scheduler=cl.scheduler_address, **kw)
+            except BaseException as e:  # reported below
+                errors.append(e)
+
+        thread = threading.Thread(target=run)
+        thread.start()
+        # Once a chunk is stored, kill -9 a worker while it is computing another one.
+        deadline, victim = time.time() + 180, None
+        while time.time() < deadline and victim is None:
+            if list((out / "chunks").glob("*.parquet")) if (out / "chunks").exists() else []:
+                busy = [w for w, keys in client.processing().items() if keys]
+                if busy:
+                    victim = busy[0]
+            time.sleep(0.02)
+        assert victim is not None, "no worker was busy after the first chunk"
+        pid = client.run(os.getpid, workers=[victim])[victim]
+        os.kill(pid, signal.SIGKILL)
+        thread.join(300)
+        assert not thread.is_alive() and not errors, errors
+        # The scheduler saw the worker go with at least one chunk in progress, and ran it elsewhere.
+        removed = [e for _, e in client.get_events(victim) if e.get("action") == "remove-worker"]
+        assert removed and removed[0]["processing-tasks"]
+    local = sweep(path, tmp_path / "local", **kw)
+    pd.testing.assert_frame_equal(result["df"], local, check_exact=True)
+    assert len(list((out / "chunks").glob("*.parquet"))) == 10
+
+
+def test_a_killed_client_resumes_on_the_cluster(tmp_path):
+    path = write_study(tmp_path, samples=96)
+    out = tmp_path / "remote"
+    args = ["--chunk-size", "16", "--controllers", "do-afmpc", "--no-progress", "--no-report"]
+    with local_cluster() as cl:
+        cmd = [sys.executable, "-m", "jaxquad.cli", "sweep", str(path), "--out", str(out), *args]
+        proc = subprocess.Popen([*cmd, "--scheduler", cl.scheduler_address])
+        deadline = time.time() + 180
+        while time.time() < deadline and not list((out / "chunks").glob("*.parquet")):
+            time.sleep(0.02)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        kept = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("*.parquet")}
+        assert 1 <= len(kept) < 6 and not (out / "results.parquet").exists()
+        resumed = CliRunner().invoke(
+            app,
+            ["sweep", str(path), "--out", str(out), *args, "--resume", "--scheduler", cl.scheduler_address],
+        )
+        assert resumed.exit_code == 0, resumed.output
+    # Finished chunks were kept, not recomputed.
+    assert all((out / "chunks" / name).stat().st_mtime_ns == t for name, t in kept.items())
+    local = sweep(path, tmp_path / "local", chunk_size=16, controllers=["do-afmpc"])
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), local, check_exact=True)
+    assert len(json.loads((out / "manifest.json").read_text())["sessions"]) == 2
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--scheduler", "127.0.0.1:8786"], "PROTOCOL://HOST:PORT"),
+        (["--scheduler", "tcp://127.0.0.1:9"], "no dask scheduler answered"),
+        (["--scheduler", "tcp://127.0.0.1:9", "--devices", "1"], "--devices"),
+    ],
+)
+def test_bad_scheduler_options_exit_2_and_write_nothing(tmp_path, monkeypatch, options, message):
+    monkeypatch.setattr(jq_cluster, "CONNECT_TIMEOUT_S", 1)
+    path = write_study(tmp_path, samples=4)
+    out = tmp_path / "never"
+    result = CliRunner().invoke(app, ["sweep", str(path), "--out", str(out), "--no-progress", *options])
+    assert result.exit_code == 2, result.output
+    assert message in result.output and "--" in result.output
+    assert not out.exists()
