@@ -8,6 +8,9 @@ Measures:
 - compile time: lower and compile, separately, of the unbatched and of the batched closed loop of
   every controller (float32), excluded from the throughput figures.
 
+On a GPU machine (``pip install -e ".[gpu,bench]"``) the same command runs on the GPU, JAX's default
+backend; the JSON records the backend and device kind.
+
 Timings are medians of ``--repeats`` runs after one warm-up run; compare only figures from the
 same run on the same, otherwise idle machine.
 
@@ -146,6 +149,8 @@ def machine_record() -> dict:
         "machine": platform.machine(),
         "processor": platform.processor(),
         "cpu_count": os.cpu_count(),
+        "backend": jax.default_backend(),
+        "device_kind": jax.devices()[0].device_kind,
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
 

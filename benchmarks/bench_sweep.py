@@ -11,7 +11,7 @@ devices JAX finds first; give wide blocks and large chunks, e.g.
 ``--devices 1 --lanes 4096 --chunk-size 8192``. The JSON records the device kind.
 
     python benchmarks/bench_sweep.py [--samples 1000 10000] [--devices 1 2] [--chunk-size 256]
-        [--lanes 64] [--cluster 2 | --cluster]
+        [--lanes 64] [--cluster 2 | --cluster] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -60,12 +61,31 @@ if __name__ == "__main__":
 """
 
 
+def run_case(kind: str, w: int, study: str, n: int, args) -> dict:
+    """One case in a fresh process; its JSON line."""
+    with tempfile.TemporaryDirectory() as tmp:
+        fields = dict(
+            study=study, samples=n, out=str(Path(tmp) / "run"), chunk=args.chunk_size, lanes=args.lanes
+        )
+        # A file, not -c: a cluster's worker processes are spawned and re-import __main__.
+        script = Path(tmp) / "case.py"
+        if kind == "local":
+            script.write_text(CASE.format(devices=w, **fields))
+        else:
+            script.write_text(CLUSTER_CASE.format(workers=w, **fields))
+        out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True)
+        if out.returncode:
+            sys.exit(f"{kind} case with {w} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", type=int, nargs="+", default=[1000, 10000])
     ap.add_argument("--devices", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--chunk-size", type=int, default=256)
     ap.add_argument("--lanes", type=int, default=64)
+    ap.add_argument("--repeats", type=int, default=3, help="runs per case; the median run is kept")
     ap.add_argument(
         "--cluster", type=int, nargs="*", default=[2], help="LocalCluster worker counts (none: skip)"
     )
@@ -76,24 +96,9 @@ def main() -> None:
     cases = [("local", w) for w in args.devices] + [("cluster", w) for w in args.cluster]
     for n in args.samples:
         for kind, w in cases:
-            with tempfile.TemporaryDirectory() as tmp:
-                fields = dict(
-                    study=study,
-                    samples=n,
-                    out=str(Path(tmp) / "run"),
-                    chunk=args.chunk_size,
-                    lanes=args.lanes,
-                )
-                # A file, not -c: a cluster's worker processes are spawned and re-import __main__.
-                script = Path(tmp) / "case.py"
-                if kind == "local":
-                    script.write_text(CASE.format(devices=w, **fields))
-                else:
-                    script.write_text(CLUSTER_CASE.format(workers=w, **fields))
-                out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True)
-                if out.returncode:
-                    sys.exit(f"{kind} case with {w} failed:\n{out.stderr[-3000:]}")
-            r = json.loads(out.stdout.strip().splitlines()[-1])
+            runs = [run_case(kind, w, study, n, args) for _ in range(args.repeats)]
+            r = min(runs, key=lambda r: abs(r["wall_s"] - statistics.median(x["wall_s"] for x in runs)))
+            r["wall_s_runs"] = [x["wall_s"] for x in runs]
             r.update(samples=n, mode=kind, chunk_size=args.chunk_size, lanes=args.lanes)
             r.update({"devices" if kind == "local" else "workers": w, "samples_per_s": n / r["wall_s"]})
             results.append(r)
@@ -101,7 +106,8 @@ def main() -> None:
             rss = f"  peak RSS {r['peak_rss_mib']:.0f} MiB" if "peak_rss_mib" in r else ""
             print(
                 f"paper-inertia do-afmpc  {n:>6} samples  {what}  {r['wall_s']:7.1f} s  "
-                f"{r['samples_per_s']:7.1f} samples/s (compile included)  {r['device_kind']}{rss}",
+                f"{r['samples_per_s']:7.1f} samples/s (median of {args.repeats}, compile included)  "
+                f"{r['device_kind']}{rss}",
                 flush=True,
             )
     record = {"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "cpu_count": os.cpu_count(), "results": results}

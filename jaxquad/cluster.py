@@ -73,9 +73,20 @@ def _versions() -> dict[str, str]:
 
 def _check_workers(client) -> None:
     """Workers must run the same jaxquad and JAX as the client, or results would silently differ."""
-    client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
+    address = client.scheduler.address
+    try:
+        client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
+    except TimeoutError:
+        raise StudyError(
+            f"--scheduler: no worker joined the scheduler at {address!r} within {CONNECT_TIMEOUT_S} s; "
+            f"start one with: dask worker {address} --nthreads 1"
+        ) from None
     mine = _versions()
-    for worker, theirs in client.run(_versions).items():
+    try:
+        found = client.run(_versions)
+    except Exception as e:  # e.g. ModuleNotFoundError: jaxquad is not installed on a worker
+        raise StudyError(f"--scheduler: a worker of {address!r} cannot run jaxquad ({e!r})") from None
+    for worker, theirs in found.items():
         diff = {k: (mine[k], theirs.get(k)) for k in mine if theirs.get(k) != mine[k]}
         if diff:
             what = ", ".join(f"{k} {a} here, {b} there" for k, (a, b) in diff.items())
@@ -143,7 +154,13 @@ def run_chunks(
     try:
         for fut in as_completed(list(futures), loop=client.loop):
             c, i = futures.pop(fut)
-            df = fut.result()
+            try:
+                df = fut.result()
+            except Exception as e:  # raised in the task on every attempt, or too many workers lost
+                raise RuntimeError(
+                    f"chunk {i} of {c!r} failed on the cluster ({e!r}); the finished chunks are kept: "
+                    "fix the cause and rerun with --resume"
+                ) from e
             fut.release()  # the worker may drop the result as soon as it is stored here
             yield c, i, df
     finally:

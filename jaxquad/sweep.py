@@ -21,6 +21,10 @@ closed loop's small kernels on about one core, so the CLI asks for one CPU
 device per core (``jax_num_cpu_devices``, see :func:`use_cpu_devices`) and both
 cores of a 2-core machine stay busy.
 
+Cluster: with ``scheduler=`` the same chunks run as tasks on a dask.distributed
+cluster (:mod:`jaxquad.cluster`); this process still draws the design and
+writes every file, so storage, resume and results are those of a local run.
+
 Host side: numpy and pandas live here and in storage/summary, never below.
 """
 

@@ -129,3 +129,30 @@ def test_bad_scheduler_options_exit_2_and_write_nothing(tmp_path, monkeypatch, o
     assert result.exit_code == 2, result.output
     assert message in result.output and "--" in result.output
     assert not out.exists()
+
+
+def test_a_chunk_that_fails_on_every_attempt_stops_the_sweep_and_keeps_the_others(tmp_path, monkeypatch):
+    import jaxquad.sweep as sw
+
+    path = write_study(tmp_path, samples=64)
+    out = tmp_path / "remote"
+    real, attempts = sw.run_chunk, []
+
+    def flaky(study, controller, rows, indices, *args):
+        if indices[0] == 32:
+            attempts.append(1)
+            raise ValueError("broken worker library")
+        return real(study, controller, rows, indices, *args)
+
+    monkeypatch.setattr(sw, "run_chunk", flaky)
+    # Threads in this process, so the patched function is the one the workers call.
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cl:
+        with pytest.raises(RuntimeError, match="chunk 2 of 'pid' failed on the cluster.*--resume"):
+            sweep(path, out, chunk_size=16, devices=None, scheduler=cl.scheduler_address, controllers=["pid"])
+    assert len(attempts) == 1 + jq_cluster.RETRIES
+    assert json.loads((out / "manifest.json").read_text())["status"] == "interrupted"
+    assert not (out / "chunks" / "pid-000002.parquet").exists() and not (out / "results.parquet").exists()
+    monkeypatch.setattr(sw, "run_chunk", real)
+    resumed = sweep(path, out, chunk_size=16, resume=True, controllers=["pid"])  # locally, this time
+    local = sweep(path, tmp_path / "local", chunk_size=16, controllers=["pid"])
+    pd.testing.assert_frame_equal(resumed, local, check_exact=True)
