@@ -14,8 +14,8 @@ of the 9 operating points x_i of Table 2 (rates 0, yaw 0):
   Np_max}. A fixed-horizon controller has them all equal, so its frozen loop
   is certified exactly. For the adaptive horizon these are the loops it starts
   in and saturates at; intermediate horizons are not checked (each costs as
-  much again: the certificate already costs about 0.7x a 150-step closed
-  loop), and stable frozen loops would not prove the switched loop stable in
+  much again: the certificate already costs about 0.5x a 150-step closed
+  loop in float32), and stable frozen loops would not prove the switched loop stable in
   any case, so this is a diagnostic, not a proof.
 
 Reported per sample: ``spectral_radius`` = max rho(A_cl) over points and
@@ -57,12 +57,21 @@ class Certificate:
 # Batched LAPACK calls (solve, eig) under vmap deadlocked intermittently on
 # jaxlib 0.10.2's CPU runtime (see jaxquad/qp.py), so the certificate uses only
 # matrix products and the QP module's rolled Cholesky.
-_SQUARINGS = 40  # A^(2^40): the Gelfand estimate's bias is (cond * n)^(2^-40)
-_DOUBLINGS = 30  # sum of 2^30 terms of the Lyapunov series
+#
+# Squarings: the Gelfand estimate ||A^k||_F^(1/k), k = 2^j, is an upper bound on
+# rho(A) with relative bias at most (cond(V) sqrt(n))^(1/k) - 1 (V the
+# eigenvectors). j = 40 makes it ~1e-11 in float64; float32 cannot resolve
+# better than ~1e-7 anyway, and j = 24 (bias ~ 6e-8 ln(cond sqrt n); measured:
+# the same float32 certificates as j = 40 to 1e-7) with 20 doublings cuts a
+# float32 chunk's time by 15% (256 DO-AFMPC loops of paper-inertia: 1.44 -> 1.23 s).
+# Doublings: 2^j terms of the Lyapunov series; the tail is rho^(2^(j+1)),
+# negligible in float32 for rho < 1 - 1e-5 with j = 20 (rho ~ 0.3-0.5 here).
+_SQUARINGS = {"float64": 40, "float32": 24}
+_DOUBLINGS = {"float64": 30, "float32": 20}
 
 
 def spectral_radius(A: Array) -> Array:
-    """rho(A) = lim ||A^k||^(1/k) (Gelfand), with k = 2^_SQUARINGS by repeated squaring.
+    """rho(A) = lim ||A^k||^(1/k) (Gelfand), with k = 2^_SQUARINGS[dtype] by repeated squaring.
 
     The matrix is renormalised after each squaring, so nothing over- or
     underflows: with B_0 = A / c_0 and B_j = B_{j-1}^2 / c_j (c_j Frobenius
@@ -72,7 +81,7 @@ def spectral_radius(A: Array) -> Array:
     c0 = jnp.sqrt(jnp.sum(A * A))
     b = A / jnp.maximum(c0, tiny)
     log_rho = jnp.log(jnp.maximum(c0, tiny))
-    for j in range(1, _SQUARINGS + 1):
+    for j in range(1, _SQUARINGS[jnp.dtype(A.dtype).name] + 1):
         b = b @ b
         c = jnp.sqrt(jnp.sum(b * b))
         log_rho = log_rho + jnp.log(jnp.maximum(c, tiny)) / 2.0**j
@@ -109,7 +118,7 @@ def lyapunov(A: Array) -> Array:
     bound (inf in float32; callers also check rho < 1).
     """
     P = jnp.eye(A.shape[0], dtype=A.dtype)
-    for _ in range(_DOUBLINGS):
+    for _ in range(_DOUBLINGS[jnp.dtype(A.dtype).name]):
         P = P + A.T @ P @ A
         A = A @ A
     return P

@@ -66,6 +66,22 @@ def test_certificate_matches_numpy_and_scipy(make, scale):
         assert np.isnan(cert.observer_contraction)
 
 
+@pytest.mark.parametrize("make", [do_afmpc, linear_mpc])
+@pytest.mark.parametrize("scale", [1.1, 0.9])
+def test_float32_certificate_matches_the_float64_reference(make, scale):
+    # Sweeps default to float32, where the certificate uses fewer squarings and doublings (24, 20).
+    # Measured: float32 rounding of the model and gains moves rho and lambda_min(P) by up to 4e-5
+    # relative, with 24 squarings as with 40; 1e-4 leaves a factor 2.
+    inertia = NOMINAL * np.array([scale, 1.0, 1.0 / scale])
+    f32 = jax.numpy.float32
+    cert = jax.jit(mpc_certificate)(make(dtype=f32), jax.numpy.asarray(inertia, f32))
+    assert cert.spectral_radius.dtype == f32
+    rho, min_eig = _reference(make(), inertia)
+    np.testing.assert_allclose(cert.spectral_radius, rho, rtol=1e-4)
+    np.testing.assert_allclose(cert.lyapunov_min_eig, min_eig, rtol=1e-4)
+    assert bool(cert.lyapunov_ok) == (rho < 1)
+
+
 def test_an_unstable_local_loop_is_not_certified():
     # A plant 50x lighter than the model: the nominal gains overshoot wildly.
     cert = jax.jit(mpc_certificate)(do_afmpc(), jax.numpy.asarray(NOMINAL / 50))
