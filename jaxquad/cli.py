@@ -39,7 +39,13 @@ PLOT_FORMATS = ("png", "pdf", "svg")
 
 @app.callback()
 def _root() -> None:
-    """Run `jaxquad COMMAND --help` for each command's options."""
+    """Run `jaxquad COMMAND --help` for each command's options.
+
+    Compiled programs are kept in ~/.cache/jaxquad/xla (JAX_COMPILATION_CACHE_DIR to move it,
+    JAXQUAD_COMPILE_CACHE=0 to turn it off), so a second run skips compilation."""
+    from jaxquad.sweep import use_compilation_cache
+
+    use_compilation_cache()
 
 
 def _bad(param: str, message: str) -> typer.BadParameter:

@@ -252,6 +252,32 @@ def use_cpu_devices(n: int | None = None) -> int:
     return jax.local_device_count()
 
 
+def use_compilation_cache() -> Path | None:
+    """Keep compiled programs on disk (JAX's persistent compilation cache), so that running a study
+    again, or another with the same controllers and sizes, skips XLA compilation (about 6 s per MPC
+    controller's chunk function on CPU). Same program, same results: only compile time changes.
+
+    The folder is ``$JAX_COMPILATION_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/jaxquad/xla``
+    (default ``~/.cache/jaxquad/xla``); ``JAXQUAD_COMPILE_CACHE=0`` turns it off. JAX keys entries
+    by program, compile options, JAX version and device, so a stale entry is never used. Returns
+    the folder, or None when off or not writable (then everything compiles as usual).
+    """
+    import jax
+
+    if os.environ.get("JAXQUAD_COMPILE_CACHE", "1").strip().lower() in ("0", "off", "false", "no"):
+        return None
+    if jax.config.jax_compilation_cache_dir:  # JAX_COMPILATION_CACHE_DIR, or the caller's choice
+        return Path(jax.config.jax_compilation_cache_dir)
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    path = base / "jaxquad" / "xla"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    return path
+
+
 def _columns(metrics, cert) -> dict[str, np.ndarray]:
     import dataclasses
 

@@ -323,3 +323,44 @@ def test_block_width_is_a_setting_results_agree_to_rounding_and_resume_keeps_it(
         sweep(path, tmp_path / "16", chunk_size=40, resume=True)  # resumed with the default 64
     result = CliRunner().invoke(app, ["sweep", str(path), "--out", str(tmp_path / "x"), "--lanes", "0"])
     assert result.exit_code == 2 and "--lanes" in result.output and not (tmp_path / "x").exists()
+
+
+@pytest.mark.slow
+def test_a_second_run_takes_its_programs_from_the_compilation_cache(tmp_path):
+    path = write_study(tmp_path, samples=8)
+    code = textwrap.dedent("""
+        import sys, jax
+        hits = []
+        jax.monitoring.register_event_listener(
+            lambda name, **kw: hits.append(name) if name == "/jax/compilation_cache/cache_hits" else None
+        )
+        from jaxquad.cli import app
+        try:
+            app(sys.argv[1:], standalone_mode=False)
+        finally:
+            print("HITS", len(hits))
+    """)
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "JAXQUAD_COMPILE_CACHE": "1"}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    hits = []
+    for name in ("first", "second"):
+        args = [
+            "sweep",
+            str(path),
+            "--out",
+            str(tmp_path / name),
+            "--no-progress",
+            "--no-report",
+            "--devices",
+            "1",
+        ]
+        run = subprocess.run(
+            [sys.executable, "-c", code, *args], env=env, capture_output=True, text=True, timeout=600
+        )
+        assert run.returncode == 0, run.stderr
+        hits.append(int(run.stdout.rsplit("HITS", 1)[1]))
+    # JAX caches compilations over 1 s: DO-AFMPC's chunk function at least (PID's may be quicker).
+    assert hits[0] == 0 and hits[1] >= 1
+    assert any((tmp_path / "cache" / "jaxquad" / "xla").iterdir())
+    first, second = (pd.read_parquet(tmp_path / n / "results.parquet") for n in ("first", "second"))
+    pd.testing.assert_frame_equal(first, second, check_exact=True)
