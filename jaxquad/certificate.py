@@ -81,7 +81,7 @@ def spectral_radius(A: Array) -> Array:
     c0 = jnp.sqrt(jnp.sum(A * A))
     b = A / jnp.maximum(c0, tiny)
     log_rho = jnp.log(jnp.maximum(c0, tiny))
-    for j in range(1, _SQUARINGS[jnp.dtype(A.dtype).name] + 1):
+    for j in range(1, _SQUARINGS.get(jnp.dtype(A.dtype).name, 40) + 1):
         b = b @ b
         c = jnp.sqrt(jnp.sum(b * b))
         log_rho = log_rho + jnp.log(jnp.maximum(c, tiny)) / 2.0**j
@@ -118,7 +118,7 @@ def lyapunov(A: Array) -> Array:
     bound (inf in float32; callers also check rho < 1).
     """
     P = jnp.eye(A.shape[0], dtype=A.dtype)
-    for _ in range(_DOUBLINGS[jnp.dtype(A.dtype).name]):
+    for _ in range(_DOUBLINGS.get(jnp.dtype(A.dtype).name, 30)):
         P = P + A.T @ P @ A
         A = A @ A
     return P

@@ -141,8 +141,13 @@ def sweep(
     seed: Annotated[int | None, typer.Option(help="Override the study's sampler.seed.")] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder. Default: runs/<study name>.")] = None,
     chunk_size: Annotated[
-        int, typer.Option(help="Samples per compiled batch: bounds memory; results do not depend on it.")
-    ] = 256,
+        int | None,
+        typer.Option(
+            help="Samples per compiled batch: bounds memory; results do not depend on it. Padded to "
+            "whole blocks of --lanes. Default: 256, or --lanes if more.",
+            show_default=False,
+        ),
+    ] = None,
     resume: Annotated[
         bool,
         typer.Option(
@@ -176,8 +181,9 @@ def sweep(
     lanes: Annotated[
         int,
         typer.Option(
-            help="Samples per vmapped block: 64 suits CPUs, a GPU wants thousands (e.g. 4096). "
-            "Results depend on it in the last bits only.",
+            help="Samples per vmapped block: 64 suits CPUs, a GPU wants thousands (e.g. 4096, with "
+            "--chunk-size a multiple of it). Another width rounds differently: metrics move by ulps, "
+            "or more on samples where that flips a horizon switch or QP active set.",
         ),
     ] = 64,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
@@ -192,6 +198,7 @@ def sweep(
     OUT/manifest.json and the study file, then prints a summary table. Ctrl-C or kill loses no
     finished chunk: rerun with --resume. A bad study file exits with code 2 and writes nothing.
     """
+    from jaxquad.cluster import ClusterError
     from jaxquad.summary import summarise, table
     from jaxquad.sweep import run_sweep, use_cpu_devices
 
@@ -215,6 +222,9 @@ def sweep(
     except KeyboardInterrupt:
         typer.echo("Interrupted: finished chunks are kept; rerun with --resume to continue.", err=True)
         raise typer.Exit(130) from None
+    except ClusterError as e:
+        typer.echo(f"Error: {e}", err=True)
+        raise typer.Exit(1) from None
     typer.echo(table(summarise(results)))
     typer.echo(f"results: {results.attrs['out']}")
     if report:

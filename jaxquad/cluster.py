@@ -64,11 +64,31 @@ def connect(address: str):
     return client
 
 
+class ClusterError(RuntimeError):
+    """Chunks that failed on the cluster (the others are stored; ``--resume`` reruns the rest)."""
+
+
 def _versions() -> dict[str, str]:
     from jaxquad.storage import versions
 
     v = versions()
     return {k: v[k] for k in ("jaxquad", "jax", "jaxlib", "numpy")}
+
+
+def _hardware() -> str:
+    """What XLA compiles for: machine, CPU model and JAX device kind (results are bitwise those of
+    a local run when they match the client's)."""
+    import platform
+
+    import jax
+
+    model = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), model)
+    except OSError:
+        pass
+    return f"{platform.machine()} {model} ({jax.devices()[0].device_kind})"
 
 
 def _check_workers(client) -> None:
@@ -106,11 +126,14 @@ def describe(client) -> dict:
 
 def compute_chunk(
     study: Study, controller: str, rows: dict, indices: np.ndarray, chunk_size: int, lanes: int
-) -> pd.DataFrame:
-    """The task a worker runs: one chunk through :func:`jaxquad.sweep.run_chunk` on all its devices.
+) -> tuple[pd.DataFrame, dict, str]:
+    """The task a worker runs: one chunk through :func:`jaxquad.sweep.run_chunk` on all its devices;
+    returns the rows with the worker's versions and hardware, which the client checks and records.
 
-    A worker process asks XLA for one CPU device per core before its first JAX operation, as the
-    CLI does, unless ``JAX_NUM_CPU_DEVICES`` was set when the worker started.
+    A worker process asks XLA for one CPU device per core it may use before its first JAX
+    operation, as the CLI does, unless ``JAX_NUM_CPU_DEVICES`` was set when the worker started
+    (several workers on one host: give each its share). It uses the compilation cache as the CLI
+    does (:func:`jaxquad.sweep.use_compilation_cache`).
     """
     import jax
 
@@ -118,7 +141,9 @@ def compute_chunk(
 
     if "JAX_NUM_CPU_DEVICES" not in os.environ:
         sweep.use_cpu_devices()
-    return sweep.run_chunk(study, controller, rows, indices, chunk_size, jax.local_device_count(), lanes)
+    sweep.use_compilation_cache()
+    df = sweep.run_chunk(study, controller, rows, indices, chunk_size, jax.local_device_count(), lanes)
+    return df, _versions(), _hardware()
 
 
 def run_chunks(
@@ -129,9 +154,15 @@ def run_chunks(
     todo,
     chunk_size: int,
     lanes: int,
+    info: dict,
 ) -> Iterator[tuple[str, int, pd.DataFrame]]:
     """Submit every (controller, chunk index) of ``todo``; yield (controller, index, rows) as each
-    finishes, in completion order. Unfinished tasks are cancelled if the caller stops early."""
+    finishes, in completion order, recording the workers' hardware in ``info["hardware"]``.
+
+    A chunk whose task failed on every attempt does not stop the others: they are all stored, then
+    ClusterError lists the failed ones. A worker with other versions than the client's (one that
+    joined after the check in :func:`connect`) is a failure too: its rows are not stored. Unfinished
+    tasks are cancelled if the caller stops early."""
     from distributed import as_completed
 
     tag = uuid.uuid4().hex[:8]
@@ -151,18 +182,30 @@ def run_chunks(
             pure=False,
         )
         futures[fut] = (c, i)
+    mine, hardware, failed = _versions(), set(info.get("hardware", [])), []
     try:
         for fut in as_completed(list(futures), loop=client.loop):
             c, i = futures.pop(fut)
             try:
-                df = fut.result()
+                df, theirs, where = fut.result()
             except Exception as e:  # raised in the task on every attempt, or too many workers lost
-                raise RuntimeError(
-                    f"chunk {i} of {c!r} failed on the cluster ({e!r}); the finished chunks are kept: "
-                    "fix the cause and rerun with --resume"
-                ) from e
-            fut.release()  # the worker may drop the result as soon as it is stored here
+                failed.append(f"chunk {i} of {c!r} ({e!r})")
+                continue
+            finally:
+                fut.release()  # the worker may drop the result as soon as it is stored here
+            if theirs != mine:
+                failed.append(f"chunk {i} of {c!r} (computed with {theirs}, here {mine})")
+                continue
+            if where not in hardware:
+                hardware.add(where)
+                info["hardware"] = sorted(hardware)
             yield c, i, df
     finally:
         if futures:
             client.cancel(list(futures))
+    if failed:
+        raise ClusterError(
+            f"{len(failed)} chunk(s) failed on the cluster: {'; '.join(failed[:5])}"
+            f"{' ...' if len(failed) > 5 else ''}. The other chunks are stored: fix the cause and "
+            "rerun with --resume."
+        )

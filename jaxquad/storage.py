@@ -33,6 +33,8 @@ import pandas as pd
 from jaxquad.study import Study, StudyError
 
 MANIFEST = "manifest.json"
+#: Settings a run folder written before they existed implicitly had.
+LEGACY_SETTINGS = {"lanes": 64}
 CHUNKS = "chunks"
 
 
@@ -109,7 +111,10 @@ class RunDir:
                     "continue it, or choose another --out"
                 )
             old = json.loads(manifest_path.read_text())
-            diff = [k for k, v in self.settings.items() if old.get("settings", {}).get(k) != v]
+            # Settings added later have the value every earlier run used.
+            before = {**LEGACY_SETTINGS, **old.get("settings", {})}
+            old["settings"] = before
+            diff = [k for k, v in self.settings.items() if before.get(k) != v]
             if diff:
                 what = ", ".join(
                     f"{k} (was {old.get('settings', {}).get(k)!r}, now {self.settings[k]!r})" for k in diff

@@ -235,8 +235,16 @@ def batch_function(with_trajectory: bool = False, devices: int = 1, lanes: int =
     return _JITTED[key]
 
 
+def _usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity, e.g. a container's or taskset's share)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):  # not on Linux
+        return os.cpu_count() or 1
+
+
 def use_cpu_devices(n: int | None = None) -> int:
-    """Ask XLA for ``n`` CPU devices (default: one per core) so a sweep keeps every core busy.
+    """Ask XLA for ``n`` CPU devices (default: one per usable core) so a sweep keeps every core busy.
 
     Only possible before JAX runs its first operation in this process (a JAX rule); afterwards
     this leaves the devices as they are. Returns the number of local devices now in use.
@@ -246,7 +254,7 @@ def use_cpu_devices(n: int | None = None) -> int:
     if n is not None and not 1 <= n <= 64:
         return jax.local_device_count()  # run_sweep's --devices check reports it
     try:
-        jax.config.update("jax_num_cpu_devices", n or os.cpu_count() or 1)
+        jax.config.update("jax_num_cpu_devices", n or _usable_cores())
     except RuntimeError:  # backends already initialised: keep what there is
         pass
     return jax.local_device_count()
@@ -265,7 +273,7 @@ def use_compilation_cache() -> Path | None:
     import jax
 
     if os.environ.get("JAXQUAD_COMPILE_CACHE", "1").strip().lower() in ("0", "off", "false", "no"):
-        return None
+        return None  # (a JAX_COMPILATION_CACHE_DIR set by the user stays in force: JAX reads it)
     if jax.config.jax_compilation_cache_dir:  # JAX_COMPILATION_CACHE_DIR, or the caller's choice
         return Path(jax.config.jax_compilation_cache_dir)
     base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
@@ -321,7 +329,9 @@ def run_chunk(
     # Padding repeats the last sample (its design row and its noise key), and is dropped below.
     pad = np.concatenate([np.arange(n), np.full(size - n, n - 1)])
     args = build_inputs(study, controller, rows, pad, keys_for=np.asarray(indices)[pad])
-    metrics, cert, _ = batch_function(devices=devices, lanes=lanes)(*args)
+    # Full float32 products on GPUs too (their default may be TF32); no effect on CPU.
+    with jax.default_matmul_precision("highest"):
+        metrics, cert, _ = batch_function(devices=devices, lanes=lanes)(*args)
     cols = {k: v[:n] for k, v in _columns(metrics, cert).items()}
     df = pd.DataFrame(
         {
@@ -363,7 +373,7 @@ def run_sweep(
     samples: int | None = None,
     seed: int | None = None,
     out: str | Path | None = None,
-    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    chunk_size: int | None = None,
     resume: bool = False,
     controllers: list[str] | None = None,
     save_traces: int = 0,
@@ -378,7 +388,8 @@ def run_sweep(
         study: a study file, or a validated :class:`~jaxquad.study.Study`.
         samples, seed: override the study's sampler.samples / sampler.seed.
         out: run folder; default ``runs/<study name>``.
-        chunk_size: samples per compiled batch (bounds memory; results do not depend on it).
+        chunk_size: samples per compiled batch (bounds memory; results do not depend on it); default
+            256, or ``lanes`` if that is more. Each chunk is padded to whole blocks of ``lanes``.
         resume: continue the sweep already in ``out`` (same study and settings).
         controllers: run only these of the study's controllers.
         save_traces: keep the time series of this many samples per controller (the worst by RMSE norm,
@@ -403,9 +414,12 @@ def run_sweep(
     study = study.with_overrides(samples=samples, seed=seed, controllers=controllers)
     from jaxquad.study import _check_int
 
+    _check_int("--lanes", lanes, 1, 65536)
+    # Chunks are padded to whole blocks: by default a chunk is at least one block.
+    chunk_size = max(DEFAULT_CHUNK_SIZE, lanes) if chunk_size is None else chunk_size
     _check_int("--chunk-size", chunk_size, 1, 1_000_000)
     _check_int("--save-traces", save_traces, 0, study.sampler.samples)
-    _check_int("--lanes", lanes, 1, 65536)
+
     import jax
 
     available = jax.local_device_count()
@@ -431,25 +445,30 @@ def run_sweep(
         "lanes": lanes,
     }
     run = RunDir(out, settings)
-    client = None
-    if scheduler is not None:
-        from jaxquad import cluster
+    with contextlib.ExitStack() as stack:
+        client = None
+        if scheduler is not None:
+            from jaxquad import cluster
 
-        client = cluster.connect(scheduler)  # before anything is written: a bad address exits 2
-    try:
+            client = cluster.connect(scheduler)  # before anything is written: a bad address exits 2
+            stack.callback(client.close)
         run.open(study_bytes(study, path), resume=resume)
-    except BaseException:
-        if client is not None:
-            client.close()
-        raise
+        return _execute(study, design, run, chunks, client, stack, devices, lanes, save_traces, progress)
+
+
+def _execute(study, design, run, chunks, client, stack, devices, lanes, save_traces, progress):
+    """run_sweep's loop over the missing chunks, here or on the cluster, then the consolidated files."""
+    import jax
+
+    names = list(study.controller_names)
+    n, chunk_size, out = study.sampler.samples, run.settings["chunk_size"], run.out
+    status = "interrupted"
+    stack.callback(lambda: run.finish(status))  # runs before the client closes (LIFO)
     run.manifest["settings_info"] = {
         "devices": devices,
         "device_kind": jax.local_devices()[0].device_kind,
         "study_name": study.name,
     }
-    if client is not None:
-        run.manifest["settings_info"].update(devices=None, cluster=cluster.describe(client))
-
     todo = [(c, i) for c in names for i in range(len(chunks)) if not run.done(c, i)]
     if client is None:
         finished = (
@@ -457,33 +476,31 @@ def run_sweep(
             for c, i in todo
         )
     else:
-        finished = cluster.run_chunks(client, study, design, chunks, todo, chunk_size, lanes)
-    status = "interrupted"
-    try:
-        with study_precision(study):
-            total = len(names) * n
-            done = total - sum(len(chunks[i]) for _, i in todo)
-            with _progress(progress, total=total, done=done, label=study.name) as bar:
-                for c, i, rows in finished:
-                    run.write_chunk(c, i, rows)
-                    bar(len(chunks[i]))
-            results = run.read_chunks(names, len(chunks))
-            results = results.sort_values(["controller", "sample"], kind="stable").reset_index(drop=True)
-            write_parquet_atomic(results, out / "results.parquet")
-            write_csv_atomic(summarise(results), out / "summary.csv")
-            if study.timing.enabled:
-                write_csv_atomic(time_per_step(study), out / "timing.csv")
-            if save_traces:
-                kept = traces(study, design, results, save_traces, chunk_size, lanes)
-                write_parquet_atomic(kept, out / "traces.parquet")
-            status = "complete"
-            results.attrs["out"] = str(out)
-            return results
-    finally:
-        run.finish(status)
-        if client is not None:
-            finished.close()  # cancels what is still queued on the cluster
-            client.close()
+        from jaxquad import cluster
+
+        info = run.manifest["settings_info"]
+        info.update(devices=None, device_kind=None, cluster=cluster.describe(client))
+        finished = cluster.run_chunks(client, study, design, chunks, todo, chunk_size, lanes, info["cluster"])
+        stack.callback(finished.close)  # cancels what is still queued on the cluster
+    with study_precision(study):
+        total = len(names) * n
+        done = total - sum(len(chunks[i]) for _, i in todo)
+        with _progress(progress, total=total, done=done, label=study.name) as bar:
+            for c, i, rows in finished:
+                run.write_chunk(c, i, rows)
+                bar(len(chunks[i]))
+        results = run.read_chunks(names, len(chunks))
+        results = results.sort_values(["controller", "sample"], kind="stable").reset_index(drop=True)
+        write_parquet_atomic(results, out / "results.parquet")
+        write_csv_atomic(summarise(results), out / "summary.csv")
+        if study.timing.enabled:
+            write_csv_atomic(time_per_step(study), out / "timing.csv")
+        if save_traces:
+            kept = traces(study, design, results, save_traces, chunk_size, lanes)
+            write_parquet_atomic(kept, out / "traces.parquet")
+        status = "complete"
+        results.attrs["out"] = str(out)
+        return results
 
 
 class _progress:
@@ -579,7 +596,7 @@ def traces(
     study: Study, design, results: pd.DataFrame, count: int, chunk_size: int, lanes: int = LANES
 ) -> pd.DataFrame:
     """Time series of the ``count`` worst samples per controller, rerun through a padded chunk."""
-    import jax  # noqa: F401
+    import jax
 
     frames = []
     for c, g in results.groupby("controller", sort=False):
@@ -589,7 +606,8 @@ def traces(
         size = padded_size(max(chunk_size, len(picked)), 1, lanes)
         padded = np.concatenate([picked, np.full(size - len(picked), picked[-1])])
         fn = batch_function(with_trajectory=True, lanes=lanes)
-        _, _, traj = fn(*build_inputs(study, c, design, padded))
+        with jax.default_matmul_precision("highest"):  # as run_chunk
+            _, _, traj = fn(*build_inputs(study, c, design, padded))
         for j, s in enumerate(picked):
             t = np.asarray(traj.t[j])
             x = np.asarray(traj.x[j])

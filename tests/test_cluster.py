@@ -45,14 +45,16 @@ def test_a_local_cluster_gives_the_results_of_a_local_run_bit_for_bit(tmp_path):
     pd.testing.assert_frame_equal(on_disk, local, check_exact=True)
     manifest = json.loads((tmp_path / "remote" / "manifest.json").read_text())
     assert manifest["status"] == "complete"
-    assert manifest["settings_info"]["cluster"] == {"scheduler": cl.scheduler_address, "workers": workers}
+    cluster = manifest["settings_info"]["cluster"]
+    assert cluster["scheduler"] == cl.scheduler_address and cluster["workers"] == workers
+    assert len(cluster["hardware"]) == 1 and "cpu" in cluster["hardware"][0]
     assert sorted(p.name for p in (tmp_path / "remote" / "chunks").iterdir()) == sorted(
         f"{c}-{i:06d}.parquet" for c in ("do-afmpc", "pid") for i in range(4)
     )
 
 
 def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
-    path = write_study(tmp_path, samples=160)
+    path = write_study(tmp_path, samples=480)  # 30 chunks: both workers stay busy long after the first
     out = tmp_path / "remote"
     kw = {"chunk_size": 16, "controllers": ["do-afmpc"]}
     with local_cluster() as cl, Client(cl) as client:
@@ -68,12 +70,13 @@ def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
         thread.start()
         # Once a chunk is stored, kill -9 a worker while it is computing another one.
         deadline, victim = time.time() + 180, None
-        while time.time() < deadline and victim is None:
+        while time.time() < deadline and victim is None and thread.is_alive():
             if list((out / "chunks").glob("*.parquet")) if (out / "chunks").exists() else []:
                 busy = [w for w, keys in client.processing().items() if keys]
                 if busy:
                     victim = busy[0]
             time.sleep(0.02)
+        assert not errors, errors
         assert victim is not None, "no worker was busy after the first chunk"
         pid = client.run(os.getpid, workers=[victim])[victim]
         os.kill(pid, signal.SIGKILL)
@@ -84,11 +87,13 @@ def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
         assert removed and removed[0]["processing-tasks"]
     local = sweep(path, tmp_path / "local", **kw)
     pd.testing.assert_frame_equal(result["df"], local, check_exact=True)
-    assert len(list((out / "chunks").glob("*.parquet"))) == 10
+    assert len(list((out / "chunks").glob("*.parquet"))) == 30
+    hardware = json.loads((out / "manifest.json").read_text())["settings_info"]["cluster"]["hardware"]
+    assert len(hardware) == 1  # both workers on this machine
 
 
 def test_a_killed_client_resumes_on_the_cluster(tmp_path):
-    path = write_study(tmp_path, samples=96)
+    path = write_study(tmp_path, samples=192)  # 12 chunks
     out = tmp_path / "remote"
     args = ["--chunk-size", "16", "--controllers", "do-afmpc", "--no-progress", "--no-report"]
     with local_cluster() as cl:
@@ -100,7 +105,7 @@ def test_a_killed_client_resumes_on_the_cluster(tmp_path):
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         kept = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("*.parquet")}
-        assert 1 <= len(kept) < 6 and not (out / "results.parquet").exists()
+        assert 1 <= len(kept) < 12 and not (out / "results.parquet").exists()
         resumed = CliRunner().invoke(
             app,
             ["sweep", str(path), "--out", str(out), *args, "--resume", "--scheduler", cl.scheduler_address],
@@ -116,9 +121,9 @@ def test_a_killed_client_resumes_on_the_cluster(tmp_path):
 @pytest.mark.parametrize(
     ("options", "message"),
     [
-        (["--scheduler", "127.0.0.1:8786"], "PROTOCOL://HOST:PORT"),
-        (["--scheduler", "tcp://127.0.0.1:9"], "no dask scheduler answered"),
-        (["--scheduler", "tcp://127.0.0.1:9", "--devices", "1"], "--devices"),
+        (["--scheduler", "127.0.0.1:8786"], "--scheduler: '127.0.0.1:8786' is not a scheduler address"),
+        (["--scheduler", "tcp://127.0.0.1:9"], "--scheduler: no dask scheduler answered"),
+        (["--scheduler", "tcp://127.0.0.1:9", "--devices", "1"], "--devices: applies to a local sweep"),
     ],
 )
 def test_bad_scheduler_options_exit_2_and_write_nothing(tmp_path, monkeypatch, options, message):
@@ -127,7 +132,7 @@ def test_bad_scheduler_options_exit_2_and_write_nothing(tmp_path, monkeypatch, o
     out = tmp_path / "never"
     result = CliRunner().invoke(app, ["sweep", str(path), "--out", str(out), "--no-progress", *options])
     assert result.exit_code == 2, result.output
-    assert message in result.output and "--" in result.output
+    assert message in " ".join(result.output.split())
     assert not out.exists()
 
 
@@ -147,11 +152,15 @@ def test_a_chunk_that_fails_on_every_attempt_stops_the_sweep_and_keeps_the_other
     monkeypatch.setattr(sw, "run_chunk", flaky)
     # Threads in this process, so the patched function is the one the workers call.
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cl:
-        with pytest.raises(RuntimeError, match="chunk 2 of 'pid' failed on the cluster.*--resume"):
+        with pytest.raises(
+            jq_cluster.ClusterError, match="1 chunk.*chunk 2 of 'pid'.*broken worker.*--resume"
+        ):
             sweep(path, out, chunk_size=16, devices=None, scheduler=cl.scheduler_address, controllers=["pid"])
     assert len(attempts) == 1 + jq_cluster.RETRIES
     assert json.loads((out / "manifest.json").read_text())["status"] == "interrupted"
-    assert not (out / "chunks" / "pid-000002.parquet").exists() and not (out / "results.parquet").exists()
+    # The failure stopped nothing else: the three other chunks are stored.
+    stored = sorted(p.name for p in (out / "chunks").glob("*.parquet"))
+    assert stored == [f"pid-{i:06d}.parquet" for i in (0, 1, 3)] and not (out / "results.parquet").exists()
     monkeypatch.setattr(sw, "run_chunk", real)
     resumed = sweep(path, out, chunk_size=16, resume=True, controllers=["pid"])  # locally, this time
     local = sweep(path, tmp_path / "local", chunk_size=16, controllers=["pid"])

@@ -364,3 +364,21 @@ def test_a_second_run_takes_its_programs_from_the_compilation_cache(tmp_path):
     assert any((tmp_path / "cache" / "jaxquad" / "xla").iterdir())
     first, second = (pd.read_parquet(tmp_path / n / "results.parquet") for n in ("first", "second"))
     pd.testing.assert_frame_equal(first, second, check_exact=True)
+
+
+def test_default_chunk_is_one_block_and_run_folders_from_before_lanes_resume(tmp_path):
+    path = write_study(tmp_path, samples=300)
+    out = tmp_path / "wide"
+    sweep(path, out, lanes=512, controllers=["pid"])
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["settings"]["chunk_size"] == 300  # min(max(256, lanes), samples): one chunk
+    # A folder written before `lanes` was a setting ran 64-lane blocks: resuming it with the default works.
+    old = tmp_path / "old"
+    full = sweep(path, old, chunk_size=100, controllers=["pid"])
+    manifest = json.loads((old / "manifest.json").read_text())
+    del manifest["settings"]["lanes"]
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    (old / "chunks" / "pid-000001.parquet").unlink()
+    (old / "results.parquet").unlink()
+    resumed = sweep(path, old, chunk_size=100, controllers=["pid"], resume=True)
+    pd.testing.assert_frame_equal(resumed, full, check_exact=True)
