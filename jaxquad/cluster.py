@@ -14,8 +14,9 @@ local resume: finished chunk files are kept, the rest are submitted again.
 Same results as a local run: a worker runs :func:`jaxquad.sweep.run_chunk`,
 the very function of the local path, whose output does not depend on the
 device count or chunk order (see :mod:`jaxquad.sweep`); bitwise equality needs
-the same jaxquad, JAX and CPU family on the workers as on the client (the
-client checks the versions before submitting anything).
+the same jaxquad, JAX and CPU model on the workers as on the client. The client
+checks the versions when it connects and again on every returned chunk (a
+worker may join later), and records the hardware the chunks ran on.
 
 Compile once per worker: the compiled chunk function is cached in the worker
 process (``jaxquad.sweep``'s jit cache), and every chunk of a controller has the
