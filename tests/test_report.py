@@ -1,6 +1,7 @@
 """jaxquad.report: the files of a tiny run's report, self-contained and escaped HTML (checked in headless
 Chromium when it is installed), the PDF's pages and text, and `jaxquad report`'s exit codes."""
 
+import json
 import os
 import re
 import shutil
@@ -120,6 +121,31 @@ def test_html_is_self_contained_and_escaped(run):
     ):
         assert text in html, text
     assert re.search(r"(not reproduced|partly reproduced|reproduced)</td>", html)
+
+
+def test_provenance_says_where_the_chunks_ran(run, tmp_path):
+    from jaxquad.report.content import collect
+
+    out, _ = run
+    assert dict(collect(out).provenance)["computed on"] == "1 local cpu device(s); blocks of 64 samples"
+    # The same run as if it had come back from a cluster (jaxquad/cluster.py writes this record).
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["settings_info"].update(
+        devices=None,
+        device_kind=None,
+        cluster={
+            "scheduler": "tcp://10.0.0.1:8786",
+            "workers": ["a", "b"],
+            "hardware": ["x86_64 EPYC (cpu)"],
+        },
+    )
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    assert dict(collect(copy).provenance)["computed on"] == (
+        "dask cluster at tcp://10.0.0.1:8786, 2 worker(s) at the start; hardware: x86_64 EPYC (cpu); "
+        "blocks of 64 samples"
+    )
 
 
 def test_pdf_pages_and_text(run):

@@ -650,6 +650,21 @@ def _worst_case_section(run_dir) -> Section | None:
 # ---------------------------------------------------------------------------
 
 
+def _computed_on(manifest: dict) -> str:
+    """Where the chunks ran: local devices or a dask cluster, and the block width."""
+    info = manifest.get("settings_info", {})
+    lanes = manifest.get("settings", {}).get("lanes", 64)
+    cluster = info.get("cluster")
+    if cluster:
+        where = (
+            f"dask cluster at {cluster.get('scheduler')}, {len(cluster.get('workers', []))} worker(s) at the "
+            f"start; hardware: {'; '.join(cluster.get('hardware', [])) or 'not recorded'}"
+        )
+    else:
+        where = f"{info.get('devices')} local {info.get('device_kind')} device(s)"
+    return f"{where}; blocks of {lanes} samples"
+
+
 def collect(run_dir: Path) -> Report:
     run_dir = Path(run_dir)
     check_run_dir(run_dir)
@@ -680,6 +695,7 @@ def collect(run_dir: Path) -> Report:
         ("controllers", ", ".join(controllers)),
         ("uncertain parameters", ", ".join(params) or "-"),
         ("chunk size", str(settings.get("chunk_size"))),
+        ("computed on", _computed_on(manifest)),
         ("study sha256", str(settings.get("study_sha256"))),
         ("started", str(sessions[0]["start"]) if sessions else "-"),
         ("finished", str(sessions[-1]["end"]) if sessions else "-"),
