@@ -166,6 +166,8 @@ def run_chunks(
     tasks are cancelled if the caller stops early."""
     from distributed import as_completed
 
+    from jaxquad.sweep import design_rows
+
     tag = uuid.uuid4().hex[:8]
     futures = {}
     for c, i in todo:
@@ -174,7 +176,7 @@ def run_chunks(
             compute_chunk,
             study,
             c,
-            {k: v[idx] for k, v in design.items()},
+            design_rows(design, idx),
             idx,
             chunk_size,
             lanes,

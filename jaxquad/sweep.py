@@ -71,6 +71,11 @@ def _noisy(study: Study) -> bool:
     return sampled or any(v > 0 for v in study.scenario.noise_std)
 
 
+def design_rows(design: dict[str, np.ndarray], indices: np.ndarray) -> dict[str, np.ndarray]:
+    """The rows ``indices`` of a design (what one chunk needs of it)."""
+    return {k: v[indices] for k, v in design.items()}
+
+
 def build_inputs(
     study: Study,
     controller: str,
@@ -92,7 +97,7 @@ def build_inputs(
     dtype = _dtype(study)
     sc = study.scenario
     n = len(indices)
-    rows = {k: v[indices] for k, v in design.items()}
+    rows = design_rows(design, indices)
 
     def col(name, default):
         return rows[name] if name in rows else np.full(n, default, float)
@@ -301,11 +306,6 @@ def _columns(metrics, cert) -> dict[str, np.ndarray]:
     for field in dataclasses.fields(cert):
         out[f"cert_{field.name}"] = np.asarray(getattr(cert, field.name))
     return out
-
-
-def design_rows(design: dict[str, np.ndarray], indices: np.ndarray) -> dict[str, np.ndarray]:
-    """The rows ``indices`` of a design (what one chunk needs of it)."""
-    return {k: v[indices] for k, v in design.items()}
 
 
 def run_chunk(
