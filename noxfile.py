@@ -17,10 +17,12 @@ def tests(session: nox.Session) -> None:
 
 @nox.session
 def lint(session: nox.Session) -> None:
-    """ruff lint and format check."""
-    session.install("ruff>=0.5")
+    """ruff lint and format check, and the import contracts of pyproject.toml (lint-imports)."""
+    session.install("ruff>=0.5", "import-linter>=2.1")
     session.run("ruff", "check", "jaxquad", "tests", "benchmarks", "noxfile.py")
     session.run("ruff", "format", "--check", "jaxquad", "tests", "benchmarks", "noxfile.py")
+    # grimp reads the source; it only needs to find the package, not its dependencies.
+    session.run("lint-imports", "--no-cache", env={"PYTHONPATH": str(Path(__file__).parent)})
 
 
 #: ``nox -s bench -- --quick``: every benchmark at small sizes, to check the harness (not the figures).

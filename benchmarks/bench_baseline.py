@@ -28,8 +28,7 @@ import bench_closed_loop as cl  # noqa: E402  (sets up JAX: x64 available, one C
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from baseline_numpy import run_baseline  # noqa: E402
-
-from jaxquad.storage import write_atomic  # noqa: E402
+from jaxquad.sweep.storage import write_atomic  # noqa: E402
 
 
 def bench_baseline(solver: str, steps: int, repeats: int, controller: str = "do-afmpc") -> dict:
@@ -40,7 +39,7 @@ def bench_baseline(solver: str, steps: int, repeats: int, controller: str = "do-
         t0 = time.perf_counter()
         traj = run_baseline(ctrl, scen, pl, solver=solver)
         times.append(time.perf_counter() - t0)
-        iters = traj.qp_iterations
+        iters = traj.control.qp_iterations
     median = statistics.median(times)
     return {
         "solver": solver,

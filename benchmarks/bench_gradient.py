@@ -34,16 +34,20 @@ def main() -> None:
 
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
     from jaxquad._pytree import replace
     from jaxquad.objective import risk, tracking_cost
+    from jaxquad.search.tune import DEFAULT_GRADIENT_WINDOW
     from jaxquad.simulate import simulate
-    from jaxquad.storage import write_atomic
-    from jaxquad.study import load_study
-    from jaxquad.tune import DEFAULT_GRADIENT_WINDOW, _batch
+    from jaxquad.study import draw_design, load_study
+    from jaxquad.sweep import loop_inputs, precision
+    from jaxquad.sweep.storage import write_atomic
 
-    study = load_study(ROOT / "studies" / "paper-inertia.toml")
-    ctrl, scen, plant = _batch(study, "do-afmpc", args.batch, study.sampler.seed)
+    study = load_study(ROOT / "studies" / "paper-inertia.toml").with_overrides(samples=args.batch)
+    with precision(study.precision):
+        batch = loop_inputs(study, "do-afmpc", draw_design(study), np.arange(args.batch))
+    ctrl, scen, plant = batch.controller, batch.scenario, batch.plant
     theta = {"q": ctrl.q[0], "w": ctrl.w[0], "observer_lambda": ctrl.observer_lambda[0]}
 
     def objective(theta, window):

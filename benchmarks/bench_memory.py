@@ -28,7 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from jaxquad.storage import write_atomic
+from jaxquad.sweep.storage import write_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
 STUDY = ROOT / "studies" / "paper-inertia.toml"
@@ -45,21 +45,22 @@ print(json.dumps({{"wall_s": wall, "rows": len(df), "peak_rss_mib":
                    resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
 """
 
-# The tail of run_sweep, verbatim in effect (jaxquad/sweep.py): read, sort, write, summarise.
+# The tail of a sweep, verbatim in effect (jaxquad/sweep/engine.py): read and check, sort, write, summarise.
 CONSOLIDATE = """
 import json, resource, time
 from pathlib import Path
+import numpy as np
 import jaxquad.sweep  # the same imports as a sweep (JAX included), so the baseline RSS matches
-from jaxquad.storage import RunDir, write_csv_atomic, write_parquet_atomic
-from jaxquad.summary import summarise
+from jaxquad.analysis.summary import summarise
+from jaxquad.sweep.storage import RunDir
 out = Path({out!r})
 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 t0 = time.perf_counter()
 run = RunDir(out, {{}})
-results = run.read_chunks([{controller!r}], {n_chunks})
-results = results.sort_values(["controller", "sample"], kind="stable").reset_index(drop=True)
-write_parquet_atomic(results, out / "results.parquet")
-write_csv_atomic(summarise(results), out / "summary.csv")
+chunks = [np.arange(s, min(s + {chunk}, {samples})) for s in range(0, {samples}, {chunk})]
+results = run.read_chunks([{controller!r}], chunks)
+run.write_output("results.parquet", results)
+run.write_output("summary.csv", summarise(results))
 print(json.dumps({{"wall_s": time.perf_counter() - t0, "rows": len(results),
                    "frame_mib": results.memory_usage(deep=True).sum() / 2**20,
                    "rss_before_mib": rss0,
@@ -103,7 +104,7 @@ def consolidate(sizes: list[int], controller: str, chunk: int) -> list[dict]:
                 part = template.iloc[: min(chunk, n - i * chunk)].copy()
                 part["sample"] = part["sample"] + i * chunk
                 part.to_parquet(out / "chunks" / f"{controller}-{i:06d}.parquet", index=False)
-            r = _run(CONSOLIDATE.format(out=str(out), controller=controller, n_chunks=n_chunks))
+            r = _run(CONSOLIDATE.format(out=str(out), controller=controller, chunk=chunk, samples=n))
             r.update(
                 case="consolidate",
                 samples=n,

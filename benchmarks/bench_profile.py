@@ -49,6 +49,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.extend import core as jcore  # noqa: E402
+from jaxquad.sweep.storage import write_atomic  # noqa: E402
 
 from jaxquad.controllers.horizon import adapt_horizon  # noqa: E402
 from jaxquad.dynamics import OUTPUT_INDEX, rk4_step  # noqa: E402
@@ -57,7 +58,6 @@ from jaxquad.observer import estimate, observer_gain, observer_update  # noqa: E
 from jaxquad.prediction import condense  # noqa: E402
 from jaxquad.qp import solve_qp  # noqa: E402
 from jaxquad.simulate import simulate  # noqa: E402
-from jaxquad.storage import write_atomic  # noqa: E402
 
 CHECK_EVERY = 5  # solve_qp's default check_every: one GPAD while trip is this many iterations
 
@@ -208,11 +208,11 @@ def record(dtype, samples: int, steps: int):
         "x": x,
         "preview": preview,
         "problem": problem,
-        "u": _flat(traj.u, samples),
+        "u": _flat(traj.control.u, samples),
         "t": _flat(k * scen.dt, samples),
         "inertia": _flat(jnp.broadcast_to(plants.inertia[:, None], (n_plants, steps, 3)), samples),
     }
-    iters = np.asarray(traj.qp_iterations)  # (plants, steps)
+    iters = np.asarray(traj.control.qp_iterations)  # (plants, steps)
     closed_loop = {
         "plants": n_plants,
         "iterations_mean": float(iters.mean()),

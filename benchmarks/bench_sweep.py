@@ -26,14 +26,15 @@ import tempfile
 import time
 from pathlib import Path
 
-from jaxquad.storage import write_atomic
+from jaxquad.sweep.storage import write_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
 CASE = """
-import json, resource, sys, time
+import json, os, resource, sys, time
+os.environ["JAX_NUM_CPU_DEVICES"] = "{devices}"  # before JAX is imported; CPU devices only, GPUs are as found
 import jax
 from jaxquad.sweep import run_sweep, use_cpu_devices
-use_cpu_devices({devices})  # before JAX's first operation; CPU devices only, GPUs are as found
+use_cpu_devices()
 assert jax.local_device_count() >= {devices}
 t0 = time.perf_counter()
 df = run_sweep({study!r}, samples={samples}, out={out!r}, chunk_size={chunk}, devices={devices},

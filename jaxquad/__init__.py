@@ -15,7 +15,8 @@ from jaxquad.metrics import Metrics
 from jaxquad.params import InputLimits, QuadParams, motor_limits, nominal_params, paper_limits
 from jaxquad.qp import QPSolution, solve_qp
 from jaxquad.scenario import Scenario, paper_scenario
-from jaxquad.simulate import Plant, SimResult, Trajectory, plant, simulate
+from jaxquad.simulate import Plant, SimResult, plant, simulate
+from jaxquad.trajectory import Trajectory
 
 __version__ = "0.1.0"
 

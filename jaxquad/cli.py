@@ -1,17 +1,27 @@
-"""The ``jaxquad`` command line. Thin: parse, validate, call one library function."""
+"""The ``jaxquad`` command line. Thin: parse options, call one library function, print.
+
+The library names its keywords in errors (``samples: must be >= 1``); :func:`_run` maps them to
+this command's flags (``--samples``) and exits with code 2. Each command imports the library when it
+runs: JAX, matplotlib and pandas take seconds to import, which ``jaxquad --help`` should not pay.
+"""
 
 from __future__ import annotations
 
 import json
 import math
+import sys
+import warnings
 from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import typer
 
 from jaxquad.controllers import CONTROLLER_NAMES
+from jaxquad.params import LIMITS
 from jaxquad.scenario import SCENARIOS
+from jaxquad.study.errors import StudyError
 
 app = typer.Typer(
     help="JAX-vectorised robustness studies for quadrotor attitude control (DO-AFMPC and baselines).",
@@ -21,17 +31,18 @@ app = typer.Typer(
 
 ControllerName = Enum("ControllerName", {n.replace("-", "_"): n for n in CONTROLLER_NAMES}, type=str)
 ScenarioName = Enum("ScenarioName", {n.replace("-", "_"): n for n in SCENARIOS}, type=str)
-
-
-class LimitsName(StrEnum):
-    paper = "paper"
-    motor_x = "motor-x"
-    motor_plus = "motor-plus"
+LimitsName = Enum("LimitsName", {n.replace("-", "_"): n for n in LIMITS}, type=str)
 
 
 class Precision(StrEnum):
     float64 = "float64"
     float32 = "float32"
+
+
+class Objective(StrEnum):
+    mean = "mean"
+    p95 = "p95"
+    cvar = "cvar"
 
 
 PLOT_FORMATS = ("png", "pdf", "svg")
@@ -43,28 +54,46 @@ def _root() -> None:
 
     Compiled programs are kept in ~/.cache/jaxquad/xla (JAX_COMPILATION_CACHE_DIR to move it,
     JAXQUAD_COMPILE_CACHE=0 to turn it off), so a second run skips compilation."""
-    from jaxquad.sweep import use_compilation_cache
+    from jaxquad.sweep.runtime import use_compilation_cache
 
     use_compilation_cache()
+    warnings.showwarning = _show_warning
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"Warning: {message}", file=sys.stderr)
+
+
+def _flag(ctx: typer.Context, key: str) -> str:
+    """The command's flag (or argument name) for a library keyword, else the key itself (a study
+    key such as ``uncertain.inertia_x.low`` stays as it is)."""
+    for p in ctx.command.params:
+        if p.name == key:
+            return p.opts[0] if p.param_type_name == "option" else (p.metavar or p.name.upper())
+    return key
+
+
+def _fail(message: str, code: int = 2):
+    typer.echo(f"Error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def _run(ctx: typer.Context, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``; a bad study or option (StudyError, naming its key) exits with code 2,
+    the key shown as the command's flag."""
+    try:
+        return fn(*args, **kwargs)
+    except StudyError as e:
+        _fail(f"{_flag(ctx, e.key)}: {e.message}" if e.key else e.message)
 
 
 def _bad(param: str, message: str) -> typer.BadParameter:
     return typer.BadParameter(message, param_hint=param)
 
 
-def _run_study(fn, *args, **kwargs):
-    """``fn(*args, **kwargs)``; a bad study or option (StudyError, naming the key) exits with code 2."""
-    from jaxquad.study import StudyError
-
-    try:
-        return fn(*args, **kwargs)
-    except StudyError as e:
-        typer.echo(f"Error: {e}", err=True)
-        raise typer.Exit(2) from None
-
-
 @app.command()
 def simulate(
+    ctx: typer.Context,
     controller: Annotated[ControllerName, typer.Option(help="Controller under test.")] = "do-afmpc",
     scenario: Annotated[
         ScenarioName, typer.Option(help="tracking: Section 6.1 references; hover-disturbance: Section 6.2.")
@@ -107,10 +136,15 @@ def simulate(
         fmt = plot.suffix.lstrip(".").lower()
         if fmt not in PLOT_FORMATS:
             raise _bad("--plot", f"file must end in one of .{', .'.join(PLOT_FORMATS)}; got {str(plot)!r}")
+        if plot.is_dir():
+            raise _bad(
+                "--plot", f"{str(plot)!r} is a folder; give a file name, e.g. {str(plot / 'loop.png')!r}"
+            )
         if not plot.parent.is_dir():
             raise _bad("--plot", f"folder {str(plot.parent)!r} does not exist")
 
-    from jaxquad.runner import run_single
+    from jaxquad.report.figures import save_figure_atomically, trajectory_figure
+    from jaxquad.sweep.single import run_single
 
     result = run_single(
         controller=ControllerName(controller).value,
@@ -122,18 +156,18 @@ def simulate(
         precision=Precision(precision).value,
     )
     if plot is not None:
-        from jaxquad.plots import save_figure_atomically, trajectory_figure
-
-        fig = trajectory_figure(result.trajectory, result.limits, title=result.title)
-        save_figure_atomically(fig, plot)
-    if as_json:
-        typer.echo(json.dumps(result.summary))
-    else:
-        typer.echo(result.table())
+        try:
+            save_figure_atomically(
+                trajectory_figure(result.trajectory, result.limits, title=result.title), plot
+            )
+        except OSError as e:
+            _fail(f"--plot: cannot write {str(plot)!r} ({e.strerror})")
+    typer.echo(json.dumps(result.summary) if as_json else result.table())
 
 
 @app.command()
 def sweep(
+    ctx: typer.Context,
     study: Annotated[
         Path, typer.Argument(help="Study file (TOML), e.g. studies/paper-inertia.toml.", show_default=False)
     ],
@@ -151,7 +185,8 @@ def sweep(
     resume: Annotated[
         bool,
         typer.Option(
-            help="Continue an interrupted sweep in --out (same study and settings); finished chunks are kept."
+            help="Continue the sweep in --out: options not given are the run folder's, given ones must "
+            "equal them; finished chunks are verified and kept (see also: jaxquad resume DIR)."
         ),
     ] = False,
     controllers: Annotated[
@@ -159,9 +194,12 @@ def sweep(
         typer.Option("--controllers", help="Run only these of the study's controllers (repeat the option)."),
     ] = None,
     save_traces: Annotated[
-        int,
-        typer.Option(help="Keep the time series of the N worst samples per controller in traces.parquet."),
-    ] = 0,
+        int | None,
+        typer.Option(
+            help="Keep the time series of the N worst samples per controller in traces.parquet. Default: 0.",
+            show_default=False,
+        ),
+    ] = None,
     devices: Annotated[
         int | None,
         typer.Option(
@@ -174,19 +212,20 @@ def sweep(
         str | None,
         typer.Option(
             help="Run the chunks on a dask.distributed cluster, e.g. tcp://127.0.0.1:8786 (needs "
-            "jaxquad[cluster]). Chunks are stored here as they finish; results equal a local run.",
+            "jaxquad\\[cluster]). Chunks are stored here as they finish; results equal a local run.",
             show_default=False,
         ),
     ] = None,
     lanes: Annotated[
-        int,
+        int | None,
         typer.Option(
-            help="Samples per vmapped block: 64 suits CPUs, a GPU wants thousands (e.g. 4096, with "
-            "--chunk-size a multiple of it). Another width rounds differently: metrics move by ulps, "
-            "or more on samples where that flips a horizon switch or QP active set.",
+            help="Samples per vmapped block. Default: 64, which suits CPUs; a GPU wants thousands (e.g. "
+            "4096, with --chunk-size a multiple of it). Another width rounds differently: metrics move by "
+            "ulps, or more on samples where that flips a horizon switch or QP active set.",
+            show_default=False,
         ),
-    ] = 64,
-    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    ] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar (on standard error).")] = True,
     report: Annotated[
         bool, typer.Option(help="Write OUT/report.html, report.pdf and figures/ at the end (jaxquad report).")
     ] = True,
@@ -196,64 +235,106 @@ def sweep(
     Writes OUT/results.parquet (one row per controller and sample: the sampled parameters, every
     metric, the divergence flag, QP residuals and the stability certificate), OUT/summary.csv,
     OUT/manifest.json and the study file, then prints a summary table. Ctrl-C or kill loses no
-    finished chunk: rerun with --resume. A bad study file exits with code 2 and writes nothing.
+    finished chunk: continue with jaxquad resume OUT. A bad study file exits with code 2 and writes
+    nothing.
     """
-    from jaxquad.cluster import ClusterError
-    from jaxquad.summary import summarise, table
-    from jaxquad.sweep import run_sweep, use_cpu_devices
+    from jaxquad.sweep.engine import run_sweep
+    from jaxquad.sweep.runtime import use_cpu_devices
 
-    use_cpu_devices(devices)  # before JAX's first operation; asking for more than exist errors below
+    use_cpu_devices()  # before JAX's first operation
+    options = dict(
+        samples=samples,
+        seed=seed,
+        out=out,
+        chunk_size=chunk_size,
+        resume=resume,
+        controllers=controllers,
+        save_traces=save_traces,
+        devices=devices,
+        scheduler=scheduler,
+        lanes=lanes,
+        progress=progress,
+    )
+    _finish_sweep(ctx, _sweep_or_exit(ctx, run_sweep, study, **options), report)
+
+
+@app.command("resume")
+def resume_command(
+    ctx: typer.Context,
+    run_dir: Annotated[
+        Path,
+        typer.Argument(metavar="DIR", help="A run folder of jaxquad sweep (its --out).", show_default=False),
+    ],
+    devices: Annotated[
+        int | None,
+        typer.Option(
+            help="Devices each chunk is sharded over. Default: all (one per CPU core).", show_default=False
+        ),
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(help="Run the remaining chunks on this dask.distributed cluster.", show_default=False),
+    ] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar (on standard error).")] = True,
+    report: Annotated[bool, typer.Option(help="Write the report at the end.")] = True,
+) -> None:
+    """Continue an interrupted sweep with the study and settings it was started with.
+
+    Every stored chunk is verified against the checksum the manifest recorded: a missing, truncated,
+    corrupt or misplaced chunk is recomputed (and said so); the results then equal an uninterrupted
+    run's, bit for bit. A folder that another sweep is running in is refused. Exits with code 2 if
+    DIR holds no sweep.
+    """
+    from jaxquad.sweep.engine import resume_sweep
+    from jaxquad.sweep.runtime import use_cpu_devices
+
+    use_cpu_devices()
+    results = _sweep_or_exit(
+        ctx, resume_sweep, run_dir, devices=devices, scheduler=scheduler, progress=progress
+    )
+    _finish_sweep(ctx, results, report)
+
+
+def _sweep_or_exit(ctx: typer.Context, fn, *args, **kwargs):
+    from jaxquad.sweep.cluster import ClusterError
+
     try:
-        results = _run_study(
-            run_sweep,
-            study,
-            samples=samples,
-            seed=seed,
-            out=out,
-            chunk_size=chunk_size,
-            resume=resume,
-            controllers=controllers,
-            save_traces=save_traces,
-            devices=devices,
-            scheduler=scheduler,
-            lanes=lanes,
-            progress=progress,
-        )
+        return _run(ctx, fn, *args, **kwargs)
     except KeyboardInterrupt:
-        typer.echo("Interrupted: finished chunks are kept; rerun with --resume to continue.", err=True)
-        raise typer.Exit(130) from None
+        _fail("interrupted: finished chunks are kept; continue with jaxquad resume OUT", 130)
     except ClusterError as e:
-        typer.echo(f"Error: {e}", err=True)
-        raise typer.Exit(1) from None
+        _fail(str(e), 1)
+
+
+def _finish_sweep(ctx: typer.Context, results, report: bool) -> None:
+    from jaxquad.analysis.summary import summarise, table
+
     typer.echo(table(summarise(results)))
     typer.echo(f"results: {results.attrs['out']}")
     if report:
-        _write_report(Path(results.attrs["out"]), after_sweep=True)
+        _write_report(ctx, Path(results.attrs["out"]), after_sweep=True)
 
 
-def _write_report(run_dir: Path, *, after_sweep: bool = False) -> None:
-    from jaxquad.report import ReportError, build_report
+def _write_report(ctx: typer.Context, run_dir: Path, *, after_sweep: bool = False) -> None:
+    from jaxquad.report import build_report
 
     try:
-        paths = build_report(run_dir)
-    except ReportError as e:
-        typer.echo(f"Error: {e}", err=True)
-        raise typer.Exit(2) from None
+        paths = _run(ctx, build_report, run_dir)
     except Exception as e:
-        if not after_sweep:
+        if not after_sweep or isinstance(e, typer.Exit):
             raise
         # The sweep's results are complete on disk: say so rather than lose them in a traceback.
-        typer.echo(
-            f"Error: the report failed ({type(e).__name__}: {e}); the results in {run_dir} are "
-            f"complete; rerun `jaxquad report {run_dir}`",
-            err=True,
+        _fail(
+            f"the report failed ({type(e).__name__}: {e}); the results in {run_dir} are complete; "
+            f"rerun `jaxquad report {run_dir}`",
+            1,
         )
-        raise typer.Exit(1) from None
     typer.echo(f"report: {paths['html']} and {paths['pdf']}")
 
 
 @app.command("report")
 def report_command(
+    ctx: typer.Context,
     run_dir: Annotated[
         Path,
         typer.Argument(
@@ -265,20 +346,16 @@ def report_command(
 
     The report holds the study and its provenance, per-controller statistics with CIs, distributions,
     the paired comparison, sensitivity, convergence, traces, failures, timing and, for the paper's
-    studies, the paper's figures beside ours with a verdict on each claim. Exits with code 2 if DIR
-    is not a finished run folder.
+    studies, the paper's figures beside ours with a verdict on each claim. The run folder is verified
+    first (every recorded checksum, one row per controller and sample). Exits with code 2 if DIR is
+    not a finished, intact run folder.
     """
-    _write_report(run_dir)
-
-
-class Objective(StrEnum):
-    mean = "mean"
-    p95 = "p95"
-    cvar = "cvar"
+    _write_report(ctx, run_dir)
 
 
 @app.command()
 def tune(
+    ctx: typer.Context,
     study: Annotated[Path, typer.Argument(help="Study file (TOML): its plants, scenario, controllers.")],
     params: Annotated[
         list[str] | None,
@@ -312,15 +389,17 @@ def tune(
 
     Adam on a training batch of the study's sampled plants; the gradient of the objective comes from
     jax.grad through the vmapped closed loop (the QP differentiated implicitly). Writes OUT/tuned.toml
-    (the tuned controller as a study table), OUT/tuned-study.toml (the study plus that controller),
-    OUT/curve.csv and learning-curve.png, OUT/heldout/ (a sweep of the original and the tuned
-    controller on new plants, with its report) and OUT/summary.json. Bad options exit with code 2.
+    (the tuned controller as a study table), OUT/tuned-study.toml (the study plus that controller,
+    named <study>-tuned), OUT/curve.csv and learning-curve.png, OUT/heldout/ (a sweep of the original
+    and the tuned controller on new plants, with its report) and OUT/summary.json. Bad options exit
+    with code 2.
     """
-    from jaxquad.sweep import use_cpu_devices
-    from jaxquad.tune import run_tune
+    from jaxquad.search.tune import run_tune
+    from jaxquad.sweep.runtime import use_cpu_devices
 
     use_cpu_devices()
-    result = _run_study(
+    result = _run(
+        ctx,
         run_tune,
         study,
         controller=controller,
@@ -344,11 +423,12 @@ def tune(
     change = (after / before - 1) * 100 if before else float("nan")
     typer.echo(f"held-out {objective.value} J: {before:.6g} -> {after:.6g} rad^2 ({change:+.1f}%)")
     typer.echo(f"output: {result.out}")
-    _write_report(result.out / "heldout", after_sweep=True)
+    _write_report(ctx, result.out / "heldout", after_sweep=True)
 
 
 @app.command("worst-case")
 def worst_case(
+    ctx: typer.Context,
     study: Annotated[Path, typer.Argument(help="Study file (TOML): its uncertain parameters are the box.")],
     controller: Annotated[
         str | None, typer.Option(help="The study's controller. Default: do-afmpc, else the first.")
@@ -372,11 +452,12 @@ def worst_case(
     samples. Prints the worst sampled case against the worst found and the closed loops each needed;
     writes OUT/cases.csv, curve.csv and summary.json. Bad options exit with code 2.
     """
-    from jaxquad.sweep import use_cpu_devices
-    from jaxquad.worstcase import run_worst_case
+    from jaxquad.search.worstcase import run_worst_case
+    from jaxquad.sweep.runtime import use_cpu_devices
 
     use_cpu_devices()
-    r = _run_study(
+    r = _run(
+        ctx,
         run_worst_case,
         study,
         controller=controller,
@@ -402,8 +483,6 @@ def worst_case(
 
 
 def _fmt(v) -> str:
-    import numpy as np
-
     return np.array2string(np.atleast_1d(np.asarray(v)), precision=4, separator=", ")
 
 

@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+#: Names of the three attitude axes, in the order of y = [phi, theta, psi] and u = [u1, u2, u3].
+AXES = ("roll", "pitch", "yaw")
 #: Indices of the outputs y = C x = [phi, theta, psi] in the state.
 OUTPUT_INDEX = (0, 2, 4)
 #: Indices of the body rates [p, q, r] in the state.

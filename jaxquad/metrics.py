@@ -8,17 +8,13 @@ in silently.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import jax.numpy as jnp
 from jax import Array
 
 from jaxquad._pytree import pytree_dataclass
 from jaxquad.dynamics import OUTPUT_INDEX
 from jaxquad.params import InputLimits
-
-if TYPE_CHECKING:  # avoid an import cycle: simulate imports this module
-    from jaxquad.simulate import Trajectory
+from jaxquad.trajectory import Trajectory
 
 #: Steady state is k > 25 (after 5 s at dt = 0.2 s), note 16.
 STEADY_START = 25
@@ -87,7 +83,8 @@ def compute_metrics(
     last_outside = jnp.max(jnp.where(outside, idx, -1))
     settling = jnp.where(last_outside < n, (last_outside + 1) * dt, jnp.nan)
 
-    u = traj.u
+    control = traj.control
+    u = control.u
     u_prev = jnp.concatenate([jnp.zeros_like(u[:1]), u[:-1]])
     at_amp = jnp.abs(u) >= limits.u_max * (1 - AT_LIMIT_RTOL)
     at_rate = jnp.abs(u - u_prev) >= limits.du_max * (1 - AT_LIMIT_RTOL)
@@ -103,10 +100,10 @@ def compute_metrics(
         settling_time_s=settling,
         control_effort=jnp.sum(jnp.where(vmask, u**2, 0.0)) * dt,
         time_at_limit_fraction=jnp.sum((at_amp | at_rate) & vmask, axis=0) / nvalid,
-        qp_max_primal_residual=jnp.max(jnp.where(valid, traj.qp_primal_residual, 0.0)),
-        qp_max_dual_residual=jnp.max(jnp.where(valid, traj.qp_dual_residual, 0.0)),
-        qp_nonconverged_fraction=jnp.sum(valid & ~traj.qp_converged) / nvalid,
-        mean_horizon=jnp.sum(jnp.where(valid, traj.horizon, 0)) / nvalid,
+        qp_max_primal_residual=jnp.max(jnp.where(valid, control.qp_primal_residual, 0.0)),
+        qp_max_dual_residual=jnp.max(jnp.where(valid, control.qp_dual_residual, 0.0)),
+        qp_nonconverged_fraction=jnp.sum(valid & ~control.qp_converged) / nvalid,
+        mean_horizon=jnp.sum(jnp.where(valid, control.horizon, 0)) / nvalid,
         diverged=diverged,
         diverged_step=jnp.where(diverged, first_invalid, -1),
     )

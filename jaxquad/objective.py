@@ -40,11 +40,18 @@ LEVEL = 0.95
 DIVERGED_COST = 25.0
 
 
-def tracking_cost(metrics: Metrics) -> Array:
-    """Per-sample cost J (rad^2); :data:`DIVERGED_COST` for a diverged run."""
-    j = jnp.sum(metrics.rmse_rad**2, axis=-1)
+def cost(rmse_rad: Array, diverged: Array) -> Array:
+    """Per-sample cost J (rad^2) from the per-axis RMSEs (..., 3) and the divergence flags (...);
+    :data:`DIVERGED_COST` for a diverged run. The one definition of J: the closed loop's metrics
+    (:func:`tracking_cost`) and a results table's columns both go through it."""
+    j = jnp.sum(rmse_rad**2, axis=-1)
     penalty = jnp.asarray(DIVERGED_COST, j.dtype)
-    return jnp.where(metrics.diverged | ~jnp.isfinite(j), penalty, j)
+    return jnp.where(diverged | ~jnp.isfinite(j), penalty, j)
+
+
+def tracking_cost(metrics: Metrics) -> Array:
+    """Per-sample cost J (rad^2) of a closed loop's metrics; :data:`DIVERGED_COST` for a diverged run."""
+    return cost(metrics.rmse_rad, metrics.diverged)
 
 
 def risk(costs: Array, kind: str) -> Array:

@@ -19,6 +19,11 @@ from jax import Array
 from jaxquad._pytree import pytree_dataclass, replace
 
 Frame = Literal["x", "plus"]
+#: Table 1's principal inertias [Jxx, Jyy, Jzz], kg m^2: the nominal plant, and every controller's
+#: default model.
+NOMINAL_INERTIA = (0.029, 0.029, 0.055)
+#: The input-limit readings (note 7): Section 6's numbers, or derived from the rotor speeds (X or plus frame).
+LIMITS = ("paper", "motor-x", "motor-plus")
 
 
 def default_dtype():
@@ -55,7 +60,7 @@ def nominal_params(dtype=None) -> QuadParams:
     dtype = dtype or default_dtype()
     f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
     return QuadParams(
-        inertia=f([0.029, 0.029, 0.055]),
+        inertia=f(NOMINAL_INERTIA),
         mass=f(1.545),
         arm_length=f(0.255),
         k_thrust=f(5.84e-6),
@@ -150,6 +155,15 @@ def motor_limits(params: QuadParams, frame: Frame = "x", du_max=None) -> InputLi
     if du_max is None:
         du_max = paper_limits(m.dtype).du_max
     return InputLimits(u_max=u_max, du_max=jnp.asarray(du_max, m.dtype))
+
+
+def make_limits(name: str, dtype=None) -> InputLimits:
+    """The input limits of one of :data:`LIMITS` for the nominal quadrotor."""
+    if name == "paper":
+        return paper_limits(dtype)
+    if name in ("motor-x", "motor-plus"):
+        return motor_limits(nominal_params(dtype), name.removeprefix("motor-"))
+    raise ValueError(f"limits must be one of {', '.join(LIMITS)}; got {name!r}")
 
 
 def saturate(u: Array, u_prev: Array, limits: InputLimits) -> Array:

@@ -28,8 +28,9 @@ from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.controllers.base import Controller
 from jaxquad.dynamics import rk4_step
 from jaxquad.metrics import Metrics, compute_metrics
-from jaxquad.params import default_dtype
+from jaxquad.params import NOMINAL_INERTIA, default_dtype
 from jaxquad.scenario import Scenario
+from jaxquad.trajectory import Trajectory
 
 DEFAULT_ATTITUDE_BOUND = 1.5  # rad (86 deg): the Euler model is singular at 90 deg pitch
 DEFAULT_YAW_ERROR_BOUND = float(np.pi)  # rad: half a turn off the yaw reference
@@ -54,7 +55,7 @@ class Plant:
 
 
 def plant(
-    inertia=(0.029, 0.029, 0.055),
+    inertia=NOMINAL_INERTIA,
     *,
     attitude_bound=DEFAULT_ATTITUDE_BOUND,
     yaw_error_bound=DEFAULT_YAW_ERROR_BOUND,
@@ -68,40 +69,6 @@ def plant(
         yaw_error_bound=jnp.asarray(yaw_error_bound, dtype),
         substeps=substeps,
     )
-
-
-@pytree_dataclass
-class Trajectory:
-    """Per-sample time series of one closed loop (N samples).
-
-    Attributes:
-        t: (N+1,) times, s.
-        x: (N+1, 6) states x(0..N).
-        reference: (N+1, 3) r(0..N), rad.
-        u: (N, 3) applied inputs, N m.
-        u_c: (N, 3) feedback part of the inputs, N m.
-        d: (N, 3) true disturbance at the sample times, N m.
-        d_hat: (N, 3) disturbance estimates, N m.
-        horizon: (N,) prediction horizon used.
-        qp_primal_residual, qp_dual_residual: (N,).
-        qp_iterations: (N,) int.
-        qp_converged: (N,) bool.
-        valid: (N+1,) bool, False from the first diverged sample on.
-    """
-
-    t: Array
-    x: Array
-    reference: Array
-    u: Array
-    u_c: Array
-    d: Array
-    d_hat: Array
-    horizon: Array
-    qp_primal_residual: Array
-    qp_dual_residual: Array
-    qp_iterations: Array
-    qp_converged: Array
-    valid: Array
 
 
 @pytree_dataclass
@@ -187,15 +154,8 @@ def simulate(
         t=t,
         x=jnp.concatenate([x0[None], xs]),
         reference=scenario.reference(t),
-        u=outs.u,
-        u_c=outs.u_c,
         d=ds,
-        d_hat=outs.d_hat,
-        horizon=outs.horizon,
-        qp_primal_residual=outs.qp_primal_residual,
-        qp_dual_residual=outs.qp_dual_residual,
-        qp_iterations=outs.qp_iterations,
-        qp_converged=outs.qp_converged,
         valid=jnp.concatenate([alive0[None], alive]),
+        control=outs,
     )
     return SimResult(trajectory=traj, metrics=compute_metrics(traj, controller.limits), probe=probed)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import os
 
 import jax
@@ -25,3 +27,25 @@ def key():
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+#: JAX records this event once each time it traces a jitted function (jax/_src/dispatch.py).
+TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
+
+
+@contextlib.contextmanager
+def traced():
+    """Count JAX's traces of jitted functions while the block runs, by function name:
+    ``with traced() as counts: ...; counts["chunk_program"]``. JAX's own compile events, not
+    counters in the library, so it counts exactly what recompiles."""
+    counts: collections.Counter = collections.Counter()
+
+    def listener(event, duration, **kwargs):
+        if event == TRACE_EVENT:
+            counts[kwargs.get("fun_name", "?")] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield counts
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)

@@ -52,10 +52,10 @@ def test_baseline_matches_simulate(loops, solver, eps, tol):
     base = run_baseline(ctrl, scen, pl, solver=solver, eps=eps)
     assert base.valid.all() and np.asarray(traj.valid).all()
     # The adaptive horizon is a discrete decision: it must be identical, sample for sample.
-    np.testing.assert_array_equal(base.horizon, np.asarray(traj.horizon))
+    np.testing.assert_array_equal(base.horizon, np.asarray(traj.control.horizon))
     np.testing.assert_allclose(base.x, np.asarray(traj.x), atol=tol, rtol=0)
-    np.testing.assert_allclose(base.u, np.asarray(traj.u), atol=tol, rtol=0)
-    np.testing.assert_allclose(base.d_hat, np.asarray(traj.d_hat), atol=tol, rtol=0)
+    np.testing.assert_allclose(base.u, np.asarray(traj.control.u), atol=tol, rtol=0)
+    np.testing.assert_allclose(base.d_hat, np.asarray(traj.control.d_hat), atol=tol, rtol=0)
     # The loop reaches the input limits (so the QP's constraints matter) and the observer acts.
     u_max = np.asarray(ctrl.limits.u_max)
     assert np.any(np.abs(base.u) >= u_max - 1e-9)

@@ -1,4 +1,5 @@
-"""jaxquad.claims: the [paper] schema is validated with named keys; verdicts on hand-built frames."""
+"""The [paper] schema (jaxquad.study.paper) is validated with named keys; verdicts
+(jaxquad.analysis.claims) on hand-built frames."""
 
 import copy
 
@@ -7,9 +8,10 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from jaxquad.claims import Claim, evaluate_claim, parse_paper, with_derived
+from jaxquad.analysis.claims import evaluate_claim, with_derived
 from jaxquad.cli import app
 from jaxquad.study import StudyError, load_study, parse_study
+from jaxquad.study.paper import Claim, parse_paper
 
 AXES = ("roll", "pitch", "yaw")
 BASE = {

@@ -16,8 +16,8 @@ from distributed import Client, LocalCluster
 from test_sweep import sweep, write_study
 from typer.testing import CliRunner
 
-from jaxquad import cluster as jq_cluster
 from jaxquad.cli import app
+from jaxquad.sweep import cluster as jq_cluster
 
 pytestmark = pytest.mark.slow
 
@@ -27,13 +27,34 @@ def local_cluster():
     return LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
 
 
+def count_traces(client) -> None:
+    """On every worker, count JAX's traces of the chunk program (its own compile events)."""
+
+    def register():
+        import builtins
+        import collections
+
+        import jax
+
+        counts = builtins._jaxquad_traces = collections.Counter()
+
+        def listener(event, duration, **kw):
+            if event == "/jax/core/compile/jaxpr_trace_duration":
+                counts[kw.get("fun_name")] += 1
+
+        jax.monitoring.register_event_duration_secs_listener(listener)
+
+    client.run(register)
+
+
 def trace_counts(client) -> list[int]:
-    return sorted(client.run(lambda: __import__("jaxquad.sweep").sweep.TRACE_COUNT["n"]).values())
+    return sorted(client.run(lambda: __import__("builtins")._jaxquad_traces["chunk_program"]).values())
 
 
 def test_a_local_cluster_gives_the_results_of_a_local_run_bit_for_bit(tmp_path):
     path = write_study(tmp_path, samples=100)
     with local_cluster() as cl, Client(cl) as client:
+        count_traces(client)
         remote = sweep(path, tmp_path / "remote", chunk_size=32, devices=None, scheduler=cl.scheduler_address)
         # Two controllers, four chunks each: every worker traced each controller it ran at most once.
         counts = trace_counts(client)
@@ -45,7 +66,8 @@ def test_a_local_cluster_gives_the_results_of_a_local_run_bit_for_bit(tmp_path):
     pd.testing.assert_frame_equal(on_disk, local, check_exact=True)
     manifest = json.loads((tmp_path / "remote" / "manifest.json").read_text())
     assert manifest["status"] == "complete"
-    cluster = manifest["settings_info"]["cluster"]
+    cluster = manifest["sessions"][-1]
+    assert cluster["executor"] == "cluster" and cluster["host"]
     assert cluster["scheduler"] == cl.scheduler_address and cluster["workers"] == workers
     assert len(cluster["hardware"]) == 1 and "cpu" in cluster["hardware"][0]
     assert sorted(p.name for p in (tmp_path / "remote" / "chunks").iterdir()) == sorted(
@@ -88,7 +110,7 @@ def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
     local = sweep(path, tmp_path / "local", **kw)
     pd.testing.assert_frame_equal(result["df"], local, check_exact=True)
     assert len(list((out / "chunks").glob("*.parquet"))) == 30
-    hardware = json.loads((out / "manifest.json").read_text())["settings_info"]["cluster"]["hardware"]
+    hardware = json.loads((out / "manifest.json").read_text())["sessions"][-1]["hardware"]
     assert len(hardware) == 1  # both workers on this machine
 
 
@@ -106,9 +128,9 @@ def test_a_killed_client_resumes_on_the_cluster(tmp_path):
         proc.wait()
         kept = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("*.parquet")}
         assert 1 <= len(kept) < 12 and not (out / "results.parquet").exists()
+        # Everything but where it runs comes from the run folder.
         resumed = CliRunner().invoke(
-            app,
-            ["sweep", str(path), "--out", str(out), *args, "--resume", "--scheduler", cl.scheduler_address],
+            app, ["resume", str(out), "--no-progress", "--no-report", "--scheduler", cl.scheduler_address]
         )
         assert resumed.exit_code == 0, resumed.output
     # Finished chunks were kept, not recomputed.
@@ -137,23 +159,21 @@ def test_bad_scheduler_options_exit_2_and_write_nothing(tmp_path, monkeypatch, o
 
 
 def test_a_chunk_that_fails_on_every_attempt_stops_the_sweep_and_keeps_the_others(tmp_path, monkeypatch):
-    import jaxquad.sweep as sw
-
     path = write_study(tmp_path, samples=64)
     out = tmp_path / "remote"
-    real, attempts = sw.run_chunk, []
+    real, attempts = jq_cluster.run_chunk, []
 
-    def flaky(study, controller, rows, indices, *args):
-        if indices[0] == 32:
+    def flaky(task, devices):
+        if task.samples[0] == 32:
             attempts.append(1)
             raise ValueError("broken worker library")
-        return real(study, controller, rows, indices, *args)
+        return real(task, devices)
 
-    monkeypatch.setattr(sw, "run_chunk", flaky)
+    monkeypatch.setattr(jq_cluster, "run_chunk", flaky)
     # Threads in this process, so the patched function is the one the workers call.
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cl:
         with pytest.raises(
-            jq_cluster.ClusterError, match="1 chunk.*chunk 2 of 'pid'.*broken worker.*--resume"
+            jq_cluster.ClusterError, match="1 chunk.*chunk 2 of 'pid'.*broken worker.*resume the sweep"
         ):
             sweep(path, out, chunk_size=16, devices=None, scheduler=cl.scheduler_address, controllers=["pid"])
     assert len(attempts) == 1 + jq_cluster.RETRIES
@@ -161,7 +181,7 @@ def test_a_chunk_that_fails_on_every_attempt_stops_the_sweep_and_keeps_the_other
     # The failure stopped nothing else: the three other chunks are stored.
     stored = sorted(p.name for p in (out / "chunks").glob("*.parquet"))
     assert stored == [f"pid-{i:06d}.parquet" for i in (0, 1, 3)] and not (out / "results.parquet").exists()
-    monkeypatch.setattr(sw, "run_chunk", real)
+    monkeypatch.setattr(jq_cluster, "run_chunk", real)
     resumed = sweep(path, out, chunk_size=16, resume=True, controllers=["pid"])  # locally, this time
     local = sweep(path, tmp_path / "local", chunk_size=16, controllers=["pid"])
     pd.testing.assert_frame_equal(resumed, local, check_exact=True)

@@ -73,7 +73,7 @@ def test_applied_input_respects_limits_on_every_step(name):
     hit = []
     for scenario, inertia in cases:
         traj = run(ctrl, scenario, plant(inertia)).trajectory
-        hit.append(assert_limits_respected(traj.u, ctrl.limits))
+        hit.append(assert_limits_respected(traj.control.u, ctrl.limits))
     assert max(hit) > 0.05, "the limit test never reached a limit"
 
 
@@ -167,7 +167,7 @@ def test_observer_removes_a_constant_matched_disturbance():
 
 def test_adaptive_horizon_stays_in_bounds_and_moves():
     traj = run(do_afmpc(), paper_scenario("hover-disturbance", steps=100), plant(NOMINAL)).trajectory
-    h = np.asarray(traj.horizon)
+    h = np.asarray(traj.control.horizon)
     assert h.min() >= 6 and h.max() <= 20 and len(np.unique(h)) > 3
     assert np.all(np.abs(np.diff(h)) <= 1)
 

@@ -51,7 +51,7 @@ def test_closed_loop_qps_match_daqp(make, dtype):
         # The controller's own answer at each step: u_c(k) + u_d before the
         # final saturation is the QP's first move; recompute it from the
         # recorded problem exactly as the step does, and compare it with DAQP.
-        u_c = np.asarray(traj.u_c, np.float64)
+        u_c = np.asarray(traj.control.u_c, np.float64)
         valid = np.asarray(traj.valid)
         assert valid.all(), "a recorded loop diverged"
         for k in range(problems.H.shape[0]):

@@ -124,28 +124,30 @@ def test_html_is_self_contained_and_escaped(run):
 
 
 def test_provenance_says_where_the_chunks_ran(run, tmp_path):
+    import socket
+
     from jaxquad.report.content import collect
 
     out, _ = run
-    assert dict(collect(out).provenance)["computed on"] == "1 local cpu device(s); blocks of 64 samples"
-    # The same run as if it had come back from a cluster (jaxquad/cluster.py writes this record).
+    here = f"1 local cpu device(s) on {socket.gethostname()}"
+    assert dict(collect(out).provenance)["computed on"] == f"{here}; blocks of 64 samples"
+    # The same run as if its second session had come back from a cluster (the record it writes).
     copy = tmp_path / "run"
     shutil.copytree(out, copy)
     manifest = json.loads((copy / "manifest.json").read_text())
-    manifest["settings_info"].update(
-        devices=None,
-        device_kind=None,
-        cluster={
-            "scheduler": "tcp://10.0.0.1:8786",
-            "workers": ["a", "b"],
-            "hardware": ["x86_64 EPYC (cpu)"],
-        },
-    )
+    cluster = {"executor": "cluster", "scheduler": "tcp://10.0.0.1:8786", "workers": ["a", "b"],
+               "hardware": ["x86_64 EPYC (cpu)"]}  # fmt: skip
+    manifest["sessions"].append({**manifest["sessions"][0], **cluster})
     (copy / "manifest.json").write_text(json.dumps(manifest))
     assert dict(collect(copy).provenance)["computed on"] == (
-        "dask cluster at tcp://10.0.0.1:8786, 2 worker(s) at the start; hardware: x86_64 EPYC (cpu); "
-        "blocks of 64 samples"
+        f"{here}; then dask cluster at tcp://10.0.0.1:8786, 2 worker(s) at the start; hardware: x86_64 EPYC "
+        "(cpu); blocks of 64 samples"
     )
+    # A folder written before sessions recorded it kept the last session's in settings_info.
+    manifest["sessions"] = [{"start": "-", "end": "-", "wall_s": 1.0}]
+    manifest["settings_info"] = {"devices": None, "device_kind": None, "cluster": cluster}
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    assert dict(collect(copy).provenance)["computed on"].startswith("dask cluster at tcp://10.0.0.1:8786")
 
 
 def test_pdf_pages_and_text(run):
@@ -267,4 +269,4 @@ def test_report_command(run, tmp_path):
     for f in ("study.toml", "results.parquet"):
         shutil.copy(run[0] / f, tmp_path / "half" / f)
     res = runner.invoke(app, ["report", str(tmp_path / "half")])
-    assert res.exit_code == 2 and "not finished" in res.output and "--resume" in res.output
+    assert res.exit_code == 2 and "not finished" in res.output and "resume it" in res.output

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from jaxquad.sampling import draw_design, inverse_cdf, unit_design
 from jaxquad.study import Distribution, parse_study
+from jaxquad.study.design import draw_design, inverse_cdf, unit_design
 
 STUDY = {
     "sampler": {"method": "random", "samples": 4000, "seed": 3},

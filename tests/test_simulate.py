@@ -30,7 +30,7 @@ def test_a_diverging_sample_is_flagged_and_does_not_poison_the_batch():
     valid = np.asarray(batch.trajectory.valid[1])
     k = int(batch.metrics.diverged_step[1])
     assert valid[:k].all() and not valid[k:].any()
-    assert np.all(np.asarray(batch.trajectory.u[1, k:]) == 0)
+    assert np.all(np.asarray(batch.trajectory.control.u[1, k:]) == 0)
 
 
 def test_metrics_match_a_direct_numpy_computation():
@@ -47,7 +47,7 @@ def test_metrics_match_a_direct_numpy_computation():
     outside = np.nonzero(norm >= SETTLE_TOL)[0]
     expected = np.nan if outside[-1] == len(norm) - 1 else (outside[-1] + 1) * 0.2
     np.testing.assert_allclose(m.settling_time_s, expected)
-    np.testing.assert_allclose(m.control_effort, np.sum(np.asarray(tr.u) ** 2) * 0.2, rtol=1e-12)
+    np.testing.assert_allclose(m.control_effort, np.sum(np.asarray(tr.control.u) ** 2) * 0.2, rtol=1e-12)
     assert not bool(m.diverged) and int(m.diverged_step) == -1
 
 

@@ -7,9 +7,9 @@ import pandas as pd
 import pytest
 from scipy import stats as sps
 
-from jaxquad import stats
-from jaxquad.sampling import draw_design, unit_design
+from jaxquad.analysis import stats
 from jaxquad.study import StudyError, parse_study
+from jaxquad.study.design import draw_design, unit_design
 
 
 def _frame(values: dict[str, np.ndarray], metric: str = "m", diverged: dict | None = None, **params):
@@ -304,7 +304,7 @@ def test_saltelli_study_errors(change, needle):
 def test_saltelli_samples_override_is_checked():
     study = parse_study(ISHIGAMI_STUDY)
     assert study.with_overrides(samples=32 * 5).sampler.samples == 160
-    with pytest.raises(StudyError, match="--samples: with sampler.method = 'saltelli'"):
+    with pytest.raises(StudyError, match="^samples: with sampler.method = 'saltelli'"):
         study.with_overrides(samples=100)
 
 

@@ -102,9 +102,9 @@ def test_inertia_must_be_positive_in_absolute_terms():
 
 def test_overrides_are_validated():
     s = parse_study(BASE)
-    with pytest.raises(StudyError, match="--samples"):
+    with pytest.raises(StudyError, match="^samples: must be >= 1"):
         s.with_overrides(samples=0)
-    with pytest.raises(StudyError, match="--controllers: unknown pid"):
+    with pytest.raises(StudyError, match="^controllers: unknown pid"):
         s.with_overrides(controllers=["pid"])
     assert s.with_overrides(controllers=["np6"]).controller_names == ("np6",)
 

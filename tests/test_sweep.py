@@ -13,13 +13,16 @@ import jax
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import traced
 from typer.testing import CliRunner
 
 from jaxquad import sweep as sw
 from jaxquad.cli import app
-from jaxquad.sampling import draw_design
-from jaxquad.simulate import simulate
-from jaxquad.study import load_study
+from jaxquad.controllers import linear_mpc, pid
+from jaxquad.dynamics import AXES
+from jaxquad.scenario import paper_scenario
+from jaxquad.simulate import plant, simulate
+from jaxquad.study import StudyError, draw_design, load_study
 
 STUDY = """
 name = "tiny"
@@ -94,9 +97,13 @@ def test_determinism_and_chunk_size_invariance_bit_for_bit(tmp_path):
 
 def test_one_compilation_per_controller(tmp_path):
     path = write_study(tmp_path, samples=50)
-    before = sw.TRACE_COUNT["n"]
-    sweep(path, tmp_path / "r", chunk_size=16)  # 4 chunks per controller, the last one padded
-    assert sw.TRACE_COUNT["n"] - before <= 2
+    with traced() as traces:
+        sweep(path, tmp_path / "r", chunk_size=16, lanes=8)  # 4 chunks per controller, the last one padded
+    # At most one per controller, whatever the chunk count (none if this process compiled them before).
+    assert traces["chunk_program"] <= 2
+    with traced() as traces:  # other samples, seed and chunk count: the same programs
+        sweep(path, tmp_path / "again", chunk_size=16, lanes=8, samples=70, seed=3)
+    assert traces["chunk_program"] == 0
 
 
 @pytest.mark.slow
@@ -110,9 +117,10 @@ def test_sweep_equals_a_loop_of_single_simulations(tmp_path):
     for controller in ("do-afmpc", "pid"):
         rows = res[res.controller == controller].set_index("sample")
         for i in range(0, 200, 1 if controller == "pid" else 4):
-            one = sw.build_inputs(study, controller, design, np.array([i]))
-            args = jax.tree_util.tree_map(lambda v: v[0], one)
-            m = step(*args).metrics
+            with sw.precision(study.precision):
+                one = sw.loop_inputs(study, controller, {k: v[[i]] for k, v in design.items()}, np.array([i]))
+                one = jax.tree_util.tree_map(lambda v: v[0], one)
+                m = step(one.controller, one.scenario, one.plant).metrics
             np.testing.assert_allclose(
                 rows.loc[i, ["rmse_roll_rad", "rmse_pitch_rad", "rmse_yaw_rad"]].to_numpy(float),
                 np.asarray(m.rmse_rad),
@@ -230,17 +238,18 @@ def test_two_cpu_devices_give_the_results_of_one_bit_for_bit(tmp_path):
     code = textwrap.dedent(f"""
         import jax
         from jaxquad.sweep import run_sweep, use_cpu_devices
-        assert use_cpu_devices(2) == 2
+        assert use_cpu_devices() == 2
         for devices, out in ((2, "two"), (1, "one")):
             run_sweep({str(path)!r}, out={str(tmp_path)!r} + "/" + out, chunk_size=130,
                       devices=devices, progress=False)
     """)
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=600)
+    env = {**os.environ, "JAX_NUM_CPU_DEVICES": "2"}  # two devices whatever the machine's cores
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=600, env=env)
     one = pd.read_parquet(tmp_path / "one" / "results.parquet")
     two = pd.read_parquet(tmp_path / "two" / "results.parquet")
     pd.testing.assert_frame_equal(one, two, check_exact=True)
     manifest = json.loads((tmp_path / "two" / "manifest.json").read_text())
-    assert manifest["settings_info"]["devices"] == 2
+    assert manifest["sessions"][-1]["devices"] == 2
     # And both equal this process's single-device sweep: the device count is not part of the result.
     here = sweep(path, tmp_path / "here", chunk_size=64)
     pd.testing.assert_frame_equal(here, one, check_exact=True)
@@ -287,12 +296,16 @@ def test_cli_runs_prints_a_summary_and_refuses_a_changed_study_on_resume(tmp_pat
     assert res.exit_code == 0, res.output
     assert "pid" in res.output and "rmse roll" in res.output
     again = runner.invoke(app, base)
-    assert again.exit_code == 2 and "--resume" in again.output
-    changed = runner.invoke(app, [*base, "--chunk-size", "16", "--seed", "5", "--resume"])
-    assert changed.exit_code == 2 and "seed" in changed.output
+    assert again.exit_code == 2 and "--out" in again.output and "already holds a sweep" in again.output
+    changed = runner.invoke(app, [*base, "--seed", "5", "--resume"])
+    assert (
+        changed.exit_code == 2 and "--seed: " in changed.output and "seed (was 11, now 5)" in changed.output
+    )
     fresh = tmp_path / "devices"
     bad = runner.invoke(app, ["sweep", str(path), "--out", str(fresh), "--devices", "0", "--no-progress"])
     assert bad.exit_code == 2 and "--devices: must be >= 1" in bad.output and not fresh.exists()
+    many = runner.invoke(app, ["sweep", str(path), "--out", str(fresh), "--devices", "500", "--no-progress"])
+    assert many.exit_code == 2 and "--devices: must be <=" in many.output and not fresh.exists()
 
 
 def test_block_width_is_a_setting_results_agree_to_rounding_and_resume_keeps_it(tmp_path):
@@ -301,7 +314,7 @@ def test_block_width_is_a_setting_results_agree_to_rounding_and_resume_keeps_it(
     again = sweep(path, tmp_path / "16b", chunk_size=16, lanes=16)  # 3 chunks of one block
     pd.testing.assert_frame_equal(narrow, again, check_exact=True)
     wide = sweep(path, tmp_path / "64", chunk_size=40)
-    rmse = [f"rmse_{a}_rad" for a in sw.AXES]
+    rmse = [f"rmse_{a}_rad" for a in AXES]
     rel = lambda c: np.abs(
         narrow.loc[narrow.controller == c, rmse].to_numpy() / wide.loc[wide.controller == c, rmse].to_numpy()
         - 1
@@ -319,8 +332,8 @@ def test_block_width_is_a_setting_results_agree_to_rounding_and_resume_keeps_it(
     )
     manifest = json.loads((tmp_path / "16" / "manifest.json").read_text())
     assert manifest["settings"]["lanes"] == 16
-    with pytest.raises(sw.StudyError, match="lanes"):
-        sweep(path, tmp_path / "16", chunk_size=40, resume=True)  # resumed with the default 64
+    with pytest.raises(StudyError, match="lanes"):
+        sweep(path, tmp_path / "16", chunk_size=40, lanes=64, resume=True)  # resumed with other lanes
     result = CliRunner().invoke(app, ["sweep", str(path), "--out", str(tmp_path / "x"), "--lanes", "0"])
     assert result.exit_code == 2 and "--lanes" in result.output and not (tmp_path / "x").exists()
 
@@ -382,3 +395,52 @@ def test_default_chunk_is_one_block_and_run_folders_from_before_lanes_resume(tmp
     (old / "results.parquet").unlink()
     resumed = sweep(path, old, chunk_size=100, controllers=["pid"], resume=True)
     pd.testing.assert_frame_equal(resumed, full, check_exact=True)
+
+
+def test_sampled_controller_options_equal_single_runs_built_by_the_factory(tmp_path):
+    # Sampling w_scale crashed before the parameter registry (KeyError in the per-sample build).
+    path = tmp_path / "options.toml"
+    path.write_text("""
+precision = "float64"
+[sampler]
+samples = 6
+seed = 2
+[scenario]
+steps = 15
+[controllers.mpc]
+type = "mpc"
+[controllers.pid]
+type = "pid"
+[uncertain."mpc.w_scale"]
+dist = "uniform"
+low = 0.5
+high = 2.0
+[uncertain."pid.wn"]
+dist = "uniform"
+low = 2.0
+high = 4.0
+""")
+    df = sweep(path, tmp_path / "r", lanes=8).set_index(["controller", "sample"])
+    step = jax.jit(simulate)
+    scen, pl = paper_scenario("tracking", steps=15, dtype=np.float64), plant(dtype=np.float64)
+    with sw.precision("float64"):
+        for i in range(6):
+            s, wn = df.loc[("mpc", i), "mpc.w_scale"], df.loc[("pid", i), "pid.wn"]
+            for c, ctrl in (("mpc", linear_mpc(w=(0.075 * s, 0.075 * s, 0.045 * s))), ("pid", pid(wn=wn))):
+                m = step(ctrl, scen, pl).metrics
+                np.testing.assert_allclose(
+                    df.loc[(c, i), ["rmse_roll_rad", "rmse_pitch_rad", "rmse_yaw_rad"]].to_numpy(float),
+                    np.asarray(m.rmse_rad),
+                    rtol=1e-6,  # the QP's tolerance: batched and unbatched kernels may round differently
+                )
+
+
+def test_a_sweep_leaves_the_process_precision_as_it_found_it(tmp_path):
+    path = write_study(tmp_path, samples=4, precision="float64")
+    before = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", False)
+    try:
+        sweep(path, tmp_path / "r", controllers=["pid"])
+        assert jax.config.jax_enable_x64 is False
+    finally:
+        jax.config.update("jax_enable_x64", before)

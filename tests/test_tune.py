@@ -10,19 +10,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import traced
 from typer.testing import CliRunner
 
-from jaxquad import tune as tn
-from jaxquad import worstcase as wc
 from jaxquad._pytree import replace
 from jaxquad.cli import app
 from jaxquad.controllers import make_controller
 from jaxquad.objective import DIVERGED_COST, risk, tracking_cost
 from jaxquad.report import build_report
 from jaxquad.scenario import paper_scenario
+from jaxquad.search import tune as tn
+from jaxquad.search import worstcase as wc
 from jaxquad.simulate import plant, simulate
 from jaxquad.study import StudyError, load_study
-from jaxquad.sweep import build_inputs, run_sweep
+from jaxquad.sweep import loop_inputs, precision, run_sweep
 
 PID_STUDY = """
 name = "tune-pid"
@@ -129,19 +130,19 @@ def write(tmp_path, text, name="study.toml"):
 def test_tuning_lowers_the_held_out_objective_without_recompiling(tmp_path):
     path = write(tmp_path, PID_STUDY)
     run_sweep(path, out=tmp_path / "run", progress=False)  # tuning kept in a run folder: reported
-    before = tn.TRACE_COUNT["n"]
-    r = tn.run_tune(path, train_samples=8, test_samples=16, steps=12, learning_rate=0.15,
-                    out=tmp_path / "run" / "tuning", progress=False)  # fmt: skip
-    assert tn.TRACE_COUNT["n"] - before == 1  # one trace of value_and_grad for all 13 evaluations
+    with traced() as traces:
+        r = tn.run_tune(path, train_samples=8, test_samples=16, steps=12, learning_rate=0.15,
+                        out=tmp_path / "run" / "tuning", progress=False)  # fmt: skip
+    assert traces["loss"] == 1  # one trace of value_and_grad(loss) for all 13 evaluations
     # Deliberately weak gains: the held-out objective (new plants, another seed) must fall clearly.
     assert r.heldout_objective_after < 0.8 * r.heldout_objective_before
     assert r.curve["objective"].iloc[-1] < r.curve["objective"].iloc[0]
     assert all(np.all(v > 0) for v in r.after.values())
     summary = json.loads((r.out / "summary.json").read_text())
     assert summary["test_seed"] == summary["seed"] + 1 == 4
-    # The tuned study loads, and its tuned controller carries the tuned gains.
+    # The tuned study loads, under its own name, and its tuned controller carries the tuned gains.
     tuned = load_study(r.out / "tuned-study.toml")
-    assert tuned.controller_names == ("pid", "pid-tuned")
+    assert tuned.controller_names == ("pid", "pid-tuned") and tuned.name == "tune-pid-tuned"
     opts = tuned.controller("pid-tuned").option_dict
     np.testing.assert_allclose(opts["kp"], r.after["kp"], rtol=1e-12)
     # The held-out sweep is an ordinary run folder with both controllers on the same samples.
@@ -157,12 +158,12 @@ def test_tuning_lowers_the_held_out_objective_without_recompiling(tmp_path):
 @pytest.mark.parametrize(
     "kwargs,message",
     [
-        ({"params": ["q"]}, "--params: 'q' cannot be tuned on pid (pid); allowed: kp, ki, kd"),
-        ({"objective": "median"}, "--objective: must be one of mean, p95, cvar"),
-        ({"controller": "lqr"}, "--controller: 'lqr' is not in the study; allowed: pid"),
-        ({"seed": 2, "test_seed": 2}, "--test-seed: must differ from --seed"),
-        ({"learning_rate": -1.0}, "--learning-rate: must be a positive number"),
-        ({"train_samples": 1}, "--train-samples: must be >= 2"),
+        ({"params": ["q"]}, "params: 'q' cannot be tuned on pid (pid); allowed: kp, ki, kd"),
+        ({"objective": "median"}, "objective: must be one of mean, p95, cvar"),
+        ({"controller": "lqr"}, "controller: 'lqr' is not in the study; allowed: pid"),
+        ({"seed": 2, "test_seed": 2}, "test_seed: must differ from seed"),
+        ({"learning_rate": -1.0}, "learning_rate: must be a positive number"),
+        ({"train_samples": 1}, "train_samples: must be >= 2"),
     ],
 )
 def test_tune_rejects_bad_options_before_writing(tmp_path, kwargs, message):
@@ -176,7 +177,10 @@ def test_cli_tune_and_worst_case_exit_2_on_bad_options(tmp_path):
     path = write(tmp_path, PID_STUDY)
     runner = CliRunner()
     res = runner.invoke(app, ["tune", str(path), "--params", "zeta", "--out", str(tmp_path / "t")])
-    assert res.exit_code == 2 and "allowed: kp, ki, kd" in res.output and not (tmp_path / "t").exists()
+    assert res.exit_code == 2 and "--params: 'zeta'" in res.output and "allowed: kp, ki, kd" in res.output
+    assert not (tmp_path / "t").exists()
+    res = runner.invoke(app, ["tune", str(path), "--test-seed", "3", "--out", str(tmp_path / "t")])
+    assert res.exit_code == 2 and "--test-seed: must differ from seed" in res.output
     res = runner.invoke(app, ["worst-case", str(path), "--starts", "0", "--out", str(tmp_path / "w")])
     assert res.exit_code == 2 and "--starts: must be >= 1" in res.output and not (tmp_path / "w").exists()
 
@@ -192,10 +196,11 @@ def test_search_box_follows_the_distributions(tmp_path):
 def test_worst_case_search_beats_its_starts(tmp_path):
     path = write(tmp_path, DISTURBANCE_STUDY)
     run_sweep(path, out=tmp_path / "run", progress=False)
-    before = wc.TRACE_COUNT["n"]
     out = tmp_path / "run" / "worst-case"
-    r = wc.run_worst_case(path, starts=2, steps=10, learning_rate=0.1, out=out, progress=False)
-    assert wc.TRACE_COUNT["n"] - before <= 2  # value_and_grad and the per-start cost, traced once each
+    with traced() as traces:
+        r = wc.run_worst_case(path, starts=2, steps=10, learning_rate=0.1, out=out, progress=False)
+    # The gradient and the per-start cost are traced once each for all 10 steps.
+    assert traces["<lambda>"] == 1 and traces["costs"] == 1
     cases = r.cases
     # Never worse than where it started (both scored by the same unbatched loop) ...
     assert np.all(cases["found_cost"] >= cases["start_cost"])
@@ -208,8 +213,11 @@ def test_worst_case_search_beats_its_starts(tmp_path):
     # reported parameters (an independent construction of the same closed loop).
     study = load_study(path)
     design = {k: np.array([v]) for k, v in r.worst_found["params"].items()}
-    one = jax.tree_util.tree_map(lambda v: v[0], build_inputs(study, "mpc", design, np.array([0])))
-    again = float(jax.jit(lambda *a: tracking_cost(simulate(*a).metrics))(*one))
+    with precision(study.precision):
+        one = jax.tree_util.tree_map(lambda v: v[0], loop_inputs(study, "mpc", design, np.array([0])))
+        again = float(
+            jax.jit(lambda *a: tracking_cost(simulate(*a).metrics))(one.controller, one.scenario, one.plant)
+        )
     assert again == pytest.approx(r.worst_found["cost"], rel=1e-5)
     assert r.simulations == {
         "monte_carlo": 16,

@@ -46,11 +46,9 @@ from jaxquad.observer import (
     observer_init,
     observer_update,
 )
-from jaxquad.params import InputLimits, default_dtype, paper_limits, saturate
+from jaxquad.params import NOMINAL_INERTIA, InputLimits, default_dtype, paper_limits, saturate
 from jaxquad.prediction import condense
 from jaxquad.qp import box_and_rate_constraints, solve_qp
-
-NOMINAL_INERTIA = (0.029, 0.029, 0.055)
 
 
 @pytree_dataclass

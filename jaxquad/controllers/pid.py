@@ -25,12 +25,11 @@ from jax import Array
 from jaxquad._pytree import pytree_dataclass
 from jaxquad.controllers.base import ControlOutput, no_qp_output
 from jaxquad.dynamics import OUTPUT_INDEX, euler_rates
-from jaxquad.params import InputLimits, default_dtype, paper_limits, saturate
+from jaxquad.params import NOMINAL_INERTIA, InputLimits, default_dtype, paper_limits, saturate
 
 DEFAULT_WN = 3.0
 DEFAULT_ZETA = 1.0
 DEFAULT_KI_RATIO = 4.0  # Ki = Kp wn / DEFAULT_KI_RATIO
-NOMINAL_INERTIA = (0.029, 0.029, 0.055)
 
 
 @pytree_dataclass

@@ -1,7 +1,7 @@
 """Reports of a finished sweep: ``report.html``, ``report.pdf`` and ``figures/*.png`` in its run folder.
 
 ``content`` reads the run folder into sections of tables, figures and text (statistics from
-:mod:`jaxquad.stats`, paper claims from :mod:`jaxquad.claims`); ``html`` and ``pdf`` lay the
+:mod:`jaxquad.analysis.stats`, paper claims from :mod:`jaxquad.analysis.claims`); ``html`` and ``pdf`` lay the
 same content out; ``figures`` draws. Host side only (pandas, matplotlib, jinja2).
 
 Every file is rendered in memory (or to a temporary name) first and moved into place, so an
@@ -14,7 +14,9 @@ import os
 from pathlib import Path
 
 from jaxquad.report.content import Figure, ReportError, check_run_dir, collect
-from jaxquad.storage import write_atomic
+from jaxquad.report.html import render_html
+from jaxquad.report.pdf import write_pdf
+from jaxquad.sweep.storage import write_atomic
 
 __all__ = ["ReportError", "build_report", "check_run_dir"]
 
@@ -28,9 +30,6 @@ def build_report(run_dir: str | os.PathLike) -> dict[str, Path]:
     Raises:
         ReportError: ``run_dir`` is not a finished run folder (the message names what is missing).
     """
-    from jaxquad.report.html import render_html
-    from jaxquad.report.pdf import write_pdf
-
     run_dir = Path(run_dir)
     report = collect(run_dir)
     html = render_html(report).encode()

@@ -12,15 +12,20 @@ import math
 import re
 import time
 import tomllib
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from jaxquad import claims as claims_mod
-from jaxquad import stats
+from jaxquad.analysis import claims as claims_mod
+from jaxquad.analysis import stats
 from jaxquad.report import figures as F
-from jaxquad.study import MPC_SAMPLED_OPTIONS, PARAMETERS, PID_SAMPLED_OPTIONS, StudyError, parse_study
+from jaxquad.study.errors import StudyError
+from jaxquad.study.paper import parse_paper
+from jaxquad.study.parameters import unit_of
+from jaxquad.study.parse import parse_study
+from jaxquad.sweep.storage import MANIFEST, ResumeError, check_rows, file_sha256, read_json
 
 #: The metric the distributions, sensitivity and convergence sections are about.
 KEY_METRIC = "rmse_norm_rad"
@@ -35,8 +40,9 @@ SUMMARY = (
     "control_effort",
 )
 PAIRED = ("rmse_norm_rad", "rmse_steady_mean_rad", "max_abs_error_max_rad")
-REQUIRED = ("manifest.json", "study.toml", "results.parquet")
-NOTES = Path(__file__).resolve().parents[2] / "docs" / "paper-notes.md"
+REQUIRED = (MANIFEST, "study.toml", "results.parquet")
+#: The interpretation defaults in force, shipped with the package (docs/paper-notes.md links here).
+NOTES = "paper-notes.md"
 
 
 class ReportError(StudyError):
@@ -121,26 +127,71 @@ def pct_ci(x, lo, hi) -> str:
 # Reading the run folder.
 
 
-def check_run_dir(run_dir: Path) -> None:
+def check_run_dir(run_dir: Path) -> tuple[dict, pd.DataFrame]:
+    """A finished run folder's manifest and results, verified: every file the manifest records
+    (results, chunks) hashes to its record, and the results hold one row per (controller, sample).
+
+    Raises:
+        ReportError: naming what is missing, unfinished, unreadable or not as recorded.
+    """
     if not run_dir.is_dir():
         raise ReportError(
-            f"DIR: {str(run_dir)!r} is not a folder (give a run folder written by jaxquad sweep)"
+            "run_dir", f"{str(run_dir)!r} is not a folder (give a run folder written by a sweep)"
         )
     missing = [f for f in REQUIRED if not (run_dir / f).is_file()]
     if missing:
         raise ReportError(
-            f"DIR: {str(run_dir)!r} is not a finished run folder: missing {', '.join(missing)} "
-            "(written by jaxquad sweep)"
+            "run_dir",
+            f"{str(run_dir)!r} is not a finished run folder: missing {', '.join(missing)} (written by a "
+            "sweep)",
         )
-    status = json.loads((run_dir / "manifest.json").read_text()).get("status")
+    try:
+        manifest = read_json(run_dir / MANIFEST, "manifest")
+    except ResumeError as e:
+        raise ReportError("run_dir", e.message) from None
+    status = manifest.get("status")
     if status != "complete":
         raise ReportError(
-            f"DIR: the sweep in {str(run_dir)!r} is not finished (manifest status {status!r}); "
-            "rerun it with jaxquad sweep --resume"
+            "run_dir",
+            f"the sweep in {str(run_dir)!r} is not finished (manifest status {status!r}); resume it first",
         )
+    resume = "resume the sweep: it recomputes what is wrong and rewrites the results"
+    for name, rec in manifest.get("outputs", {}).items():
+        if (run_dir / name).is_file() and file_sha256(run_dir / name) != rec["sha256"]:
+            raise ReportError(
+                "run_dir",
+                f"{name} in {str(run_dir)!r} is not the file the sweep wrote (sha256 differs); {resume}",
+            )
+    bad = [
+        key
+        for key, rec in manifest.get("chunks", {}).items()
+        if not (run_dir / "chunks" / f"{key}.parquet").is_file()
+        or file_sha256(run_dir / "chunks" / f"{key}.parquet") != rec["sha256"]
+    ]
+    if bad:
+        raise ReportError(
+            "run_dir",
+            f"chunk(s) {', '.join(bad[:5])}{' ...' if len(bad) > 5 else ''} of {str(run_dir)!r} are missing "
+            f"or not as recorded; {resume}",
+        )
+    try:
+        results = pd.read_parquet(run_dir / "results.parquet")
+    except Exception as e:  # noqa: BLE001 - any unreadable file
+        raise ReportError(
+            "run_dir", f"results.parquet in {str(run_dir)!r} is unreadable ({type(e).__name__}); {resume}"
+        ) from None
+    settings = manifest.get("settings", {})
+    names = settings.get("controllers") or list(results["controller"].unique())
+    try:
+        check_rows(
+            results, names, int(settings.get("samples", results["sample"].max() + 1)), where="results.parquet"
+        )
+    except ResumeError as e:
+        raise ReportError("run_dir", f"{e.message}; {resume}") from None
+    return manifest, results
 
 
-def _load_study(run_dir: Path):
+def _load_study(run_dir: Path, name: str):
     """(study text, study or None, paper or None, a note on what could not be read)."""
     text = (run_dir / "study.toml").read_text()
     if text.startswith("# study given as a Python object"):  # storage.study_bytes
@@ -151,25 +202,19 @@ def _load_study(run_dir: Path):
         return text, None, None, f"study.toml is not valid TOML ({e})"
     paper_raw = data.pop("paper", {})
     try:
-        study = parse_study(data, name=run_dir.name)
+        study = parse_study(data, name=name)
     except StudyError as e:
         return text, None, None, f"study.toml no longer validates ({e})"
     try:
-        paper = claims_mod.parse_paper(
-            paper_raw, controllers=study.controller_names, timing=study.timing.enabled
-        )
+        paper = parse_paper(paper_raw, controllers=study.controller_names, timing=study.timing.enabled)
     except StudyError as e:
         return text, study, None, f"the study's [paper] table was not read: {e}"
     return text, study, paper, ""
 
 
-def _param_units(study) -> dict[str, str]:
-    out = {k: v.unit for k, v in PARAMETERS.items()}
-    if study is not None:
-        for c in study.controllers:
-            opts = PID_SAMPLED_OPTIONS if c.type == "pid" else MPC_SAMPLED_OPTIONS
-            out.update({f"{c.name}.{k}": v.unit for k, v in opts.items()})
-    return out
+def _param_units(study, params) -> dict[str, str]:
+    controllers = {c.name: c for c in study.controllers} if study is not None else {}
+    return {p: unit_of(p, controllers) for p in params}
 
 
 # ---------------------------------------------------------------------------
@@ -329,7 +374,7 @@ def _sensitivity_section(res, controllers, study, params) -> Section | None:
             "scatter",
             "Key metric against the most influential parameters",
             f"{F.display(KEY_METRIC)[0]} of every non-diverged sample against the top {len(top)} parameters.",
-            F.scatter(res, controllers, KEY_METRIC, top, _param_units(study)),
+            F.scatter(res, controllers, KEY_METRIC, top, _param_units(study, top)),
         ),
         table,
     ]
@@ -575,11 +620,23 @@ def _tuning_section(run_dir) -> Section | None:
     )
     change = t["heldout_objective_after"] / t["heldout_objective_before"] - 1
     objectives = (
-        ("training batch", str(t["train_samples"]), str(t["seed"]), fmt(t["train_objective_before"]),
-         fmt(t["train_objective_after"]), pct(t["train_objective_after"] / t["train_objective_before"] - 1)),
-        ("held-out batch", str(t["test_samples"]), str(t["test_seed"]), fmt(t["heldout_objective_before"]),
-         fmt(t["heldout_objective_after"]), pct(change)),
-    )  # fmt: skip
+        (
+            "training batch",
+            str(t["train_samples"]),
+            str(t["seed"]),
+            fmt(t["train_objective_before"]),
+            fmt(t["train_objective_after"]),
+            pct(t["train_objective_after"] / t["train_objective_before"] - 1),
+        ),
+        (
+            "held-out batch",
+            str(t["test_samples"]),
+            str(t["test_seed"]),
+            fmt(t["heldout_objective_before"]),
+            fmt(t["heldout_objective_after"]),
+            pct(change),
+        ),
+    )
     intro = Text(
         f"{t['controller']} tuned by Adam ({t['steps']} steps, learning rate {t['learning_rate']}, gradient "
         f"clipped at norm {t['clip']}, backpropagation truncated every {t['gradient_window']} samples) on "
@@ -588,8 +645,12 @@ def _tuning_section(run_dir) -> Section | None:
         f"norm was {fmt(t['max_grad_norm'])}, with {t['nonfinite_gradient_steps']} non-finite step(s). "
         f"The tuned controller is in tuning/tuned.toml; tuning/heldout/ has the held-out sweep."
     )
-    fig = _figure("tuning-learning-curve", "Learning curve", "Training objective and gradient norm per step.",
-                  F.learning_curve(curve, t["objective"]))  # fmt: skip
+    fig = _figure(
+        "tuning-learning-curve",
+        "Learning curve",
+        "Training objective and gradient norm per step.",
+        F.learning_curve(curve, t["objective"]),
+    )
     return Section(
         "tuning",
         f"Gain tuning of {t['controller']}",
@@ -633,8 +694,12 @@ def _worst_case_section(run_dir) -> Section | None:
         f"bounds ({w['found_diverged']} search result(s) diverged). Every cost of the search is re-scored by "
         "the unbatched closed loop."
     )
-    fig = _figure("worst-case-search", "Worst-case search", "Cost J per ascent step of each start.",
-                  F.search_curves(curve))  # fmt: skip
+    fig = _figure(
+        "worst-case-search",
+        "Worst-case search",
+        "Cost J per ascent step of each start.",
+        F.search_curves(curve),
+    )
     return Section(
         "worst-case",
         f"Worst-case search for {w['controller']}",
@@ -650,35 +715,39 @@ def _worst_case_section(run_dir) -> Section | None:
 # ---------------------------------------------------------------------------
 
 
-def _computed_on(manifest: dict) -> str:
-    """Where the chunks ran: local devices or a dask cluster, and the block width."""
-    info = manifest.get("settings_info", {})
-    lanes = manifest.get("settings", {}).get("lanes", 64)
-    cluster = info.get("cluster")
-    if cluster:
-        where = (
-            f"dask cluster at {cluster.get('scheduler')}, {len(cluster.get('workers', []))} worker(s) at the "
-            f"start; hardware: {'; '.join(cluster.get('hardware', [])) or 'not recorded'}"
+def _where(session: dict) -> str:
+    """Where one session's chunks ran: local devices or a dask cluster (and its hardware)."""
+    if session.get("executor") == "cluster" or "cluster" in session:
+        c = session.get("cluster", session)  # folders from before sessions held it kept it in "cluster"
+        return (
+            f"dask cluster at {c.get('scheduler')}, {len(c.get('workers', []))} worker(s) at the start; "
+            f"hardware: {'; '.join(c.get('hardware', [])) or 'not recorded'}"
         )
-    else:
-        where = f"{info.get('devices')} local {info.get('device_kind')} device(s)"
-    return f"{where}; blocks of {lanes} samples"
+    devices, kind = session.get("devices"), session.get("device_kind")
+    return f"{devices} local {kind} device(s)" + (f" on {session['host']}" if session.get("host") else "")
+
+
+def _computed_on(manifest: dict) -> str:
+    """Where the chunks ran, session by session, and the block width."""
+    lanes = manifest.get("settings", {}).get("lanes", 64)
+    sessions = [s for s in manifest.get("sessions", []) if "executor" in s or "devices" in s]
+    if not sessions:  # folders written before the sessions recorded it
+        sessions = [manifest.get("settings_info", {})]
+    places = list(dict.fromkeys(_where(s) for s in sessions))
+    return f"{'; then '.join(places)}; blocks of {lanes} samples"
 
 
 def collect(run_dir: Path) -> Report:
     run_dir = Path(run_dir)
-    check_run_dir(run_dir)
-    manifest = json.loads((run_dir / "manifest.json").read_text())
-    text, study, paper, load_note = _load_study(run_dir)
-    res = claims_mod.with_derived(pd.read_parquet(run_dir / "results.parquet"))
+    manifest, results = check_run_dir(run_dir)
+    text, study, paper, load_note = _load_study(run_dir, manifest.get("study_name", run_dir.name))
+    res = claims_mod.with_derived(results)
     settings = manifest.get("settings", {})
     controllers = [c for c in settings.get("controllers", []) if c in set(res["controller"])] or list(
         res["controller"].unique()
     )
     timing = pd.read_csv(run_dir / "timing.csv") if (run_dir / "timing.csv").is_file() else None
-    name = (
-        study.name if study is not None else manifest.get("settings_info", {}).get("study_name", run_dir.name)
-    )
+    name = study.name if study is not None else manifest.get("study_name", run_dir.name)
     sessions = manifest.get("sessions", [])
     versions = manifest.get("versions", {})
     machine = manifest.get("machine", {})
@@ -721,9 +790,7 @@ def collect(run_dir: Path) -> Report:
         _worst_case_section(run_dir),
         Section("study", "Study file", (Text(text, mono=True),)),
     ]
-    appendix = (
-        parse_markdown(NOTES.read_text()) if NOTES.is_file() else (("p", "docs/paper-notes.md not found."),)
-    )
+    appendix = parse_markdown((resources.files("jaxquad.report") / NOTES).read_text())
     return Report(
         title=f"jaxquad report: {name}",
         subtitle=study.description if study is not None else "",

@@ -1,7 +1,8 @@
 """The report's figures: matplotlib ``Figure`` objects (no pyplot state), one style, PNG bytes.
 
 Angles are shown in degrees (metrics are stored in rad); every axis names its unit. Controllers
-keep one colour each, in study order, from :data:`jaxquad.plots.PALETTE` (Okabe-Ito).
+keep one colour each, in study order, from :data:`PALETTE` (Okabe-Ito: distinguishable with the common
+colour-vision deficiencies).
 """
 
 from __future__ import annotations
@@ -10,10 +11,19 @@ import contextlib
 import functools
 import io
 import math
+import os
+import tempfile
+from pathlib import Path
 
+import matplotlib
 import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.ticker import LogLocator, MaxNLocator, ScalarFormatter
 
-from jaxquad.plots import AXES, PALETTE
+from jaxquad.dynamics import AXES
+
+PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
 
 #: One style for every figure (a small rcParams context).
 STYLE = {
@@ -82,8 +92,6 @@ def colors(controllers) -> dict[str, str]:
 
 @contextlib.contextmanager
 def style():
-    import matplotlib
-
     with matplotlib.rc_context(STYLE):
         yield
 
@@ -100,8 +108,6 @@ def styled(fn):
 
 
 def new_figure(height: float, width: float = WIDTH):
-    from matplotlib.figure import Figure
-
     return Figure(figsize=(width, height), layout="constrained")
 
 
@@ -219,8 +225,6 @@ def tornado(sens, controllers, metric):
 def scatter(res, controllers, metric, params, units):
     """The metric against each of the top parameters: rows are controllers (each its own metric
     scale, so a dependence within one controller shows), columns parameters."""
-    from matplotlib.ticker import MaxNLocator
-
     k, n = len(controllers), len(params)
     fig = new_figure(0.6 + 1.7 * k, WIDTH)
     axes = fig.subplots(k, n, squeeze=False, sharex="col", sharey="row")
@@ -269,8 +273,6 @@ def sobol_bars(sob, controllers, metric):
 def convergence(conv, controllers, metric):
     """Running mean of the metric over the first n samples with its 95% CI, one panel per controller
     (each its own scale: a tight controller's band would vanish on a shared one)."""
-    from matplotlib.ticker import LogLocator, ScalarFormatter
-
     k = len(controllers)
     ncol = min(k, 2)
     nrow = -(-k // ncol)
@@ -303,8 +305,6 @@ def convergence(conv, controllers, metric):
 def traces(tr, worst: dict[str, tuple[int, bool]], controllers):
     """Angles against references of the saved samples: rows are axes, columns controllers; the worst
     sample of each controller (``worst[c] = (sample, diverged)``) is drawn bold, the others thin."""
-    from matplotlib.lines import Line2D
-
     k = len(controllers)
     fig = new_figure(6.8, WIDTH)
     axes = fig.subplots(3, k, squeeze=False, sharex=True, sharey="row")
@@ -375,3 +375,51 @@ def search_curves(curve):
     ax.set_ylabel("cost J [rad^2]")
     ax.legend(loc="best")
     return fig
+
+
+# ---------------------------------------------------------------------------
+# One closed loop (jaxquad simulate --plot).
+
+
+@styled
+def trajectory_figure(traj, limits, *, title: str = ""):
+    """Angles against references and inputs against their limits (a 2x3 grid)."""
+    t = np.asarray(traj.t)
+    x = np.asarray(traj.x)
+    ref = np.asarray(traj.reference)
+    u = np.asarray(traj.control.u)
+    u_max = np.asarray(limits.u_max)
+    fig = new_figure(6, 12)
+    axes = fig.subplots(2, 3, sharex=True)
+    for i, name in enumerate(AXES):
+        ax = axes[0, i]
+        ax.plot(t, np.rad2deg(x[:, 2 * i]), color=PALETTE[0], label="measured")
+        ax.plot(t, np.rad2deg(ref[:, i]), color=PALETTE[1], ls="--", label="reference")
+        ax.set_ylabel(f"{name} [deg]")
+        ax.grid(alpha=0.3)
+        ax = axes[1, i]
+        ax.step(t[:-1], u[:, i], where="post", color=PALETTE[2], label="applied torque")
+        for s in (-1, 1):
+            ax.axhline(s * u_max[i], color="0.3", ls=":", label="limit" if s > 0 else None)
+        ax.set_ylabel(f"u{i + 1} [N m]")
+        ax.set_xlabel("time [s]")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="best", fontsize="small")
+    axes[1, 0].legend(loc="best", fontsize="small")
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def save_figure_atomically(fig, path: str | os.PathLike) -> None:
+    """Write to a temporary file beside ``path`` and rename: never a half-written figure."""
+    path = Path(path)
+    fmt = path.suffix.lstrip(".").lower()
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format=fmt, dpi=120)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)

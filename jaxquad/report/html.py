@@ -9,8 +9,10 @@ jinja2's autoescaping.
 from __future__ import annotations
 
 import base64
+import re
 
 import jinja2
+from markupsafe import Markup, escape
 
 from jaxquad.report.content import Figure, Report, Table, Text
 
@@ -123,7 +125,7 @@ tr.not-reproduced td:nth-child(2), tr.not-evaluated td:nth-child(2) { white-spac
 {% endfor %}
 
 <h2 id="appendix">Appendix: interpretation defaults in force</h2>
-<p class="note">From the project's docs/paper-notes.md, as shipped with this version of jaxquad.</p>
+<p class="note">The readings of the paper this version of jaxquad uses (its docs/paper-notes.md).</p>
 {% for b in appendix %}
 {% if b[0] == "h" %}{% if b[1] > 1 %}<h3>{{ b[2] | inline }}</h3>{% endif %}
 {% elif b[0] == "p" %}<p>{{ b[1] | inline }}</p>
@@ -143,10 +145,6 @@ tr.not-reproduced td:nth-child(2), tr.not-evaluated td:nth-child(2) { white-spac
 
 def _inline(text: str):
     """Escape, then render `code` and **bold** of the notes' markdown."""
-    import re
-
-    from markupsafe import Markup, escape
-
     s = str(escape(text))
     s = re.sub(r"`([^`]+)`", r"<code>\1</code>", s)
     s = re.sub(r"\*\*([^*]+)\*\*", r"<strong>\1</strong>", s)

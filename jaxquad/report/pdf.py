@@ -11,7 +11,9 @@ import io
 import re
 import textwrap
 
+import matplotlib.image as mpimg
 import numpy as np
+from matplotlib.backends.backend_pdf import PdfPages
 
 from jaxquad.report import figures as F
 from jaxquad.report.content import Figure, Report, Table, Text
@@ -122,8 +124,6 @@ def _table_pages(pdf, title: str, headers, rows, note: str = "", kicker: str = "
 
 
 def _figure_page(pdf, b: Figure, kicker: str = "") -> None:
-    import matplotlib.image as mpimg
-
     page = _page(b.title, kicker)
     buf = io.BytesIO()
     with F.style():
@@ -147,8 +147,6 @@ def _figure_page(pdf, b: Figure, kicker: str = "") -> None:
 
 def write_pdf(report: Report, path) -> None:
     """Write the PDF to ``path`` (the caller makes it atomic)."""
-    from matplotlib.backends.backend_pdf import PdfPages
-
     with PdfPages(path, metadata={"Title": report.title, "Creator": "jaxquad"}) as pdf:
         fig = _page()
         fig.text(MARGIN, 1 - MARGIN, report.title, fontsize=18, weight="bold", va="top")

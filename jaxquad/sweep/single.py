@@ -1,7 +1,7 @@
 """One closed loop from named options: what ``jaxquad simulate`` runs.
 
 Host side (it converts results to Python values); the loop itself is the pure
-:func:`jaxquad.simulate.simulate`, jitted.
+:func:`jaxquad.simulate.simulate`, jitted, in the precision asked for (a context, restored after).
 """
 
 from __future__ import annotations
@@ -14,20 +14,13 @@ import jax
 import numpy as np
 
 from jaxquad.controllers import make_controller
-from jaxquad.params import InputLimits, motor_limits, nominal_params, paper_limits, scale_inertia
+from jaxquad.params import InputLimits, make_limits, nominal_params, scale_inertia
 from jaxquad.scenario import paper_scenario
-from jaxquad.simulate import Trajectory, plant, simulate
+from jaxquad.simulate import plant, simulate
+from jaxquad.sweep.runtime import precision as precision_of
+from jaxquad.trajectory import Trajectory
 
-LIMITS = ("paper", "motor-x", "motor-plus")
-AXES = ("roll", "pitch", "yaw")
-
-
-def make_limits(name: str, dtype) -> InputLimits:
-    if name == "paper":
-        return paper_limits(dtype)
-    if name in ("motor-x", "motor-plus"):
-        return motor_limits(nominal_params(dtype), name.removeprefix("motor-"))
-    raise ValueError(f"limits must be one of {', '.join(LIMITS)}; got {name!r}")
+_simulate = jax.jit(simulate)
 
 
 def _py(v: Any) -> Any:
@@ -79,13 +72,13 @@ def run_single(
     precision: str = "float64",
 ) -> SingleRun:
     """Simulate one closed loop; the plant's inertias are scaled, the controller's model is nominal."""
-    jax.config.update("jax_enable_x64", precision == "float64")
     dtype = np.float64 if precision == "float64" else np.float32
-    lim = make_limits(limits, dtype)
-    ctrl = make_controller(controller, limits=lim, dtype=dtype)
-    scen = paper_scenario(scenario, disturbance_amplitude=disturbance, steps=steps, dtype=dtype)
-    true = scale_inertia(nominal_params(dtype), inertia_scale)
-    result = jax.jit(simulate)(ctrl, scen, plant(true.inertia, dtype=dtype))
+    with precision_of(precision):
+        lim = make_limits(limits, dtype)
+        ctrl = make_controller(controller, limits=lim, dtype=dtype)
+        scen = paper_scenario(scenario, disturbance_amplitude=disturbance, steps=steps, dtype=dtype)
+        true = scale_inertia(nominal_params(dtype), inertia_scale)
+        result = _simulate(ctrl, scen, plant(true.inertia, dtype=dtype))
     metrics = {f.name: _py(getattr(result.metrics, f.name)) for f in dataclasses.fields(result.metrics)}
     metrics["rmse_deg"] = [None if v is None else math.degrees(v) for v in metrics["rmse_rad"]]
     amp = float(np.max(np.asarray(scen.disturbance.amplitude)))

@@ -1,6 +1,6 @@
 """Statistics of a sweep's results: confidence intervals, paired comparisons, failures, sensitivity.
 
-Every function takes the results frame of :func:`jaxquad.sweep.run_sweep`
+Every function takes the results frame of a sweep
 (``results.parquet``: one row per (controller, sample)) and returns a tidy
 frame, one row per (controller, ...). Host side: numpy, pandas and scipy.
 
@@ -8,8 +8,7 @@ Conventions shared by every function:
 
 - A value is *valid* when its sample did not diverge and it is finite (an
   unsettled ``settling_time_s`` is NaN). Statistics are over valid values;
-  diverged samples are counted (``n_failed``), never averaged in, as in
-  :mod:`jaxquad.summary`.
+  diverged samples are counted (``n_failed``), never averaged in.
 - Metrics are lower-is-better; "worst" is the largest value.
 - Bootstrap CIs are percentile intervals from ``n_boot`` resamples of the
   *samples* (all of a controller's rows, valid or not), drawn from
@@ -31,8 +30,8 @@ import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
-from jaxquad.study import saltelli_base_points
-from jaxquad.summary import SUMMARY_METRICS
+from jaxquad.study.columns import SUMMARY_METRICS
+from jaxquad.study.spec import saltelli_base_points
 
 #: Each chunk of resamples holds about this many counts (bounds memory at 8 bytes each).
 _CHUNK_COUNTS = 2**21
@@ -149,9 +148,9 @@ def describe(
 
     Args:
         results: the sweep's results frame.
-        metrics: metric columns; None: those of :data:`jaxquad.summary.SUMMARY_METRICS` present.
+        metrics: metric columns; None: those of :data:`jaxquad.study.columns.SUMMARY_METRICS` present.
         confidence: level of the bootstrap percentile CI of the mean (module docstring).
-        n_boot: bootstrap resamples.
+        n_boot: bootstrap resamples; 0: no CI (NaN), for a summary that needs none.
         seed: seed of the resamples.
         cvar_level: CVaR is the mean of the worst ``1 - cvar_level`` fraction (:func:`cvar`).
 
@@ -172,7 +171,7 @@ def describe(
     cols = [[_valid(g, m) for m in metrics] for _, g in groups]
     boot_means: dict[int, np.ndarray] = {}
     for n, members in by_n.items():
-        if n == 0 or not metrics:
+        if n == 0 or not metrics or n_boot == 0:
             continue
         sums = np.column_stack([np.column_stack([v, ok]) for i in members for v, ok in cols[i]])
         boot = _resampled_sums(sums, n_boot, seed).reshape(n_boot, len(members), len(metrics), 2)
@@ -199,7 +198,9 @@ def describe(
                     cvar=cvar(v, cvar_level),
                 )
             if len(v) > 1:
-                row.update(std=v.std(ddof=1), mean_ci_low=lo[j], mean_ci_high=hi[j])
+                row.update(std=v.std(ddof=1))
+                if lo is not None:
+                    row.update(mean_ci_low=lo[j], mean_ci_high=hi[j])
             rows.append(row)
     return pd.DataFrame(rows, columns=DESCRIBE_COLUMNS)
 
@@ -406,7 +407,7 @@ def sensitivity(
 
 
 def _saltelli_base(g: pd.DataFrame, names: list[str]) -> int:
-    """N of the Saltelli design (:mod:`jaxquad.sampling`) that one controller's rows hold.
+    """N of the Saltelli design (:mod:`jaxquad.study.design`) that one controller's rows hold.
 
     Raises:
         ValueError: naming what is not a Saltelli design over ``names``.
@@ -502,7 +503,7 @@ def sobol(
 ) -> pd.DataFrame:
     """Sobol' first-order and total indices of ``metric``, per controller, from a Saltelli design.
 
-    The blocks A, B, AB_i are read back from ``sample`` (layout in :mod:`jaxquad.sampling`);
+    The blocks A, B, AB_i are read back from ``sample`` (layout in :mod:`jaxquad.study.design`);
     the indices are ``scipy.stats.sobol_indices(func={"f_A", "f_B", "f_AB"})`` (Saltelli 2010
     estimators). CIs are BCa bootstrap intervals over the N base points: the statistic and
     method of ``SobolResult.bootstrap`` (tests/test_stats.py checks the statistic against it),

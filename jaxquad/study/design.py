@@ -13,7 +13,7 @@ column of a unit-cube design U (n, d) from the sampler:
   design depends on n.
 - ``saltelli``: the design of Sobol' sensitivity indices (Saltelli et al.
   2010, Comput. Phys. Commun. 181:259). ``samples`` counts every closed loop
-  and must be n = N (d + 2), N a power of 2 (:func:`jaxquad.study.saltelli_base_points`).
+  and must be n = N (d + 2), N a power of 2 (:func:`jaxquad.study.spec.saltelli_base_points`).
   N scrambled Sobol' points in 2d dimensions (seeded) give A = U[:, :d] and
   B = U[:, d:]; the rows are the blocks, N rows each, in this order::
 
@@ -22,7 +22,7 @@ column of a unit-cube design U (n, d) from the sampler:
   so sample ``k N + j`` is row j of block k, and the columns are the random
   parameters in the order of their names, as for every sampler. This is the
   layout of ``f_A``, ``f_B``, ``f_AB`` in ``scipy.stats.sobol_indices``;
-  :func:`jaxquad.stats.sobol` reads the blocks back from the sample index.
+  :func:`jaxquad.analysis.stats.sobol` reads the blocks back from the sample index.
   Not prefix-stable (the blocks move with N); grid parameters are refused.
 
 and maps it through the inverse CDF of its distribution. ``grid`` parameters
@@ -41,7 +41,8 @@ import numpy as np
 from scipy import stats
 from scipy.stats import qmc
 
-from jaxquad.study import SAMPLERS, Distribution, Study, nominal_of, saltelli_base_points
+from jaxquad.study.parse import nominal_value
+from jaxquad.study.spec import SAMPLERS, Distribution, Study, saltelli_base_points
 
 #: The unit design is clipped to [EPS, 1 - EPS] before inverse CDFs.
 EPS = 1e-12
@@ -120,13 +121,8 @@ def draw_design(study: Study) -> dict[str, np.ndarray]:
         rows = cells[np.arange(n) % len(cells)]
         for j, name in enumerate(grid_names):
             out[name] = rows[:, j].copy()
+    controllers = {c.name: c for c in study.controllers}
     for name, dist in uncertain.items():
         if dist.relative:
-            out[name] = out[name] * _nominal(name, study)
+            out[name] = out[name] * nominal_value(name, study.scenario, controllers)
     return {k: out[k] for k in sorted(out)}
-
-
-def _nominal(name: str, study: Study) -> float:
-    if "." in name:  # controller options that may be relative are factors already
-        return 1.0
-    return nominal_of(name, study.scenario)

@@ -1,0 +1,406 @@
+"""Gain tuning by gradient descent through the closed loop (``jaxquad tune``).
+
+One controller of a study is tuned on a *training* batch of the study's sampled plants and
+scenarios (the study's design drawn with ``seed``) and judged on a *held-out* batch drawn with
+another seed (``test_seed``, default ``seed + 1``), so the reported improvement is not the
+training fit.
+
+The objective is a risk measure (mean, p95 or CVaR, :mod:`jaxquad.objective`) of the per-sample
+tracking cost over the batch. Its gradient comes from ``jax.grad`` through the vmapped closed loop
+(the QP by implicit differentiation, :mod:`jaxquad.qp`). Each step is one jitted
+``value_and_grad``: compiled once, reused for every step (the parameters are traced leaves).
+
+Gradients are truncated every ``gradient_window`` samples (default :data:`DEFAULT_GRADIENT_WINDOW`,
+measured below): the full derivative of a 150-sample loop of these saturated, switching controllers
+overflows for some plants, while the windowed one stays informative.
+
+Parameters stay valid by construction: positive ones (Q and W diagonals, sigma, PID gains) are
+optimised as logarithms, the observer pole Lambda as ``atanh(lambda)`` so that ``|lambda| < 1``.
+Optimiser: optax Adam on those coordinates, after clipping the gradient to a global norm (``clip``,
+default 1): a second guard, bounding the step whatever the gradient's size. Non-finite gradients
+skip the step (``optax.apply_if_finite``) and are counted. Every step's objective, gradient norm
+(before clipping) and parameters go to ``curve.csv``.
+
+Outputs in ``out`` (default ``runs/<study>/tuning``): ``tuned.toml`` (the tuned controller as a
+study table), ``tuned-study.toml`` (the study with that table added and its own name,
+``<study>-tuned``, so ``jaxquad sweep`` compares before and after in a run folder of its own),
+``curve.csv`` and ``learning-curve.png``, ``heldout/`` (a sweep run folder of the original and the
+tuned controller on the held-out batch) and ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import re
+import time
+import tomllib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pandas as pd
+
+from jaxquad._pytree import replace
+from jaxquad.dynamics import AXES
+from jaxquad.objective import OBJECTIVES, cost, risk, tracking_cost
+from jaxquad.report import figures
+from jaxquad.simulate import simulate
+from jaxquad.study.design import draw_design
+from jaxquad.study.errors import StudyError, integer, positive
+from jaxquad.study.parameters import family
+from jaxquad.study.parse import load_study, read_study_text, study_from_text
+from jaxquad.study.spec import MAX_SEED, Study
+from jaxquad.sweep.engine import run_sweep
+from jaxquad.sweep.inputs import loop_inputs
+from jaxquad.sweep.progress import ProgressBar
+from jaxquad.sweep.runtime import precision
+from jaxquad.sweep.storage import write_atomic, write_csv_atomic
+
+#: Tunable parameters per controller family, with their transform to unconstrained coordinates.
+TUNABLE = {
+    "mpc": {"q": "log", "w": "log", "observer_lambda": "atanh", "sigma_deg": "log"},
+    "pid": {"kp": "log", "ki": "log", "kd": "log"},
+}
+DEFAULT_PARAMS = {"mpc": ("q", "w"), "pid": ("kp", "ki", "kd")}
+#: Truncated backpropagation window, samples (2 s at dt = 0.2 s). Measured on 16 paper-inertia plants,
+#: DO-AFMPC, float32, d J / d Q over 150 samples: median / max gradient norm 2.6e-3 / inf with the
+#: full derivative, 7.8e-4 / 4.5e7 with a 50-sample window, 7.8e-4 / 122 at 25, 3.2e-4 / 2.0e-2 at
+#: 10. The loops are locally very sensitive (the implicit gradient matches central differences only
+#: for steps below ~1e-8; README, "Gradients through the closed loop"), so the full derivative says
+#: little about larger steps.
+DEFAULT_GRADIENT_WINDOW = 10
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSpec:
+    """A validated tuning run (every option of :func:`run_tune`, checked)."""
+
+    study: Study
+    study_text: str
+    controller: str
+    tuned_name: str
+    params: tuple[str, ...]
+    objective: str
+    train_samples: int
+    test_samples: int
+    steps: int
+    learning_rate: float
+    clip: float
+    gradient_window: int | None
+    seed: int
+    test_seed: int
+    out: Path
+    progress: bool
+
+    @property
+    def transforms(self) -> dict[str, str]:
+        return {p: TUNABLE[family(self.study.controller(self.controller).type)][p] for p in self.params}
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneResult:
+    """What :func:`run_tune` returns: ``before`` / ``after`` parameter values, the learning ``curve``,
+    the held-out objective before and after, the held-out sweep ``heldout`` (both controllers), and
+    the output folder."""
+
+    controller: str
+    tuned_name: str
+    before: dict
+    after: dict
+    curve: pd.DataFrame
+    heldout_objective_before: float
+    heldout_objective_after: float
+    heldout: pd.DataFrame
+    out: Path
+
+
+def _forward(kind: str, value):
+    return jnp.log(value) if kind == "log" else jnp.arctanh(value)
+
+
+def _inverse(kind: str, theta):
+    return jnp.exp(theta) if kind == "log" else jnp.tanh(theta)
+
+
+def pick_controller(study: Study, controller: str | None) -> str:
+    """The study's controller ``controller``; by default do-afmpc, else the first."""
+    if controller is None:
+        return "do-afmpc" if "do-afmpc" in study.controller_names else study.controller_names[0]
+    if controller not in study.controller_names:
+        raise StudyError(
+            "controller", f"{controller!r} is not in the study; allowed: {', '.join(study.controller_names)}"
+        )
+    return controller
+
+
+def _check_params(study: Study, controller: str, params) -> tuple[str, ...]:
+    fam = family(study.controller(controller).type)
+    allowed = TUNABLE[fam]
+    params = tuple(params) if params else DEFAULT_PARAMS[fam]
+    for p in params:
+        if p not in allowed:
+            raise StudyError(
+                "params",
+                f"{p!r} cannot be tuned on {controller} ({study.controller(controller).type}); "
+                f"allowed: {', '.join(allowed)}",
+            )
+        if f"{controller}.{p}" in study.uncertain_dict:
+            raise StudyError("params", f"{p!r} is sampled by the study ([uncertain.{controller}.{p}])")
+    if len(set(params)) != len(params):
+        raise StudyError("params", f"repeated names in {', '.join(params)}")
+    return params
+
+
+def tuned_study_text(text: str, name: str, fragment: str) -> str:
+    """The study file ``text`` renamed ``name`` (its top-level ``name`` key replaced, or added) with
+    the tuned controller's table ``fragment`` appended: a study of its own, with its own run folder."""
+    head, rest = re.match(r"(?s)(.*?)(^\s*\[.*|\Z)", text, re.M).groups()
+    line = f"name = {json.dumps(name)}"
+    head, count = re.subn(r"(?m)^\s*name\s*=.*$", line, head, count=1)
+    if not count:
+        head = f"{line}\n{head}"
+    return f"{head}{rest}\n# Added by `jaxquad tune` ({time.strftime('%Y-%m-%d')}).\n{fragment}"
+
+
+def run_tune(
+    study: str | Path,
+    *,
+    controller: str | None = None,
+    params: list[str] | tuple[str, ...] | None = None,
+    objective: str = "mean",
+    train_samples: int = 64,
+    test_samples: int = 256,
+    steps: int = 40,
+    learning_rate: float = 0.05,
+    clip: float = 1.0,
+    gradient_window: int | None = DEFAULT_GRADIENT_WINDOW,
+    seed: int | None = None,
+    test_seed: int | None = None,
+    out: str | Path | None = None,
+    progress: bool = True,
+) -> TuneResult:
+    """Tune ``params`` of one of the study's controllers; see the module docstring.
+
+    Args:
+        study: the study file (``tuned-study.toml`` extends its text).
+
+    Raises:
+        StudyError: a bad study or option (named by its keyword), before anything is written.
+    """
+    text = read_study_text(study)
+    parsed = study_from_text(text, name=Path(study).stem)
+    controller = pick_controller(parsed, controller)
+    params = _check_params(parsed, controller, params)
+    if objective not in OBJECTIVES:
+        raise StudyError("objective", f"must be one of {', '.join(OBJECTIVES)}; got {objective!r}")
+    if gradient_window is not None:
+        integer("gradient_window", gradient_window, 1, 100_000)
+    seed = parsed.sampler.seed if seed is None else integer("seed", seed, 0, MAX_SEED)
+    test_seed = seed + 1 if test_seed is None else integer("test_seed", test_seed, 0, MAX_SEED)
+    if test_seed == seed:
+        raise StudyError("test_seed", "must differ from seed (the held-out batch must be new plants)")
+    tuned_name = f"{controller}-tuned"
+    if tuned_name in parsed.controller_names:
+        raise StudyError(f"controllers.{tuned_name}", "the study already has it; rename it or tune another")
+    out = Path(out) if out is not None else Path("runs") / parsed.name / "tuning"
+    if (out / "summary.json").exists():
+        raise StudyError(
+            "out", f"{str(out)!r} already holds a tuning run; choose another folder or remove it"
+        )
+    spec = TuneSpec(
+        study=parsed,
+        study_text=text,
+        controller=controller,
+        tuned_name=tuned_name,
+        params=params,
+        objective=objective,
+        train_samples=integer("train_samples", train_samples, 2, 100_000),
+        test_samples=integer("test_samples", test_samples, 2, 1_000_000),
+        steps=integer("steps", steps, 1, 100_000),
+        learning_rate=positive("learning_rate", learning_rate),
+        clip=positive("clip", clip),
+        gradient_window=gradient_window,
+        seed=seed,
+        test_seed=test_seed,
+        out=out,
+        progress=progress,
+    )
+    with precision(parsed.precision):
+        return _tune(spec)
+
+
+def loss_function(spec: TuneSpec):
+    """``loss(theta, inputs) -> (objective, (costs, diverged))`` for a batch ``inputs`` whose
+    controller's tuned leaves are replaced by the (unbatched) values decoded from ``theta``;
+    gradients truncated every ``gradient_window`` samples (:func:`jaxquad.simulate.simulate`)."""
+    transforms = spec.transforms
+
+    def loss(theta, inputs):
+        n = inputs.plant.inertia.shape[0]
+        values = {p: _inverse(transforms[p], theta[p]) for p in spec.params}
+        ctrl = replace(
+            inputs.controller, **{p: jnp.broadcast_to(v, (n, *jnp.shape(v))) for p, v in values.items()}
+        )
+        run = functools.partial(simulate, gradient_window=spec.gradient_window)
+        metrics = jax.vmap(run)(ctrl, inputs.scenario, inputs.plant).metrics
+        costs = tracking_cost(metrics)
+        return risk(costs, spec.objective), (costs, metrics.diverged)
+
+    return loss
+
+
+def _training_batch(spec: TuneSpec):
+    study = spec.study.with_overrides(samples=spec.train_samples, seed=spec.seed)
+    return loop_inputs(study, spec.controller, draw_design(study), np.arange(spec.train_samples))
+
+
+def _descend(spec: TuneSpec, inputs) -> tuple[pd.DataFrame, dict, dict, float]:
+    """Adam from the study's values; returns (curve, start, tuned values, best training objective)."""
+    transforms = spec.transforms
+    start = {p: np.asarray(getattr(inputs.controller, p))[0] for p in spec.params}  # sample 0's: the study's
+    for p, v in start.items():
+        if transforms[p] == "log" and np.any(v <= 0):
+            raise StudyError(
+                "params", f"{p} = {v.tolist()} must be > 0 to be tuned (it is optimised as a log)"
+            )
+    theta = {p: _forward(transforms[p], jnp.asarray(v)) for p, v in start.items()}
+    value_and_grad = jax.jit(jax.value_and_grad(loss_function(spec), has_aux=True))
+    optimiser = optax.apply_if_finite(
+        optax.chain(optax.clip_by_global_norm(spec.clip), optax.adam(spec.learning_rate)), 10
+    )
+    opt_state = optimiser.init(theta)
+
+    @jax.jit
+    def update(theta, grads, opt_state):
+        updates, opt_state = optimiser.update(grads, opt_state, theta)
+        return optax.apply_updates(theta, updates), opt_state
+
+    rows, best = [], (math.inf, theta)
+    with ProgressBar(spec.progress, total=spec.steps, label=f"tune {spec.controller}") as bar:
+        for k in range(spec.steps + 1):  # step `steps` only evaluates the final parameters
+            (value, (_, diverged)), grads = value_and_grad(theta, inputs)
+            value, grad_norm = float(value), float(optax.tree.norm(grads))
+            row = {"step": k, "objective": value, "grad_norm": grad_norm, "diverged": int(np.sum(diverged))}
+            for p in spec.params:
+                v = np.atleast_1d(np.asarray(_inverse(transforms[p], theta[p])))
+                row.update({f"{p}[{i}]" if v.size > 1 else p: float(x) for i, x in enumerate(v)})
+            rows.append(row)
+            if math.isfinite(value) and value < best[0]:
+                best = (value, theta)
+            if k == spec.steps:
+                break
+            theta, opt_state = update(theta, grads, opt_state)
+            bar.advance(1, f"objective {value:.4g}  |grad| {grad_norm:.2g}")
+    # The best training iterate (the last one is not always the lowest with a fixed step size).
+    tuned = {p: np.asarray(_inverse(transforms[p], best[1][p]), np.float64) for p in spec.params}
+    return pd.DataFrame(rows), start, tuned, best[0]
+
+
+def _tune(spec: TuneSpec) -> TuneResult:
+    t0 = time.perf_counter()
+    curve, start, tuned, best = _descend(spec, _training_batch(spec))
+    train_s = time.perf_counter() - t0
+
+    out = spec.out
+    out.mkdir(parents=True, exist_ok=True)
+    fragment = _controller_table(spec.study, spec.controller, spec.tuned_name, tuned)
+    write_atomic(out / "tuned.toml", fragment.encode())
+    tuned_text = tuned_study_text(spec.study_text, f"{spec.study.name}-tuned", fragment)
+    tomllib.loads(tuned_text)  # the file written must read back
+    tuned_study = out / "tuned-study.toml"
+    write_atomic(tuned_study, tuned_text.encode())
+    write_csv_atomic(curve, out / "curve.csv")
+    write_atomic(out / "learning-curve.png", figures.png_bytes(figures.learning_curve(curve, spec.objective)))
+
+    # Held-out batch: a sweep of the original and the tuned controller on new plants (another seed).
+    heldout = run_sweep(
+        load_study(tuned_study),
+        samples=spec.test_samples,
+        seed=spec.test_seed,
+        out=out / "heldout",
+        controllers=[spec.controller, spec.tuned_name],
+        progress=spec.progress,
+    )
+    before, after = (
+        heldout_objective(heldout, c, spec.objective) for c in (spec.controller, spec.tuned_name)
+    )
+    diverged = {
+        c: int(heldout.loc[heldout.controller == c, "diverged"].sum())
+        for c in (spec.controller, spec.tuned_name)
+    }
+    summary = {
+        "study": spec.study.name,
+        "controller": spec.controller,
+        "tuned_controller": spec.tuned_name,
+        "params": list(spec.params),
+        "objective": spec.objective,
+        "train_samples": spec.train_samples,
+        "test_samples": spec.test_samples,
+        "seed": spec.seed,
+        "test_seed": spec.test_seed,
+        "steps": spec.steps,
+        "learning_rate": spec.learning_rate,
+        "clip": spec.clip,
+        "gradient_window": spec.gradient_window,
+        "before": {p: np.atleast_1d(v).tolist() for p, v in start.items()},
+        "after": {p: np.atleast_1d(v).tolist() for p, v in tuned.items()},
+        "train_objective_before": float(curve["objective"].iloc[0]),
+        "train_objective_after": best,
+        "heldout_objective_before": before,
+        "heldout_objective_after": after,
+        "heldout_diverged_before": diverged[spec.controller],
+        "heldout_diverged_after": diverged[spec.tuned_name],
+        "max_grad_norm": float(curve["grad_norm"].max()),
+        "nonfinite_gradient_steps": int((~np.isfinite(curve["grad_norm"])).sum()),
+        "closed_loop_gradient_evaluations": (spec.steps + 1) * spec.train_samples,
+        "train_wall_s": train_s,
+        "precision": spec.study.precision,
+    }
+    write_atomic(out / "summary.json", json.dumps(summary, indent=2).encode())
+    return TuneResult(
+        controller=spec.controller,
+        tuned_name=spec.tuned_name,
+        before=start,
+        after=tuned,
+        curve=curve,
+        heldout_objective_before=before,
+        heldout_objective_after=after,
+        heldout=heldout,
+        out=out,
+    )
+
+
+def heldout_objective(results: pd.DataFrame, controller: str, objective: str) -> float:
+    """The objective of ``controller`` on a sweep's results, by the cost and risk of training (in
+    float64: the stored metrics are exact in it, whatever the study's precision)."""
+    g = results[results.controller == controller].sort_values("sample")
+    rmse = np.stack([g[f"rmse_{a}_rad"].to_numpy(np.float64) for a in AXES], axis=-1)
+    with precision("float64"):
+        return float(risk(cost(jnp.asarray(rmse), jnp.asarray(g["diverged"].to_numpy(bool))), objective))
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, list | tuple | np.ndarray):
+        return "[" + ", ".join(_toml_value(x) for x in np.asarray(v).tolist()) + "]"
+    return repr(float(v)) if isinstance(v, float | np.floating) else str(v)
+
+
+def _controller_table(study: Study, controller: str, name: str, tuned: dict) -> str:
+    spec = study.controller(controller)
+    options = {**spec.option_dict, **{p: np.atleast_1d(v) for p, v in tuned.items()}}
+    if "sigma_deg" in tuned:
+        options["sigma_deg"] = float(np.asarray(tuned["sigma_deg"]).ravel()[0])
+    lines = [f'[controllers."{name}"]', f"type = {_toml_value(spec.type)}"]
+    if spec.model != "nominal":
+        lines.append(f"model = {_toml_value(spec.model)}")
+    lines += [f"{k} = {_toml_value(v)}" for k, v in sorted(options.items())]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,481 @@
+"""The uncertain parameters a study may sample: one registry, one entry per parameter.
+
+An entry is everything jaxquad knows about a parameter: its name, unit and meaning, where its
+values are allowed (:class:`Bounds`), its nominal value (the value when it is not sampled, and the
+base of a ``relative`` distribution), and ``apply(inputs, values)``, the pure function that puts a
+batch of values onto the closed loop's pytrees. Study validation, the design, the sweep's inputs,
+gain tuning, the worst-case search and the report's units all read this registry, so adding a
+parameter is adding one entry.
+
+``apply`` takes :class:`LoopInputs` with a leading batch axis of n and values of shape (n,), and
+returns new inputs. It uses only array arithmetic and ``.at[].set``, so the same function serves
+the sweep, which passes float64 numpy values (rounded once, to the study's precision, where they
+land on a leaf) and the worst-case search, which passes traced values and differentiates through
+it.
+
+Three kinds of entries:
+
+- plant: the true inertias;
+- scenario: disturbance amplitude, frequency and phase, initial attitude, sensor noise; their
+  nominal value is the study's ``[scenario]`` value;
+- controller options, per controller family (``CONTROLLER.OPTION`` in a study): their nominal value
+  is the controller's own (its fixed option, else its factory's default), read from the controller
+  pytree the study builds. A controller's model inertia (``model = "sampled"``) follows the
+  plant's: :func:`link_model`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad._pytree import pytree_dataclass, replace
+from jaxquad.controllers import MPC, PID
+from jaxquad.controllers.pid import DEFAULT_WN, DEFAULT_ZETA
+from jaxquad.dynamics import AXES
+from jaxquad.params import NOMINAL_INERTIA
+from jaxquad.scenario import Scenario
+from jaxquad.simulate import Plant
+from jaxquad.study.errors import StudyError
+from jaxquad.study.spec import ControllerSpec, ScenarioSpec
+
+
+@pytree_dataclass
+class LoopInputs:
+    """What :func:`jaxquad.simulate.simulate` takes, for a batch of closed loops (leading axis n)."""
+
+    controller: Any
+    scenario: Scenario
+    plant: Plant
+
+
+@dataclasses.dataclass(frozen=True)
+class Bounds:
+    """Where a parameter's values are allowed: ``low < v`` (``low <= v`` unless ``strict_low``) and
+    the same above. None: no bound."""
+
+    low: float | None = None
+    high: float | None = None
+    strict_low: bool = False
+    strict_high: bool = False
+
+    def describe(self) -> str:
+        parts = []
+        if self.low is not None:
+            parts.append(f"{'>' if self.strict_low else '>='} {self.low:g}")
+        if self.high is not None:
+            parts.append(f"{'<' if self.strict_high else '<='} {self.high:g}")
+        return " and ".join(parts) or "any finite value"
+
+    def contains(self, v: float) -> bool:
+        if self.low is not None and (v < self.low or (self.strict_low and v == self.low)):
+            return False
+        return not (self.high is not None and (v > self.high or (self.strict_high and v == self.high)))
+
+    @property
+    def bounded(self) -> bool:
+        return self.low is not None or self.high is not None
+
+    def check(self, key: str, value, what: str = "") -> None:
+        """Every entry of ``value`` (a number or a sequence) is allowed; StudyError naming ``key``."""
+        for v in np.atleast_1d(np.asarray(value, float)):
+            if not self.contains(float(v)):
+                raise StudyError(
+                    key, f"must be {self.describe()}{f' ({what})' if what else ''}, got {value!r}"
+                )
+
+
+@dataclasses.dataclass(frozen=True)
+class Parameter:
+    """One uncertain parameter.
+
+    Attributes:
+        name: the study's name for it (``inertia_x``; ``sigma_deg`` for an option, sampled as
+            ``CONTROLLER.sigma_deg``).
+        kind: ``plant``, ``scenario`` or ``controller``.
+        unit: its unit as the report prints it ("" for a factor).
+        doc: what it is, in a few words.
+        bounds: where its values are allowed (also for a fixed controller option of this name).
+        apply: ``apply(inputs, values, nominal) -> inputs``: values (n,) onto the batch (module
+            docstring); ``nominal`` is this parameter's nominal value in the study, for options
+            whose leaves are proportional to a power of the option (the PID's pole placement).
+        nominal: ``nominal(scenario, spec, controller) -> float | None``: the value when not
+            sampled, from the study's scenario, the controller's spec and the controller pytree it
+            builds (None: there is none, so ``relative`` is refused).
+        conflicts: fixed options of the controller that this parameter cannot be sampled with.
+        smooth: values enter the closed loop smoothly (the worst-case search may move them); sensor
+            noise scales random draws and is searched no more than a grid is.
+        family: for a controller option, the controller family it belongs to (``mpc``, ``pid``).
+    """
+
+    name: str
+    kind: str
+    unit: str
+    doc: str
+    bounds: Bounds
+    apply: Callable[[LoopInputs, Any, Any], LoopInputs]
+    nominal: Callable[[ScenarioSpec, ControllerSpec | None, Any], float | None]
+    smooth: bool = True
+    family: str | None = None
+    conflicts: tuple[str, ...] = ()
+
+
+def _columns(leaf, columns: tuple[int, ...], values):
+    """``leaf`` (n, k) with ``columns`` set to ``values`` (n,), rounded once to the leaf's dtype."""
+    v = jnp.asarray(values, leaf.dtype)
+    return leaf.at[:, jnp.asarray(columns)].set(jnp.broadcast_to(v[:, None], (v.shape[0], len(columns))))
+
+
+def _constant(value):
+    return lambda scenario, spec, controller: value
+
+
+def _plant_inertia(i: int) -> Parameter:
+    def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
+        return replace(
+            inputs, plant=replace(inputs.plant, inertia=_columns(inputs.plant.inertia, (i,), values))
+        )
+
+    axis = "xyz"[i]
+    return Parameter(
+        f"inertia_{axis}",
+        "plant",
+        "kg m^2",
+        f"true {AXES[i]} inertia J{axis}{axis} of the plant",
+        Bounds(low=0.0, strict_low=True),
+        apply,
+        _constant(NOMINAL_INERTIA[i]),
+    )
+
+
+def _disturbance(field: str, name: str, unit: str, doc: str, bounds: Bounds, scale: float = 1.0) -> Parameter:
+    def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
+        d = inputs.scenario.disturbance
+        # scale * values, before rounding: 2 pi f is formed in the values' precision, as the design is.
+        leaf = _columns(getattr(d, field), (0, 1, 2), values * scale)
+        return replace(inputs, scenario=replace(inputs.scenario, disturbance=replace(d, **{field: leaf})))
+
+    spec_field = f"disturbance_{name.removeprefix('disturbance_')}"
+    return Parameter(name, "scenario", unit, doc, bounds, apply, lambda s, spec, c: getattr(s, spec_field))
+
+
+def _state(
+    field: str, columns: tuple[int, ...], name: str, unit: str, doc: str, bounds: Bounds, smooth: bool
+):
+    def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
+        leaf = _columns(getattr(inputs.scenario, field), columns, values)
+        return replace(inputs, scenario=replace(inputs.scenario, **{field: leaf}))
+
+    return Parameter(
+        name,
+        "scenario",
+        unit,
+        doc,
+        bounds,
+        apply,
+        lambda s, spec, c: getattr(s, field)[columns[0]],
+        smooth=smooth,
+    )
+
+
+_ANY = Bounds()
+_NON_NEGATIVE = Bounds(low=0.0)
+_POSITIVE = Bounds(low=0.0, strict_low=True)
+
+#: Plant and scenario parameters, by name.
+PLANT_AND_SCENARIO: dict[str, Parameter] = {
+    p.name: p
+    for p in (
+        *(_plant_inertia(i) for i in range(3)),
+        _disturbance(
+            "amplitude", "disturbance_amplitude", "N m", "sine disturbance amplitude, all axes", _ANY
+        ),
+        _disturbance(
+            "omega",
+            "disturbance_frequency_hz",
+            "Hz",
+            "sine disturbance frequency",
+            _NON_NEGATIVE,
+            2 * math.pi,
+        ),
+        _disturbance("phase", "disturbance_phase", "rad", "sine disturbance phase", _ANY),
+        *(
+            _state("x0", (2 * i,), f"x0_{a}", "rad", f"initial {a} angle", _ANY, True)
+            for i, a in enumerate(AXES)
+        ),
+        _state(
+            "noise_std",
+            (0, 2, 4),
+            "noise_angle_std",
+            "rad",
+            "sensor noise std on phi, theta, psi",
+            _NON_NEGATIVE,
+            False,
+        ),
+        _state(
+            "noise_std",
+            (1, 3, 5),
+            "noise_rate_std",
+            "rad/s",
+            "sensor noise std on p, q, r",
+            _NON_NEGATIVE,
+            False,
+        ),
+    )
+}
+
+
+# ---------------------------------------------------------------------------
+# Controller options. Each applies to the controller pytree's leaves.
+
+
+def _set_leaf(field: str, per_axis: bool = False):
+    def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
+        ctrl = inputs.controller
+        leaf = getattr(ctrl, field)
+        v = jnp.asarray(values, leaf.dtype)
+        v = jnp.broadcast_to(v[:, None], leaf.shape) if per_axis else v.reshape(leaf.shape)
+        return replace(inputs, controller=replace(ctrl, **{field: v}))
+
+    return apply
+
+
+def _scale_leaves(powers: dict[str, float], *, relative: bool = False):
+    """``leaf * values ** power`` for each leaf (a factor on the leaves), or with ``relative``
+    ``leaf * (values / nominal) ** power``: an option the leaves are proportional to a power of (the
+    PID's pole placement), changed from the value they were built with."""
+
+    def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
+        ctrl = inputs.controller
+        ratio = values / nominal if relative else values
+        changes = {}
+        for field, power in powers.items():
+            leaf = getattr(ctrl, field)
+            factor = jnp.asarray(ratio**power, leaf.dtype)
+            changes[field] = leaf * factor[:, None]
+        return replace(inputs, controller=replace(ctrl, **changes))
+
+    return apply
+
+
+def _leaf_value(field: str):
+    def nominal(scenario, spec, controller) -> float | None:
+        if controller is None:
+            return None
+        v = np.unique(np.asarray(getattr(controller, field), float))
+        return float(v[0]) if v.size == 1 else None
+
+    return nominal
+
+
+def _option(family, name, unit, doc, bounds, apply, nominal, conflicts=()) -> Parameter:
+    return Parameter(
+        name, "controller", unit, doc, bounds, apply, nominal, family=family, conflicts=conflicts
+    )
+
+
+def _spec_option(option: str, default: float):
+    """The value a controller was built with: its study's fixed option, else the factory default."""
+    return lambda scenario, spec, controller: float(spec.option_dict.get(option, default))
+
+
+#: Controller options a study may sample, per controller family, by option name.
+CONTROLLER_OPTIONS: dict[str, dict[str, Parameter]] = {
+    "mpc": {
+        p.name: p
+        for p in (
+            _option(
+                "mpc",
+                "sigma_deg",
+                "deg",
+                "membership width",
+                _POSITIVE,
+                _set_leaf("sigma_deg"),
+                _leaf_value("sigma_deg"),
+            ),
+            _option(
+                "mpc",
+                "threshold",
+                "rad",
+                "adaptive-horizon error threshold",
+                _NON_NEGATIVE,
+                _set_leaf("threshold"),
+                _leaf_value("threshold"),
+            ),
+            _option(
+                "mpc",
+                "observer_lambda",
+                "",
+                "observer pole on all axes, |lambda| < 1",
+                Bounds(-1.0, 1.0, True, True),
+                _set_leaf("observer_lambda", per_axis=True),
+                _leaf_value("observer_lambda"),
+            ),
+            _option(
+                "mpc",
+                "w_scale",
+                "",
+                "factor on the input weights W",
+                _POSITIVE,
+                _scale_leaves({"w": 1.0}),
+                _constant(1.0),
+            ),
+            _option(
+                "mpc",
+                "q_scale",
+                "",
+                "factor on the output weights Q",
+                _NON_NEGATIVE,
+                _scale_leaves({"q": 1.0}),
+                _constant(1.0),
+            ),
+        )
+    },
+    "pid": {
+        p.name: p
+        for p in (
+            # Pole placement: Kp = J wn^2, Ki = Kp wn / 4, Kd = 2 zeta wn J (jaxquad/controllers/pid.py).
+            _option(
+                "pid",
+                "wn",
+                "rad/s",
+                "pole-placement natural frequency",
+                _POSITIVE,
+                _scale_leaves({"kp": 2.0, "ki": 3.0, "kd": 1.0}, relative=True),
+                _spec_option("wn", DEFAULT_WN),
+                conflicts=("kp", "ki", "kd"),
+            ),
+            _option(
+                "pid",
+                "zeta",
+                "",
+                "pole-placement damping",
+                _POSITIVE,
+                _scale_leaves({"kd": 1.0}, relative=True),
+                _spec_option("zeta", DEFAULT_ZETA),
+                conflicts=("kd",),
+            ),
+            _option(
+                "pid",
+                "kp_scale",
+                "",
+                "factor on Kp",
+                _NON_NEGATIVE,
+                _scale_leaves({"kp": 1.0}),
+                _constant(1.0),
+            ),
+            _option(
+                "pid",
+                "ki_scale",
+                "",
+                "factor on Ki",
+                _NON_NEGATIVE,
+                _scale_leaves({"ki": 1.0}),
+                _constant(1.0),
+            ),
+            _option(
+                "pid",
+                "kd_scale",
+                "",
+                "factor on Kd",
+                _NON_NEGATIVE,
+                _scale_leaves({"kd": 1.0}),
+                _constant(1.0),
+            ),
+        )
+    },
+}
+
+
+def family(controller_type: str) -> str:
+    """The option family of a registered controller type."""
+    return "pid" if controller_type == "pid" else "mpc"
+
+
+def link_model(inputs: LoopInputs, nominal_inertia) -> LoopInputs:
+    """A ``model = "sampled"`` controller: its model inertia is each sample's true plant inertia.
+
+    MPC: the prediction model's inertia leaf. PID: its gains are proportional to the inertia they
+    were placed for (Kp = J wn^2, Ki = Kp wn / 4, Kd = 2 zeta wn J), so each scales by J / J_nominal.
+    """
+    ctrl, inertia = inputs.controller, inputs.plant.inertia
+    if isinstance(ctrl, MPC):
+        return replace(
+            inputs, controller=replace(ctrl, model_inertia=inertia.astype(ctrl.model_inertia.dtype))
+        )
+    if isinstance(ctrl, PID):
+        ratio = inertia / jnp.asarray(nominal_inertia, inertia.dtype)
+        return replace(
+            inputs, controller=replace(ctrl, kp=ctrl.kp * ratio, ki=ctrl.ki * ratio, kd=ctrl.kd * ratio)
+        )
+    raise TypeError(f"model = 'sampled' needs an MPC or PID controller, got {type(ctrl).__name__}")
+
+
+def names_for(controllers: tuple[ControllerSpec, ...] = ()) -> list[str]:
+    """Every name a study with these controllers may sample, in the registry's order."""
+    out = list(PLANT_AND_SCENARIO)
+    for c in controllers:
+        out += [f"{c.name}.{k}" for k in CONTROLLER_OPTIONS[family(c.type)]]
+    return out
+
+
+def lookup(key: str, name: str, controllers: dict[str, ControllerSpec]) -> Parameter:
+    """The registry entry of a study's ``[uncertain.NAME]``; StudyError naming ``key`` if none."""
+    if "." in name:
+        cname, option = name.split(".", 1)
+        if cname not in controllers:
+            raise StudyError(
+                key, f"no controller named {cname!r}; the study has {', '.join(controllers) or 'none'}"
+            )
+        options = CONTROLLER_OPTIONS[family(controllers[cname].type)]
+        if option not in options:
+            raise StudyError(
+                key,
+                f"{controllers[cname].type} option {option!r} cannot be sampled; allowed: "
+                f"{', '.join(options)}",
+            )
+        return options[option]
+    if name not in PLANT_AND_SCENARIO:
+        raise StudyError(
+            key,
+            f"unknown parameter; allowed: {', '.join(PLANT_AND_SCENARIO)}, or CONTROLLER.OPTION with OPTION "
+            f"in {', '.join(CONTROLLER_OPTIONS['mpc'])} (MPC family) or "
+            f"{', '.join(CONTROLLER_OPTIONS['pid'])} (pid)",
+        )
+    return PLANT_AND_SCENARIO[name]
+
+
+def target(name: str) -> str | None:
+    """The controller a sampled name belongs to (``do-afmpc.sigma_deg`` -> ``do-afmpc``), else None."""
+    return name.split(".", 1)[0] if "." in name else None
+
+
+def apply_values(inputs: LoopInputs, values: dict[str, Any], *, controller: str, study) -> LoopInputs:
+    """``inputs`` (for ``controller`` of ``study``) with every parameter of ``values`` applied: those
+    of the plant and scenario, and this controller's own options; then the model inertia linked to
+    the plant's when the controller's ``model`` is ``sampled``. Pure and differentiable in the values."""
+    controllers = {c.name: c for c in study.controllers}
+    spec = controllers[controller]
+    for name, v in values.items():
+        owner = target(name)
+        if owner is not None and owner != controller:
+            continue
+        entry = lookup(f"uncertain.{name}", name, controllers)
+        # (The nominal that apply needs, the PID's wn and zeta, comes from the spec alone.)
+        inputs = entry.apply(inputs, v, entry.nominal(study.scenario, spec, None))
+    if spec.model == "sampled":
+        inputs = link_model(inputs, NOMINAL_INERTIA)
+    return inputs
+
+
+def unit_of(name: str, controllers: dict[str, ControllerSpec]) -> str:
+    """The unit of a sampled name, for the report ("" when unknown)."""
+    try:
+        return lookup(name, name, controllers).unit
+    except StudyError:
+        return ""

@@ -1,0 +1,296 @@
+"""Study files (TOML): read and validated eagerly, before anything is traced or written.
+
+A study names the controllers under test, the scenario every closed loop runs, the uncertain
+parameters with their distributions and the sampler. Every error is a :class:`StudyError` whose
+message starts with the offending key (``uncertain.inertia_x.low: must be <= high (got 1.2 >
+1.1)``). The format, key by key, is documented in the README's "Study file format" section.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from jaxquad.params import LIMITS
+from jaxquad.study.controllers import build_controller, check_sampled_option, parse_controller
+from jaxquad.study.errors import (
+    StudyError,
+    boolean,
+    check_keys,
+    choice,
+    integer,
+    number,
+    table,
+    text,
+    vector,
+)
+from jaxquad.study.paper import parse_paper
+from jaxquad.study.parameters import Parameter, lookup
+from jaxquad.study.spec import (
+    DISTRIBUTIONS,
+    MAX_SAMPLES,
+    MAX_SEED,
+    PRECISIONS,
+    REFERENCES,
+    SAMPLERS,
+    ControllerSpec,
+    Distribution,
+    SamplerSpec,
+    ScenarioSpec,
+    Study,
+    TimingSpec,
+    check_name,
+    check_saltelli,
+)
+
+#: A truncated normal whose std exceeds its width this many times is uniform to within 1e-12 in
+#: density, and scipy's inverse CDF loses it to rounding (std = 1e20 puts every sample on the mean).
+TRUNCNORMAL_MAX_STD_RATIO = 1e6
+
+
+def _parse_sampler(t: dict) -> SamplerSpec:
+    check_keys("sampler", t, ("method", "samples", "seed", "scramble"))
+    d = SamplerSpec()
+    return SamplerSpec(
+        method=choice("sampler.method", t.get("method", d.method), SAMPLERS),
+        samples=integer("sampler.samples", t.get("samples", d.samples), 1, MAX_SAMPLES),
+        seed=integer("sampler.seed", t.get("seed", d.seed), 0, MAX_SEED),
+        scramble=boolean("sampler.scramble", t.get("scramble", d.scramble)),
+    )
+
+
+def _parse_scenario(t: dict) -> ScenarioSpec:
+    allowed = (
+        "reference",
+        "steps",
+        "dt",
+        "limits",
+        "disturbance",
+        "x0",
+        "noise_std",
+        "substeps",
+        "attitude_bound",
+    )
+    check_keys("scenario", t, allowed)
+    d = ScenarioSpec()
+    dist = table("scenario.disturbance", t.get("disturbance", {}))
+    check_keys("scenario.disturbance", dist, ("amplitude", "frequency_hz", "phase"))
+    freq = number("scenario.disturbance.frequency_hz", dist.get("frequency_hz", d.disturbance_frequency_hz))
+    if freq < 0:
+        raise StudyError("scenario.disturbance.frequency_hz", f"must be >= 0, got {freq}")
+    dt = number("scenario.dt", t.get("dt", d.dt))
+    if dt <= 0:
+        raise StudyError("scenario.dt", f"must be > 0 s, got {dt}")
+    bound = number("scenario.attitude_bound", t.get("attitude_bound", d.attitude_bound))
+    if not 0 < bound <= math.pi / 2:
+        raise StudyError("scenario.attitude_bound", f"must be in (0, pi/2] rad, got {bound}")
+    noise = vector("scenario.noise_std", t.get("noise_std", list(d.noise_std)), 6)
+    if any(v < 0 for v in noise):
+        raise StudyError("scenario.noise_std", f"must be >= 0, got {list(noise)}")
+    return ScenarioSpec(
+        reference=choice("scenario.reference", t.get("reference", d.reference), REFERENCES),
+        steps=integer("scenario.steps", t.get("steps", d.steps), 1, 100_000),
+        dt=dt,
+        limits=choice("scenario.limits", t.get("limits", d.limits), LIMITS),
+        disturbance_amplitude=number(
+            "scenario.disturbance.amplitude", dist.get("amplitude", d.disturbance_amplitude)
+        ),
+        disturbance_frequency_hz=freq,
+        disturbance_phase=number("scenario.disturbance.phase", dist.get("phase", d.disturbance_phase)),
+        x0=vector("scenario.x0", t.get("x0", list(d.x0)), 6),
+        noise_std=noise,
+        substeps=integer("scenario.substeps", t.get("substeps", d.substeps), 1, 1000),
+        attitude_bound=bound,
+    )
+
+
+_NEEDS = {
+    "uniform": ("low", "high"),
+    "loguniform": ("low", "high"),
+    "normal": ("mean", "std"),
+    "truncnormal": ("mean", "std", "low", "high"),
+    "choice": ("values",),
+    "grid": ("values",),
+}
+
+
+def _distribution_args(key: str, t: dict) -> tuple[str, bool, dict[str, Any]]:
+    """(dist, relative, arguments) of ``[uncertain.NAME]``, each argument checked on its own."""
+    if "dist" not in t:
+        raise StudyError(f"{key}.dist", f"missing; must be one of {', '.join(DISTRIBUTIONS)}")
+    dist = choice(f"{key}.dist", t["dist"], DISTRIBUTIONS)
+    needs = _NEEDS[dist]
+    check_keys(key, t, ("dist", "relative", *needs))
+    for n in needs:
+        if n not in t:
+            raise StudyError(f"{key}.{n}", f"missing; dist = {dist!r} needs {', '.join(needs)}")
+    args: dict[str, Any] = {}
+    for n in needs:
+        if n == "values":
+            v = t[n]
+            if not isinstance(v, list) or not v:
+                raise StudyError(f"{key}.values", f"must be a non-empty list of numbers, got {v!r}")
+            args[n] = tuple(number(f"{key}.values[{i}]", x) for i, x in enumerate(v))
+        else:
+            args[n] = number(f"{key}.{n}", t[n])
+    if "low" in args and args["low"] > args["high"]:
+        raise StudyError(f"{key}.low", f"must be <= high (got {args['low']} > {args['high']})")
+    if "std" in args and args["std"] <= 0:
+        raise StudyError(f"{key}.std", f"must be > 0, got {args['std']}")
+    if dist == "loguniform" and args["low"] <= 0:
+        raise StudyError(f"{key}.low", f"loguniform needs low > 0, got {args['low']}")
+    if dist == "truncnormal":
+        width = args["high"] - args["low"]
+        if width == 0:
+            raise StudyError(
+                f"{key}.low", f"truncnormal needs low < high (got {args['low']} = {args['high']})"
+            )
+        if args["std"] > TRUNCNORMAL_MAX_STD_RATIO * width:
+            raise StudyError(
+                f"{key}.std",
+                f"{args['std']:g} is over {TRUNCNORMAL_MAX_STD_RATIO:g} times the width high - low = "
+                f"{width:g}: the distribution is uniform on [low, high] to rounding; use dist = 'uniform'",
+            )
+    return dist, boolean(f"{key}.relative", t.get("relative", False)), args
+
+
+def _parse_distribution(key: str, t: dict, entry: Parameter, nominal: float | None) -> Distribution:
+    """One ``[uncertain.NAME]`` whose support must stay where ``entry`` allows values."""
+    dist, relative, args = _distribution_args(key, table(key, t))
+    if relative and not nominal:
+        raise StudyError(
+            f"{key}.relative", "this parameter has no non-zero nominal value; give absolute values"
+        )
+    bounds = entry.bounds
+    if bounds.bounded:
+        if dist == "normal":
+            raise StudyError(
+                f"{key}.dist",
+                f"a normal distribution is unbounded but this parameter must be {bounds.describe()}; "
+                "use truncnormal",
+            )
+        ends = ("values",) if "values" in args else ("low", "high")
+        for end in ends:
+            for v in args[end] if end == "values" else (args[end],):
+                value = v * nominal if relative else v
+                if not bounds.contains(value):
+                    absolute = f" (relative: {value:g} {entry.unit})" if relative else ""
+                    raise StudyError(
+                        f"{key}.{end}",
+                        f"must be {bounds.describe()} ({entry.doc}"
+                        f"{', in ' + entry.unit if entry.unit else ''}), got {v}{absolute}",
+                    )
+    return Distribution(dist=dist, relative=relative, **args)
+
+
+def nominal_value(name: str, study_scenario: ScenarioSpec, controllers: dict[str, ControllerSpec]):
+    """A sampled name's nominal value in this study (None: it has none)."""
+    entry = lookup(f"uncertain.{name}", name, controllers)
+    spec = controllers[name.split(".", 1)[0]] if "." in name else None
+    ctrl = build_controller(spec, dt=study_scenario.dt) if spec is not None else None
+    return entry.nominal(study_scenario, spec, ctrl)
+
+
+def _parse_uncertain(t: dict, scenario: ScenarioSpec, controllers: dict[str, ControllerSpec]):
+    uncertain = []
+    for pname, dist in t.items():
+        key = f"uncertain.{pname}"
+        entry = lookup(key, pname, controllers)
+        if "." in pname:
+            check_sampled_option(key, controllers[pname.split(".", 1)[0]], entry.name)
+        uncertain.append(
+            (pname, _parse_distribution(key, dist, entry, nominal_value(pname, scenario, controllers)))
+        )
+    return tuple(sorted(uncertain))
+
+
+def parse_study(data: dict, *, name: str = "study") -> Study:
+    """Validate a study given as a parsed TOML table."""
+    top = (
+        "name",
+        "description",
+        "precision",
+        "sampler",
+        "scenario",
+        "controllers",
+        "uncertain",
+        "timing",
+        "paper",
+    )
+    check_keys("", data, top)
+    sname = check_name("name", data.get("name", name))
+    desc = text("description", data.get("description", ""), empty=True)
+    precision = choice("precision", data.get("precision", "float32"), PRECISIONS)
+    sampler = _parse_sampler(table("sampler", data.get("sampler", {})))
+    scenario = _parse_scenario(table("scenario", data.get("scenario", {})))
+    ctrl_table = table("controllers", data.get("controllers", {}))
+    if not ctrl_table:
+        raise StudyError(
+            "controllers", 'at least one controller is needed, e.g. [controllers.do-afmpc] type = "do-afmpc"'
+        )
+    controllers = {}
+    for cname, t in ctrl_table.items():
+        if any(c in cname for c in "./\\ "):
+            raise StudyError(f"controllers.{cname}", "a controller name cannot contain '.', '/' or spaces")
+        controllers[cname] = parse_controller(cname, table(f"controllers.{cname}", t))
+    uncertain = _parse_uncertain(table("uncertain", data.get("uncertain", {})), scenario, controllers)
+    check_saltelli(sampler, uncertain)
+    timing_t = table("timing", data.get("timing", {}))
+    check_keys("timing", timing_t, ("enabled", "repeats"))
+    timing = TimingSpec(
+        enabled=boolean("timing.enabled", timing_t.get("enabled", False)),
+        repeats=integer("timing.repeats", timing_t.get("repeats", 5), 1, 1000),
+    )
+    paper = table("paper", data.get("paper", {}))
+    parse_paper(paper, controllers=tuple(controllers), timing=timing.enabled)
+    return Study(
+        name=sname,
+        description=desc,
+        precision=precision,
+        sampler=sampler,
+        scenario=scenario,
+        controllers=tuple(controllers.values()),
+        uncertain=uncertain,
+        timing=timing,
+        paper=paper,
+    )
+
+
+def read_study_text(path: str | Path, key: str = "study") -> str:
+    """A study file's text; StudyError naming ``key`` for a missing file, a folder, unreadable or
+    non-UTF-8 bytes. A UTF-8 byte-order mark (as some Windows editors write) is accepted."""
+    path = Path(path)
+    if path.is_dir():
+        raise StudyError(
+            key, f"{str(path)!r} is a folder; give a study file (TOML), e.g. studies/paper-inertia.toml"
+        )
+    if not path.is_file():
+        raise StudyError(key, f"file {str(path)!r} does not exist")
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise StudyError(key, f"cannot read {str(path)!r} ({e.strerror})") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise StudyError(
+            key,
+            f"{path.name} is not UTF-8 text (byte {data[e.start]:#04x} at offset {e.start}); save it as "
+            "UTF-8",
+        ) from None
+
+
+def study_from_text(source: str, *, name: str, key: str = "study") -> Study:
+    """Parse and validate a study file's text; ``name`` is the default study name (the file stem)."""
+    try:
+        data = tomllib.loads(source)
+    except tomllib.TOMLDecodeError as e:
+        raise StudyError(key, f"not valid TOML: {e}") from None
+    return parse_study(data, name=name)
+
+
+def load_study(path: str | Path, key: str = "study") -> Study:
+    """Read and validate a study file; raises :class:`StudyError` naming the key at fault."""
+    return study_from_text(read_study_text(path, key), name=Path(path).stem, key=key)

@@ -1,0 +1,197 @@
+"""A validated study: plain, frozen, JSON-serialisable dataclasses (what a sweep runs).
+
+Built by :func:`jaxquad.study.parse_study` from a study file; every field holds a plain Python value,
+so a study can be hashed (:meth:`Study.digest`), written to a run folder's manifest and sent to a
+cluster worker unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from typing import Any
+
+from jaxquad.study.errors import StudyError, integer
+
+PRECISIONS = ("float32", "float64")
+SAMPLERS = ("random", "sobol", "lhs", "saltelli")
+DISTRIBUTIONS = ("uniform", "normal", "truncnormal", "loguniform", "choice", "grid")
+REFERENCES = ("tracking", "hover")
+MODELS = ("nominal", "sampled")
+#: Bounds of ``sampler.samples`` (and of a ``samples`` override): the design is drawn up front in
+#: float64, samples x parameters, so a larger count needs more memory than a sweep's chunks do.
+MAX_SAMPLES = 10_000_000
+MAX_SEED = 2**32 - 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Distribution:
+    """One uncertain parameter: ``dist`` with its arguments; ``relative`` values are factors on the
+    parameter's nominal value."""
+
+    dist: str
+    low: float | None = None
+    high: float | None = None
+    mean: float | None = None
+    std: float | None = None
+    values: tuple[float, ...] | None = None
+    relative: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplerSpec:
+    method: str = "random"
+    samples: int = 100
+    seed: int = 0
+    scramble: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioSpec:
+    reference: str = "tracking"
+    steps: int = 150
+    dt: float = 0.2
+    limits: str = "paper"
+    disturbance_amplitude: float = 0.0
+    disturbance_frequency_hz: float = 0.0318
+    disturbance_phase: float = 0.0
+    x0: tuple[float, ...] = (0.0,) * 6
+    noise_std: tuple[float, ...] = (0.0,) * 6
+    substeps: int = 10
+    attitude_bound: float = 1.5
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerSpec:
+    """A named controller: ``type`` (a registered controller), ``model`` (nominal or sampled model
+    inertia) and its fixed options, sorted by name."""
+
+    name: str
+    type: str
+    model: str = "nominal"
+    options: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def option_dict(self) -> dict[str, Any]:
+        return dict(self.options)
+
+
+@dataclasses.dataclass(frozen=True)
+class TimingSpec:
+    enabled: bool = False
+    repeats: int = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    name: str
+    description: str
+    precision: str
+    sampler: SamplerSpec
+    scenario: ScenarioSpec
+    controllers: tuple[ControllerSpec, ...]
+    uncertain: tuple[tuple[str, Distribution], ...]
+    timing: TimingSpec
+    paper: dict = dataclasses.field(default_factory=dict, compare=False)
+
+    @property
+    def controller_names(self) -> tuple[str, ...]:
+        return tuple(c.name for c in self.controllers)
+
+    @property
+    def uncertain_dict(self) -> dict[str, Distribution]:
+        return dict(self.uncertain)
+
+    def controller(self, name: str) -> ControllerSpec:
+        return next(c for c in self.controllers if c.name == name)
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def digest(self) -> str:
+        """sha256 of the validated study (what changes results), not of its formatting."""
+        d = self.to_json()
+        d.pop("paper", None)
+        d.pop("description", None)
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+    def with_overrides(
+        self,
+        *,
+        samples: int | None = None,
+        seed: int | None = None,
+        controllers: list[str] | tuple[str, ...] | None = None,
+        name: str | None = None,
+    ) -> Study:
+        """The study with a caller's overrides, validated as the study file's own keys are; errors
+        name the keyword (``samples``, ``seed``, ``controllers``, ``name``)."""
+        sampler = self.sampler
+        if samples is not None:
+            sampler = dataclasses.replace(sampler, samples=integer("samples", samples, 1, MAX_SAMPLES))
+        if seed is not None:
+            sampler = dataclasses.replace(sampler, seed=integer("seed", seed, 0, MAX_SEED))
+        study = dataclasses.replace(
+            self, sampler=sampler, name=self.name if name is None else check_name("name", name)
+        )
+        if controllers:
+            unknown = [c for c in controllers if c not in self.controller_names]
+            if unknown:
+                raise StudyError(
+                    "controllers",
+                    f"unknown {', '.join(unknown)}; the study has {', '.join(self.controller_names)}",
+                )
+            keep = tuple(c for c in self.controllers if c.name in controllers)
+            # A sampled option of a controller left out is no column of this run: drop it.
+            unc = tuple(
+                (k, v) for k, v in self.uncertain if "." not in k or k.split(".", 1)[0] in controllers
+            )
+            study = dataclasses.replace(study, controllers=keep, uncertain=unc)
+        check_saltelli(
+            study.sampler,
+            study.uncertain,
+            samples_key="samples" if samples is not None else "sampler.samples",
+        )
+        return study
+
+
+def check_name(key: str, name) -> str:
+    """A study name: it names the run folder, so no spaces or slashes."""
+    if not isinstance(name, str) or not name or any(c in name for c in "/\\ "):
+        raise StudyError(key, f"must be a non-empty string without spaces or slashes, got {name!r}")
+    return name
+
+
+def saltelli_base_points(samples: int, d: int) -> int | None:
+    """N of a Saltelli design of ``samples = N (d + 2)`` closed loops, or None if there is none.
+
+    N must be a power of 2: ``scipy.stats.sobol_indices`` refuses any other N (the balance of the
+    Sobol' points the A and B blocks come from).
+    """
+    n, rest = divmod(samples, d + 2)
+    return n if rest == 0 and n >= 1 and n & (n - 1) == 0 else None
+
+
+def check_saltelli(sampler: SamplerSpec, uncertain, *, samples_key: str = "sampler.samples") -> None:
+    """A ``saltelli`` sampler needs random parameters only and N (d + 2) samples, N a power of 2."""
+    if sampler.method != "saltelli":
+        return
+    for k, dist in uncertain:
+        if dist.dist == "grid":
+            raise StudyError(
+                f"uncertain.{k}.dist",
+                "grid parameters cannot be used with sampler.method = 'saltelli' (its A, B and AB blocks "
+                "redraw every parameter); give a distribution or use another sampler",
+            )
+    d = len(uncertain)
+    if d == 0:
+        raise StudyError("sampler.method", "'saltelli' needs at least one [uncertain.PARAM]")
+    if saltelli_base_points(sampler.samples, d) is None:
+        lo = 2 ** max(0, (sampler.samples // (d + 2)).bit_length() - 1)
+        valid = sorted({lo * (d + 2), 2 * lo * (d + 2)})
+        raise StudyError(
+            samples_key,
+            f"with sampler.method = 'saltelli' and d = {d} parameters the sweep runs N * (d + 2) = "
+            f"N * {d + 2} closed loops with N a power of 2 (e.g. {' or '.join(map(str, valid))}); "
+            f"got {sampler.samples}",
+        )

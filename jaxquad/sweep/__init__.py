@@ -1,0 +1,31 @@
+"""Running a study: the samples through every controller, vmapped and chunked, stored in a run folder.
+
+Modules, lowest first: ``runtime`` (precision, devices, compilation cache), ``progress``,
+``inputs`` (the batch of closed loops from the study and its design), ``chunk`` (one compiled
+chunk program), ``storage`` (the self-verifying run folder), ``cluster`` and ``executors`` (where
+chunks run), ``timing`` and ``traces``, ``engine`` (:func:`run_sweep`, :func:`resume_sweep`),
+``single`` (one closed loop for ``jaxquad simulate``).
+"""
+
+from jaxquad.sweep.chunk import LANES, ChunkTask, run_chunk
+from jaxquad.sweep.cluster import ClusterError
+from jaxquad.sweep.engine import resume_sweep, run_sweep
+from jaxquad.sweep.inputs import loop_inputs, nominal_inputs
+from jaxquad.sweep.runtime import precision, use_compilation_cache, use_cpu_devices
+from jaxquad.sweep.storage import ResumeError, RunFolderWarning
+
+__all__ = [
+    "LANES",
+    "ChunkTask",
+    "ClusterError",
+    "ResumeError",
+    "RunFolderWarning",
+    "loop_inputs",
+    "nominal_inputs",
+    "precision",
+    "resume_sweep",
+    "run_chunk",
+    "run_sweep",
+    "use_compilation_cache",
+    "use_cpu_devices",
+]

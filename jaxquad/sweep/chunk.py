@@ -1,0 +1,125 @@
+"""One chunk of a sweep: samples through one controller as a single compiled, vmapped program.
+
+A chunk of at most ``chunk_size`` samples is padded (with copies of its last sample, dropped
+afterwards) to whole blocks of ``lanes`` samples, so every chunk of a controller has the same
+shapes and compiles once, whatever the sample count. The program is
+``jit(lax.map(vmap(simulate + certificate)))`` over the blocks, the blocks sharded over the local
+devices (``jax.shard_map``). Each device runs whole blocks of the same program, so a sample's
+result does not depend on the chunk size or the device count, bit for bit (tests/test_sweep.py).
+
+Why a fixed block width: XLA's CPU kernels round differently for different batch widths (measured
+in float32: widths 8 and 16 agree bit for bit, 32 and 64 differ from them in the last bits).
+Wider blocks run faster (64 lanes: about 0.65x the throughput of one 256-wide vmap) but pad small
+sweeps more; changing ``lanes`` changes results in the last bits, so it is one of a run's settings.
+64 suits CPUs; a GPU wants thousands of lanes per block.
+
+A chunk is a pure function of its :class:`ChunkTask`, here or on a cluster worker.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import numpy as np
+import pandas as pd
+from jax.sharding import Mesh, PartitionSpec
+
+from jaxquad.certificate import mpc_certificate, no_certificate
+from jaxquad.controllers import MPC
+from jaxquad.simulate import simulate
+from jaxquad.study.columns import flatten
+from jaxquad.study.parameters import LoopInputs
+from jaxquad.study.spec import Study
+from jaxquad.sweep.inputs import loop_inputs
+from jaxquad.sweep.runtime import precision
+
+#: Samples per vmapped block, the default (module docstring).
+LANES = 64
+DEFAULT_CHUNK_SIZE = 256
+
+
+@dataclasses.dataclass(frozen=True)
+class ChunkTask:
+    """Chunk ``index`` of ``controller``: samples ``samples`` with their design ``rows``.
+
+    ``chunk_size`` (the run's, which the padding follows) and ``lanes`` fix the program's shapes.
+    Everything a worker needs, in a few kB: a task never depends on another worker's data.
+    """
+
+    study: Study
+    controller: str
+    index: int
+    samples: np.ndarray
+    rows: dict[str, np.ndarray]
+    chunk_size: int
+    lanes: int = LANES
+
+
+def padded_size(chunk_size: int, devices: int = 1, lanes: int = LANES) -> int:
+    """The batch a chunk of ``chunk_size`` samples actually runs: whole blocks of ``lanes``, a
+    multiple of ``devices`` of them."""
+    return -(-chunk_size // (lanes * devices)) * lanes * devices
+
+
+def chunk_devices(chunk_size: int, devices: int, lanes: int = LANES) -> int:
+    """Devices a chunk is sharded over: no more than it has blocks, so small chunks are not padded."""
+    return max(1, min(devices, -(-chunk_size // lanes)))
+
+
+def _one(inputs: LoopInputs, with_trajectory: bool):
+    res = simulate(inputs.controller, inputs.scenario, inputs.plant)
+    if isinstance(inputs.controller, MPC):
+        cert = mpc_certificate(inputs.controller, inputs.plant.inertia)
+    else:
+        cert = no_certificate(inputs.plant.inertia.dtype)
+    return res.metrics, cert, (res.trajectory if with_trajectory else None)
+
+
+@functools.partial(jax.jit, static_argnames=("with_trajectory", "devices", "lanes"))
+def chunk_program(inputs: LoopInputs, *, with_trajectory: bool = False, devices: int = 1, lanes: int = LANES):
+    """``(metrics, certificate, trajectory or None)`` of every sample of ``inputs`` (leading axis a
+    multiple of ``lanes * devices``), as ``lax.map`` over blocks of ``lanes`` sharded over the first
+    ``devices`` local devices. Compiled once per controller structure, chunk shape and settings."""
+
+    def blocks(batch):
+        shaped = jax.tree_util.tree_map(lambda v: v.reshape((-1, lanes, *v.shape[1:])), batch)
+        out = jax.lax.map(jax.vmap(lambda one: _one(one, with_trajectory)), shaped)
+        return jax.tree_util.tree_map(lambda v: v.reshape((-1, *v.shape[2:])), out)
+
+    if devices == 1:
+        return blocks(inputs)
+    mesh = Mesh(np.array(jax.local_devices()[:devices]), ("samples",))
+    spec = PartitionSpec("samples")
+    # No collectives: each device maps its own blocks. Constants created inside the loop (a scan's
+    # initial carry) are device-invariant, which check_vma would reject.
+    return jax.shard_map(blocks, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(inputs)
+
+
+def padded(samples: np.ndarray, size: int) -> np.ndarray:
+    """Positions 0..len-1 of ``samples``, then the last repeated up to ``size``."""
+    n = len(samples)
+    return np.concatenate([np.arange(n), np.full(size - n, n - 1)])
+
+
+def run_chunk(task: ChunkTask, devices: int = 1) -> pd.DataFrame:
+    """The results rows of one chunk, sharded over ``devices`` local devices."""
+    study, n = task.study, len(task.samples)
+    devices = chunk_devices(task.chunk_size, devices, task.lanes)
+    pad = padded(task.samples, padded_size(task.chunk_size, devices, task.lanes))
+    rows = {k: v[pad] for k, v in task.rows.items()}
+    # Full float32 products on GPUs too (their default may be TF32); no effect on CPU.
+    with precision(study.precision), jax.default_matmul_precision("highest"):
+        inputs = loop_inputs(study, task.controller, rows, np.asarray(task.samples)[pad])
+        metrics, cert, _ = chunk_program(inputs, devices=devices, lanes=task.lanes)
+        cols = {k: v[:n] for k, v in flatten(metrics, cert).items()}
+    return pd.DataFrame(
+        {
+            "controller": task.controller,
+            "controller_type": study.controller(task.controller).type,
+            "sample": np.asarray(task.samples, np.int64),
+            **task.rows,
+            **cols,
+        }
+    )

@@ -1,0 +1,254 @@
+"""The sweep: a study's samples through every controller, in chunks, stored as they finish, resumable.
+
+For each controller, samples 0..n-1 run in chunks of ``chunk_size`` (:mod:`jaxquad.sweep.chunk`),
+here or on a dask cluster (:mod:`jaxquad.sweep.executors`); each chunk is stored in the run folder
+the moment it is done (:mod:`jaxquad.sweep.storage`), and the consolidated files are written at
+the end. A resumed sweep takes its settings from the run folder's manifest, verifies every stored
+chunk, recomputes the missing and the unusable ones, and ends with the results an uninterrupted
+run gives, bit for bit.
+
+Reproducibility: the design is drawn up front from the seed (:func:`jaxquad.study.draw_design`),
+sample i's sensor-noise key is ``fold_in(PRNGKey(seed), i)``, and every chunk is a pure function
+of its samples, so results do not depend on the order chunks run in, on resuming, on the number
+of devices, or on the cluster.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import numpy as np
+import pandas as pd
+
+from jaxquad.analysis.summary import summarise
+from jaxquad.study.design import draw_design
+from jaxquad.study.errors import StudyError, integer
+from jaxquad.study.parse import load_study, study_from_text
+from jaxquad.study.spec import Study
+from jaxquad.sweep import cluster
+from jaxquad.sweep.chunk import DEFAULT_CHUNK_SIZE, LANES, ChunkTask
+from jaxquad.sweep.executors import Executor, LocalExecutor
+from jaxquad.sweep.inputs import design_rows
+from jaxquad.sweep.progress import ProgressBar
+from jaxquad.sweep.runtime import usable_cores
+from jaxquad.sweep.storage import (
+    LEGACY_SETTINGS,
+    MANIFEST,
+    ResumeError,
+    RunDir,
+    check_out,
+    read_json,
+    study_bytes,
+)
+from jaxquad.sweep.timing import time_per_step
+from jaxquad.sweep.traces import traces
+
+MAX_LANES = 65536
+MAX_CHUNK_SIZE = 1_000_000
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """A validated sweep: the study with its overrides, where it is stored, how it is cut."""
+
+    study: Study
+    study_text: bytes
+    out: Path
+    chunk_size: int
+    lanes: int
+    save_traces: int
+    resume: bool
+
+    @property
+    def chunks(self) -> list[np.ndarray]:
+        n = self.study.sampler.samples
+        return [np.arange(s, min(s + self.chunk_size, n)) for s in range(0, n, self.chunk_size)]
+
+    @property
+    def settings(self) -> dict:
+        """What the results depend on; a resumed sweep must have the same."""
+        s = self.study
+        return {
+            "study_sha256": s.digest(),
+            "samples": s.sampler.samples,
+            "seed": s.sampler.seed,
+            "chunk_size": self.chunk_size,
+            "controllers": list(s.controller_names),
+            "precision": s.precision,
+            "lanes": self.lanes,
+            "save_traces": self.save_traces,
+        }
+
+
+def run_sweep(
+    study: Study | str | Path,
+    *,
+    samples: int | None = None,
+    seed: int | None = None,
+    out: str | Path | None = None,
+    chunk_size: int | None = None,
+    resume: bool = False,
+    controllers: list[str] | None = None,
+    save_traces: int | None = None,
+    devices: int | None = None,
+    scheduler: str | None = None,
+    lanes: int | None = None,
+    progress: bool = True,
+) -> pd.DataFrame:
+    """Run a study; return its results (one row per (controller, sample)).
+
+    Args:
+        study: a study file, or a validated :class:`~jaxquad.study.Study`.
+        samples, seed: override the study's sampler.samples / sampler.seed.
+        out: run folder; default ``runs/<study name>``.
+        chunk_size: samples per compiled batch (bounds memory; results do not depend on it); default
+            256, or ``lanes`` if that is more. Each chunk is padded to whole blocks of ``lanes``.
+        resume: continue the sweep already in ``out``. Settings left as None (samples, seed,
+            controllers, chunk_size, lanes, save_traces) are the run folder's; a given one must
+            equal it.
+        controllers: run only these of the study's controllers.
+        save_traces: keep the time series of this many samples per controller (the worst by RMSE norm,
+            diverged first) in ``traces.parquet``; default 0.
+        devices: local JAX devices each chunk is sharded over (default all; results do not depend
+            on it). On CPU there is one device unless :func:`jaxquad.sweep.use_cpu_devices` ran first,
+            which the command line does. Not used with ``scheduler``: each worker shards over its own.
+        scheduler: address of a ``dask.distributed`` scheduler (``tcp://HOST:PORT``); the chunks run
+            as tasks on its workers and are stored here as they finish (:mod:`jaxquad.sweep.cluster`).
+        lanes: samples per vmapped block (default 64, right for CPUs; thousands on a GPU). Results
+            do not depend on the chunk size or device count, but do, in the last bits, on this.
+        progress: show a progress bar (on standard error).
+
+    Raises:
+        StudyError (ResumeError for the run folder): a bad study, option or folder, named by its
+            key or keyword; nothing is written.
+        ClusterError: chunks failed on the cluster (the others are stored).
+    """
+    path = None
+    if not isinstance(study, Study):
+        path = Path(study)
+        study = load_study(path)
+    out = Path(out) if out is not None else Path("runs") / study.name
+    given = {
+        "samples": samples,
+        "seed": seed,
+        "controllers": controllers,
+        "chunk_size": chunk_size,
+        "lanes": lanes,
+        "save_traces": save_traces,
+    }
+    if resume and (out / MANIFEST).is_file():
+        stored = {**LEGACY_SETTINGS, **read_json(out / MANIFEST, "manifest").get("settings", {})}
+        given = {k: stored.get(k) if v is None else v for k, v in given.items()}
+    plan = _plan(study, study_bytes(study, path), out, resume=resume, settings=given)
+    return _run(plan, devices=devices, scheduler=scheduler, progress=progress)
+
+
+def resume_sweep(
+    run_dir: str | Path, *, devices: int | None = None, scheduler: str | None = None, progress: bool = True
+) -> pd.DataFrame:
+    """Continue the sweep in ``run_dir`` with the study and settings it was started with (from its
+    ``study.toml`` and manifest); ``devices`` and ``scheduler`` say where it runs now (results do
+    not depend on them). Raises StudyError (ResumeError) naming what is wrong with the folder."""
+    out = Path(run_dir)
+    if not (out / MANIFEST).is_file():
+        why = "does not exist" if not out.exists() else f"holds no sweep (no {MANIFEST})"
+        raise ResumeError("run_dir", f"{str(out)!r} {why}")
+    manifest = read_json(out / MANIFEST, "manifest")
+    settings = {**LEGACY_SETTINGS, **manifest.get("settings", {})}
+    text = (out / "study.toml").read_bytes() if (out / "study.toml").is_file() else b""
+    if text.startswith(b"# study given as a Python object"):
+        raise ResumeError(
+            "run_dir",
+            f"the sweep in {str(out)!r} was given its study as a Python object; resume it with "
+            "run_sweep(study, out=..., resume=True)",
+        )
+    name = manifest.get("study_name") or manifest.get("settings_info", {}).get("study_name") or out.name
+    try:
+        study = study_from_text(text.decode("utf-8-sig"), name=name, key="run_dir")
+    except (StudyError, UnicodeDecodeError) as e:
+        raise ResumeError("run_dir", f"{str(out / 'study.toml')!r} no longer validates ({e})") from None
+    keep = ("samples", "seed", "controllers", "chunk_size", "lanes", "save_traces")
+    plan = _plan(study, text, out, resume=True, settings={k: settings.get(k) for k in keep})
+    return _run(plan, devices=devices, scheduler=scheduler, progress=progress)
+
+
+def _plan(study: Study, text: bytes, out: Path, *, resume: bool, settings: dict) -> Plan:
+    """Validate the overrides and settings (samples, seed, controllers, chunk_size, lanes, save_traces;
+    None: the default), and check the folder; nothing is written."""
+    s = settings
+    study = study.with_overrides(samples=s["samples"], seed=s["seed"], controllers=s["controllers"])
+    lanes = LANES if s["lanes"] is None else integer("lanes", s["lanes"], 1, MAX_LANES)
+    # Chunks are padded to whole blocks: by default a chunk is at least one block.
+    chunk_size = max(DEFAULT_CHUNK_SIZE, lanes) if s["chunk_size"] is None else s["chunk_size"]
+    chunk_size = min(integer("chunk_size", chunk_size, 1, MAX_CHUNK_SIZE), study.sampler.samples)
+    traces_ = 0 if s["save_traces"] is None else s["save_traces"]
+    save_traces = integer("save_traces", traces_, 0, study.sampler.samples)
+    check_out(out, resume=resume)
+    return Plan(study, text, out, chunk_size, lanes, save_traces, resume)
+
+
+def _executor(devices: int | None, scheduler: str | None) -> Executor:
+    if scheduler is not None:
+        if devices is not None:
+            raise StudyError(
+                "devices",
+                "applies to a local sweep; with a scheduler each worker uses all of its own devices "
+                "(set JAX_NUM_CPU_DEVICES when starting a worker to choose)",
+            )
+        return cluster.ClusterExecutor(cluster.connect(scheduler))
+    available = jax.local_device_count()
+    if devices is not None and devices > available:
+        cores = usable_cores()
+        hint = f"this process has {available} JAX device(s) on {cores} usable core(s)" + (
+            "; call jaxquad.sweep.use_cpu_devices() before JAX's first operation" if available < cores else ""
+        )
+        raise StudyError("devices", f"must be <= {available}, got {devices} ({hint})")
+    return LocalExecutor(available if devices is None else integer("devices", devices, 1, available))
+
+
+def _run(plan: Plan, *, devices: int | None, scheduler: str | None, progress: bool) -> pd.DataFrame:
+    executor = _executor(devices, scheduler)  # before anything is written: a bad address exits 2
+    run = RunDir(plan.out, plan.settings)
+    status = "interrupted"
+    try:
+        run.open(plan.study_text, resume=plan.resume, session=executor.describe(), study_name=plan.study.name)
+        results = _execute(plan, run, executor, progress)
+        status = "complete"
+        return results
+    finally:
+        try:
+            if run.opened:
+                run.update_session(**executor.describe())
+                run.finish(status)
+        finally:
+            executor.close()
+
+
+def _execute(plan: Plan, run: RunDir, executor: Executor, progress: bool) -> pd.DataFrame:
+    """The chunks still to compute, then the consolidated files."""
+    study, chunks, names = plan.study, plan.chunks, list(plan.study.controller_names)
+    design = draw_design(study)
+    todo = run.verified_chunks(names, chunks)
+    tasks = [
+        ChunkTask(study, c, i, chunks[i], design_rows(design, chunks[i]), plan.chunk_size, plan.lanes)
+        for c, i in todo
+    ]
+    total = len(names) * study.sampler.samples
+    done = total - sum(len(t.samples) for t in tasks)
+    with ProgressBar(progress, total=total, done=done, label=study.name, unit="samples") as bar:
+        for task, rows in executor.run(tasks):
+            run.write_chunk(task.controller, task.index, rows)
+            bar.advance(len(task.samples))
+    results = run.read_chunks(names, chunks)
+    run.write_output("results.parquet", results)
+    run.write_output("summary.csv", summarise(results))
+    if study.timing.enabled:
+        run.write_output("timing.csv", time_per_step(study))
+    if plan.save_traces:
+        run.write_output(
+            "traces.parquet", traces(study, design, results, plan.save_traces, plan.chunk_size, plan.lanes)
+        )
+    results.attrs["out"] = str(plan.out)
+    return results

@@ -1,0 +1,91 @@
+"""The closed loops of a batch of samples: the study's nominal plant, scenario and controller,
+broadcast over the batch, with each sample's design values applied by the parameter registry.
+
+Sample i's sensor-noise key is ``fold_in(PRNGKey(seed), i)``, so it depends on the sample's
+number only, never on chunking. Build inputs under the study's precision
+(:func:`jaxquad.sweep.runtime.precision`): float64 leaves need ``jax_enable_x64``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad.params import NOMINAL_INERTIA, make_limits
+from jaxquad.scenario import Scenario, Sinusoid, constant, paper_reference
+from jaxquad.simulate import DEFAULT_YAW_ERROR_BOUND, Plant
+from jaxquad.study.controllers import build_controller
+from jaxquad.study.parameters import LoopInputs, apply_values
+from jaxquad.study.spec import Study
+
+
+def dtype_of(study: Study):
+    return np.float64 if study.precision == "float64" else np.float32
+
+
+def noisy(study: Study) -> bool:
+    """Whether any sample has sensor noise (otherwise the loop skips drawing it)."""
+    names = study.uncertain_dict
+    sampled = "noise_angle_std" in names or "noise_rate_std" in names
+    return sampled or any(v > 0 for v in study.scenario.noise_std)
+
+
+def nominal_controller(study: Study, controller: str):
+    """The study's controller ``controller`` with its fixed options, unbatched, in the study's precision."""
+    dtype = dtype_of(study)
+    limits = make_limits(study.scenario.limits, dtype)
+    return build_controller(study.controller(controller), dtype=dtype, limits=limits, dt=study.scenario.dt)
+
+
+def noise_keys(seed: int, samples: np.ndarray):
+    base = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(samples, jnp.uint32))
+
+
+def nominal_inputs(study: Study, controller: str, samples: np.ndarray) -> LoopInputs:
+    """The nominal closed loop of ``controller``, one per entry of ``samples`` (their numbers give
+    the noise keys). Values are formed in float64 and rounded once to the study's precision."""
+    dtype = dtype_of(study)
+    sc = study.scenario
+    n = len(samples)
+    f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    rows = lambda v: np.tile(np.asarray(v, float), (n, 1))  # noqa: E731
+    ref = paper_reference(sc.dt, dtype) if sc.reference == "tracking" else constant(0.0, dtype)
+    scenario = Scenario(
+        reference=jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n, *v.shape)), ref),
+        disturbance=Sinusoid(
+            offset=f(np.zeros((n, 3))),
+            amplitude=f(rows([sc.disturbance_amplitude] * 3)),
+            omega=f(rows([2 * np.pi * sc.disturbance_frequency_hz] * 3)),
+            phase=f(rows([sc.disturbance_phase] * 3)),
+        ),
+        x0=f(rows(sc.x0)),
+        dt=f(np.full(n, sc.dt)),
+        noise_std=f(rows(sc.noise_std)),
+        noise_key=noise_keys(study.sampler.seed, samples),
+        steps=sc.steps,
+        noisy=noisy(study),
+    )
+    plant = Plant(
+        inertia=f(rows(NOMINAL_INERTIA)),
+        attitude_bound=f(np.full(n, sc.attitude_bound)),
+        yaw_error_bound=f(np.full(n, DEFAULT_YAW_ERROR_BOUND)),
+        substeps=sc.substeps,
+    )
+    one = nominal_controller(study, controller)
+    ctrl = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n, *jnp.shape(v))), one)
+    return LoopInputs(controller=ctrl, scenario=scenario, plant=plant)
+
+
+def loop_inputs(
+    study: Study, controller: str, rows: dict[str, np.ndarray], samples: np.ndarray
+) -> LoopInputs:
+    """The closed loops of samples ``samples`` of ``controller``, with their design ``rows``
+    (name -> (n,) values, as :func:`jaxquad.study.draw_design` gives them, in the same order)."""
+    return apply_values(nominal_inputs(study, controller, samples), rows, controller=controller, study=study)
+
+
+def design_rows(design: dict[str, np.ndarray], indices: np.ndarray) -> dict[str, np.ndarray]:
+    """The rows ``indices`` of a design (what one chunk needs of it)."""
+    return {k: v[indices] for k, v in design.items()}

@@ -1,0 +1,78 @@
+"""Where and how a sweep runs on this machine: precision, devices, the compilation cache.
+
+Library code never changes JAX's configuration for the process behind the caller's back: a study's
+precision is the context :func:`precision`, restored on exit. The two process-wide choices,
+:func:`use_cpu_devices` and :func:`use_compilation_cache`, are opt-in calls that the command line
+makes (and a Python caller may make) before JAX's first operation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+
+import jax
+
+
+@contextlib.contextmanager
+def precision(name: str):
+    """``jax_enable_x64`` on for ``"float64"``, off for ``"float32"``, restored afterwards."""
+    before = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", name == "float64")
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_x64", before)
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity, e.g. a container's or taskset's share)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):  # not on Linux
+        return os.cpu_count() or 1
+
+
+def use_cpu_devices() -> int:
+    """Ask XLA for one CPU device per usable core, so a sweep keeps every core busy.
+
+    A chunk's blocks are sharded over the devices; XLA runs one closed loop's small kernels on
+    about one core, so more devices than cores would only queue. ``JAX_NUM_CPU_DEVICES``, when set,
+    is left to decide. Only possible before JAX runs its first operation in this process (a JAX
+    rule); afterwards the devices stay as they are. Returns the number of local devices now in use.
+    """
+    if "JAX_NUM_CPU_DEVICES" not in os.environ:
+        try:
+            jax.config.update("jax_num_cpu_devices", usable_cores())
+        except RuntimeError:  # backends already initialised: keep what there is
+            pass
+    return jax.local_device_count()
+
+
+def use_compilation_cache() -> Path | None:
+    """Keep compiled programs on disk (JAX's persistent compilation cache), so that running a study
+    again, or another with the same controllers and sizes, skips XLA compilation (about 6 s per MPC
+    controller's chunk function on CPU). Same program, same results: only compile time changes.
+
+    The folder is ``$JAX_COMPILATION_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/jaxquad/xla``
+    (default ``~/.cache/jaxquad/xla``); ``JAXQUAD_COMPILE_CACHE=0`` turns it off. JAX keys entries
+    by program, compile options, JAX version and device, so a stale entry is never used. Returns
+    the folder, or None when off or not writable (then everything compiles as usual).
+    """
+    if os.environ.get("JAXQUAD_COMPILE_CACHE", "1").strip().lower() in ("0", "off", "false", "no"):
+        return None  # (a JAX_COMPILATION_CACHE_DIR set by the user stays in force: JAX reads it)
+    if jax.config.jax_compilation_cache_dir:  # JAX_COMPILATION_CACHE_DIR, or the caller's choice
+        return Path(jax.config.jax_compilation_cache_dir)
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    path = base / "jaxquad" / "xla"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    return path
+
+
+def device_kind() -> str:
+    return jax.local_devices()[0].device_kind

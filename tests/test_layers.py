@@ -1,0 +1,67 @@
+"""The layers declared in pyproject.toml hold: lint-imports (import-linter) finds no upward import and
+no cycle, and the contracts would catch one (a planted upward import breaks them)."""
+
+import ast
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def lint_imports(root: Path) -> subprocess.CompletedProcess:
+    exe = Path(sys.executable).with_name("lint-imports")
+    return subprocess.run(
+        [str(exe), "--no-cache"], cwd=root, capture_output=True, text=True, env={"PYTHONPATH": str(root)}
+    )
+
+
+def test_the_import_contracts_are_kept():
+    run = lint_imports(ROOT)
+    assert run.returncode == 0, run.stdout[-3000:]
+    assert "0 broken" in run.stdout
+
+
+def test_an_upward_import_breaks_them(tmp_path):
+    shutil.copytree(ROOT / "jaxquad", tmp_path / "jaxquad")
+    shutil.copy(ROOT / "pyproject.toml", tmp_path)
+    metrics = tmp_path / "jaxquad" / "metrics.py"
+    metrics.write_text(metrics.read_text() + "\nfrom jaxquad.sweep import engine  # noqa\n")
+    run = lint_imports(tmp_path)
+    assert run.returncode == 1
+    assert "jaxquad.metrics is not allowed to import jaxquad.sweep" in run.stdout
+
+
+def _messages(tree):
+    """The string pieces of every exception raised and warning issued in a module."""
+    for node in ast.walk(tree):
+        call = node.exc if isinstance(node, ast.Raise) else node
+        if isinstance(node, ast.Raise) or (
+            isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", "")) == "warn"
+        ):
+            for sub in ast.walk(call or node):
+                if isinstance(sub, ast.Constant) and isinstance(sub.value, str):
+                    yield node.lineno, sub.value
+
+
+def test_the_library_names_keywords_not_command_line_flags():
+    # Errors name study keys and keyword arguments; only jaxquad/cli.py knows its flags.
+    import typer
+
+    from jaxquad.cli import app
+
+    group = typer.main.get_command(app)
+    flags = {o for cmd in group.commands.values() for p in cmd.params for o in p.opts if o.startswith("--")}
+    flags -= {"--help"}
+    assert {"--samples", "--out", "--resume", "--lanes", "--scheduler", "--params"} <= flags
+    pattern = re.compile("|".join(rf"(?<![\w-]){re.escape(f)}(?![\w-])" for f in sorted(flags)))
+    found = [
+        f"{path.relative_to(ROOT)}:{line}: {text!r}"
+        for path in sorted((ROOT / "jaxquad").rglob("*.py"))
+        if path.name != "cli.py"
+        for line, text in _messages(ast.parse(path.read_text()))
+        if pattern.search(text)
+    ]
+    assert found == []

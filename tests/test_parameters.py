@@ -1,0 +1,119 @@
+"""The parameter registry: each entry's ``apply`` puts its values on the right leaves (checked against
+the leaves the core's own factories build), is differentiable, and is what the design, the sweep, the
+worst-case search and the report use."""
+
+from operator import attrgetter
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxquad.controllers import do_afmpc, pid
+from jaxquad.search.worstcase import SEARCHABLE
+from jaxquad.study import CONTROLLER_OPTIONS, PLANT_AND_SCENARIO, draw_design, parse_study
+from jaxquad.study.parameters import apply_values, unit_of
+from jaxquad.sweep import nominal_inputs, precision
+
+V = np.array([0.031, 0.027])
+STUDY = {
+    "precision": "float64",
+    "sampler": {"samples": 2},
+    "scenario": {"reference": "hover", "steps": 10, "disturbance": {"amplitude": 0.1, "frequency_hz": 0.05}},
+    "controllers": {"d": {"type": "do-afmpc"}, "p": {"type": "pid"}, "ps": {"type": "pid", "model": "sampled"},
+                    "ds": {"type": "do-afmpc", "model": "sampled"}},
+}  # fmt: skip
+
+
+def applied(values: dict, controller: str = "d"):
+    study = parse_study(STUDY)
+    with precision("float64"):
+        base = nominal_inputs(study, controller, np.arange(2))
+        return base, apply_values(base, values, controller=controller, study=study)
+
+
+@pytest.mark.parametrize("name", list(PLANT_AND_SCENARIO))
+def test_plant_and_scenario_entries_set_their_leaf_and_nothing_else(name):
+    base, new = applied({name: V})
+    where = {
+        "inertia_x": ("plant.inertia", [0]),
+        "inertia_y": ("plant.inertia", [1]),
+        "inertia_z": ("plant.inertia", [2]),
+        "disturbance_amplitude": ("scenario.disturbance.amplitude", [0, 1, 2]),
+        "disturbance_frequency_hz": ("scenario.disturbance.omega", [0, 1, 2]),
+        "disturbance_phase": ("scenario.disturbance.phase", [0, 1, 2]),
+        "x0_roll": ("scenario.x0", [0]),
+        "x0_pitch": ("scenario.x0", [2]),
+        "x0_yaw": ("scenario.x0", [4]),
+        "noise_angle_std": ("scenario.noise_std", [0, 2, 4]),
+        "noise_rate_std": ("scenario.noise_std", [1, 3, 5]),
+    }[name]
+    scale = 2 * np.pi if name == "disturbance_frequency_hz" else 1.0  # omega = 2 pi f
+    leaf = lambda inputs: np.asarray(attrgetter(where[0])(inputs))  # noqa: E731
+    expected = leaf(base).copy()
+    expected[:, where[1]] = (V * scale)[:, None]
+    np.testing.assert_array_equal(leaf(new), expected)
+    changed = [a is not b for a, b in zip(jax.tree.leaves(base), jax.tree.leaves(new), strict=True)]
+    assert sum(changed) == 1  # no other leaf touched
+
+
+def test_pid_options_re_place_the_poles_as_the_factory_does():
+    wn, zeta, kd_scale = np.array([2.0, 4.5]), np.array([0.7, 1.3]), np.array([0.5, 2.0])
+    _, new = applied({"p.wn": wn, "p.zeta": zeta, "p.kd_scale": kd_scale}, "p")
+    for i in range(2):
+        ref = pid(wn=float(wn[i]), zeta=float(zeta[i]), dtype=jnp.float64)
+        np.testing.assert_allclose(new.controller.kp[i], ref.kp, rtol=1e-14)
+        np.testing.assert_allclose(new.controller.ki[i], ref.ki, rtol=1e-14)
+        np.testing.assert_allclose(new.controller.kd[i], ref.kd * kd_scale[i], rtol=1e-14)
+    # model = "sampled": the poles placed for each sample's true inertia.
+    _, new = applied({"inertia_x": V, "ps.wn": wn}, "ps")
+    for i in range(2):
+        ref = pid(inertia=(V[i], 0.029, 0.055), wn=float(wn[i]), dtype=jnp.float64)
+        np.testing.assert_allclose(new.controller.kp[i], ref.kp, rtol=1e-14)
+        np.testing.assert_allclose(new.controller.kd[i], ref.kd, rtol=1e-14)
+
+
+def test_mpc_options_set_the_leaves_the_factory_would():
+    values = {"d.sigma_deg": np.array([15.0, 30.0]), "d.observer_lambda": np.array([0.2, 0.8]),
+              "d.threshold": np.array([0.0, 0.05]), "d.w_scale": np.array([0.5, 2.0]),
+              "d.q_scale": np.array([0.0, 3.0])}  # fmt: skip
+    _, new = applied(values)
+    for i in range(2):
+        s, q = values["d.w_scale"][i], values["d.q_scale"][i]
+        ref = do_afmpc(
+            sigma_deg=values["d.sigma_deg"][i], observer_lambda=(values["d.observer_lambda"][i],) * 3,
+            threshold=values["d.threshold"][i], w=(0.075 * s, 0.075 * s, 0.045 * s), q=(q, q, q), dtype=jnp.float64,
+        )  # fmt: skip
+        for field in ("sigma_deg", "observer_lambda", "threshold", "w", "q"):
+            np.testing.assert_allclose(getattr(new.controller, field)[i], getattr(ref, field), rtol=1e-15)
+    _, new = applied({"inertia_z": V}, "ds")
+    np.testing.assert_array_equal(new.controller.model_inertia, new.plant.inertia)
+
+
+def test_apply_is_differentiable():
+    study = parse_study(STUDY)
+    with precision("float64"):
+        base = nominal_inputs(study, "d", np.arange(2))
+
+        def f(v):
+            new = apply_values(
+                base, {"disturbance_frequency_hz": v, "inertia_y": 2 * v}, controller="d", study=study
+            )
+            return jnp.sum(new.scenario.disturbance.omega) + jnp.sum(new.plant.inertia)
+
+        np.testing.assert_allclose(jax.grad(f)(jnp.asarray(V)), 3 * 2 * np.pi + 2, rtol=1e-14)
+
+
+def test_one_registry_serves_design_search_and_report():
+    study = parse_study({**STUDY, "uncertain": {"d.sigma_deg": {"dist": "uniform", "low": 0.5, "high": 1.5,
+                                                                 "relative": True}}})  # fmt: skip
+    d = draw_design(study)["d.sigma_deg"]  # relative: factors on the controller's own 22.5 deg
+    assert d.min() >= 0.5 * 22.5 and d.max() <= 1.5 * 22.5 and np.ptp(d) > 0
+    assert set(SEARCHABLE) == {k for k, p in PLANT_AND_SCENARIO.items() if p.smooth}
+    controllers = {c.name: c for c in study.controllers}
+    assert unit_of("inertia_x", controllers) == "kg m^2" and unit_of("d.sigma_deg", controllers) == "deg"
+    assert unit_of("p.wn", controllers) == "rad/s"
+    names = [*PLANT_AND_SCENARIO, *CONTROLLER_OPTIONS["mpc"], *CONTROLLER_OPTIONS["pid"]]
+    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    assert [n for n in names if f"`{n}`" not in readme] == []  # every parameter documented
