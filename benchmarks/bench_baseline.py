@@ -28,6 +28,7 @@ import bench_closed_loop as cl  # noqa: E402  (sets up JAX: x64 available, one C
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from baseline_numpy import run_baseline  # noqa: E402
+
 from jaxquad.sweep.storage import write_atomic  # noqa: E402
 
 

@@ -37,12 +37,12 @@ jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.sharding import Mesh, PartitionSpec  # noqa: E402
-from jaxquad.sweep.storage import write_atomic  # noqa: E402
 
 import jaxquad  # noqa: E402
 from jaxquad.controllers import CONTROLLER_NAMES, make_controller  # noqa: E402
 from jaxquad.scenario import paper_scenario  # noqa: E402
 from jaxquad.simulate import plant, simulate  # noqa: E402
+from jaxquad.sweep.storage import write_atomic  # noqa: E402
 
 NOMINAL = np.array([0.029, 0.029, 0.055])
 

@@ -49,7 +49,6 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.extend import core as jcore  # noqa: E402
-from jaxquad.sweep.storage import write_atomic  # noqa: E402
 
 from jaxquad.controllers.horizon import adapt_horizon  # noqa: E402
 from jaxquad.dynamics import OUTPUT_INDEX, rk4_step  # noqa: E402
@@ -58,6 +57,7 @@ from jaxquad.observer import estimate, observer_gain, observer_update  # noqa: E
 from jaxquad.prediction import condense  # noqa: E402
 from jaxquad.qp import solve_qp  # noqa: E402
 from jaxquad.simulate import simulate  # noqa: E402
+from jaxquad.sweep.storage import write_atomic  # noqa: E402
 
 CHECK_EVERY = 5  # solve_qp's default check_every: one GPAD while trip is this many iterations
 

@@ -1,11 +1,15 @@
 """jaxquad: JAX-vectorised Monte Carlo robustness studies for quadrotor attitude control.
 
-The pipeline, one direction of data (one module per stage):
+The core, one direction of data (one module per stage), pure JAX (arrays in, arrays out, jit- and
+vmap-able), re-exported here:
 
-    params -> dynamics -> fuzzy -> observer -> qp -> prediction -> controllers
-           -> simulate (lax.scan closed loop) -> metrics
+    params -> dynamics -> fuzzy -> observer | prediction | qp -> controllers | scenario
+           -> trajectory -> metrics -> simulate (lax.scan closed loop) -> certificate | objective
 
-Everything here is pure JAX: arrays in, arrays out, jit- and vmap-able.
+The host side imports it, never the reverse: ``jaxquad.study`` (study files, the parameter
+registry, the design) -> ``jaxquad.analysis`` (statistics) -> ``jaxquad.sweep`` (running a study,
+run folders) -> ``jaxquad.report`` -> ``jaxquad.search`` (tuning, worst case) -> ``jaxquad.cli``
+(docs/layout.md).
 """
 
 from jaxquad.controllers import CONTROLLER_NAMES, make_controller

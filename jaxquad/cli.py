@@ -7,6 +7,7 @@ runs: JAX, matplotlib and pandas take seconds to import, which ``jaxquad --help`
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import sys
@@ -57,11 +58,14 @@ def _root() -> None:
     from jaxquad.sweep.runtime import use_compilation_cache
 
     use_compilation_cache()
-    warnings.showwarning = _show_warning
 
 
-def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
-    print(f"Warning: {message}", file=sys.stderr)
+def _show_warning(default, plain, message, category, *args, **kwargs) -> None:
+    """A run folder's warnings (a chunk being redone) as one plain line; others as Python prints them."""
+    if issubclass(category, plain):
+        print(f"Warning: {message}", file=sys.stderr)
+    else:
+        default(message, category, *args, **kwargs)
 
 
 def _flag(ctx: typer.Context, key: str) -> str:
@@ -80,9 +84,13 @@ def _fail(message: str, code: int = 2):
 
 def _run(ctx: typer.Context, fn, *args, **kwargs):
     """``fn(*args, **kwargs)``; a bad study or option (StudyError, naming its key) exits with code 2,
-    the key shown as the command's flag."""
+    the key shown as the command's flag; a run folder's warnings print as plain lines while it runs."""
+    from jaxquad.sweep.storage import RunFolderWarning
+
     try:
-        return fn(*args, **kwargs)
+        with warnings.catch_warnings():  # restores Python's printer afterwards
+            warnings.showwarning = functools.partial(_show_warning, warnings.showwarning, RunFolderWarning)
+            return fn(*args, **kwargs)
     except StudyError as e:
         _fail(f"{_flag(ctx, e.key)}: {e.message}" if e.key else e.message)
 

@@ -39,8 +39,21 @@ def test_study_files_that_are_not_toml_text(tmp_path):
 def test_a_byte_order_mark_is_read_as_utf8(tmp_path):
     bom = tmp_path / "bom.toml"
     bom.write_bytes(b"\xef\xbb\xbf" + write_study(tmp_path, samples=4).read_bytes())
-    res = runner.invoke(app, ["sweep", str(bom), "--out", str(tmp_path / "r"), "--no-progress", "--no-report",
-                              "--controllers", "pid", "--devices", "1"])  # fmt: skip
+    res = runner.invoke(
+        app,
+        [
+            "sweep",
+            str(bom),
+            "--out",
+            str(tmp_path / "r"),
+            "--no-progress",
+            "--no-report",
+            "--controllers",
+            "pid",
+            "--devices",
+            "1",
+        ],
+    )
     assert res.exit_code == 0, res.output
 
 

@@ -21,9 +21,13 @@ STUDY = {
     "precision": "float64",
     "sampler": {"samples": 2},
     "scenario": {"reference": "hover", "steps": 10, "disturbance": {"amplitude": 0.1, "frequency_hz": 0.05}},
-    "controllers": {"d": {"type": "do-afmpc"}, "p": {"type": "pid"}, "ps": {"type": "pid", "model": "sampled"},
-                    "ds": {"type": "do-afmpc", "model": "sampled"}},
-}  # fmt: skip
+    "controllers": {
+        "d": {"type": "do-afmpc"},
+        "p": {"type": "pid"},
+        "ps": {"type": "pid", "model": "sampled"},
+        "ds": {"type": "do-afmpc", "model": "sampled"},
+    },
+}
 
 
 def applied(values: dict, controller: str = "d"):
@@ -75,16 +79,24 @@ def test_pid_options_re_place_the_poles_as_the_factory_does():
 
 
 def test_mpc_options_set_the_leaves_the_factory_would():
-    values = {"d.sigma_deg": np.array([15.0, 30.0]), "d.observer_lambda": np.array([0.2, 0.8]),
-              "d.threshold": np.array([0.0, 0.05]), "d.w_scale": np.array([0.5, 2.0]),
-              "d.q_scale": np.array([0.0, 3.0])}  # fmt: skip
+    values = {
+        "d.sigma_deg": np.array([15.0, 30.0]),
+        "d.observer_lambda": np.array([0.2, 0.8]),
+        "d.threshold": np.array([0.0, 0.05]),
+        "d.w_scale": np.array([0.5, 2.0]),
+        "d.q_scale": np.array([0.0, 3.0]),
+    }
     _, new = applied(values)
     for i in range(2):
         s, q = values["d.w_scale"][i], values["d.q_scale"][i]
         ref = do_afmpc(
-            sigma_deg=values["d.sigma_deg"][i], observer_lambda=(values["d.observer_lambda"][i],) * 3,
-            threshold=values["d.threshold"][i], w=(0.075 * s, 0.075 * s, 0.045 * s), q=(q, q, q), dtype=jnp.float64,
-        )  # fmt: skip
+            sigma_deg=values["d.sigma_deg"][i],
+            observer_lambda=(values["d.observer_lambda"][i],) * 3,
+            threshold=values["d.threshold"][i],
+            w=(0.075 * s, 0.075 * s, 0.045 * s),
+            q=(q, q, q),
+            dtype=jnp.float64,
+        )
         for field in ("sigma_deg", "observer_lambda", "threshold", "w", "q"):
             np.testing.assert_allclose(getattr(new.controller, field)[i], getattr(ref, field), rtol=1e-15)
     _, new = applied({"inertia_z": V}, "ds")
@@ -106,8 +118,12 @@ def test_apply_is_differentiable():
 
 
 def test_one_registry_serves_design_search_and_report():
-    study = parse_study({**STUDY, "uncertain": {"d.sigma_deg": {"dist": "uniform", "low": 0.5, "high": 1.5,
-                                                                 "relative": True}}})  # fmt: skip
+    study = parse_study(
+        {
+            **STUDY,
+            "uncertain": {"d.sigma_deg": {"dist": "uniform", "low": 0.5, "high": 1.5, "relative": True}},
+        }
+    )
     d = draw_design(study)["d.sigma_deg"]  # relative: factors on the controller's own 22.5 deg
     assert d.min() >= 0.5 * 22.5 and d.max() <= 1.5 * 22.5 and np.ptp(d) > 0
     assert set(SEARCHABLE) == {k for k, p in PLANT_AND_SCENARIO.items() if p.smooth}

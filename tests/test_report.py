@@ -135,8 +135,12 @@ def test_provenance_says_where_the_chunks_ran(run, tmp_path):
     copy = tmp_path / "run"
     shutil.copytree(out, copy)
     manifest = json.loads((copy / "manifest.json").read_text())
-    cluster = {"executor": "cluster", "scheduler": "tcp://10.0.0.1:8786", "workers": ["a", "b"],
-               "hardware": ["x86_64 EPYC (cpu)"]}  # fmt: skip
+    cluster = {
+        "executor": "cluster",
+        "scheduler": "tcp://10.0.0.1:8786",
+        "workers": ["a", "b"],
+        "hardware": ["x86_64 EPYC (cpu)"],
+    }
     manifest["sessions"].append({**manifest["sessions"][0], **cluster})
     (copy / "manifest.json").write_text(json.dumps(manifest))
     assert dict(collect(copy).provenance)["computed on"] == (

@@ -157,3 +157,12 @@ def test_the_merge_wants_exactly_one_row_per_controller_and_sample(reference):
         check_rows(df.drop(index=7), ["pid"], 48, where="x")
     with pytest.raises(ResumeError, match="48 missing"):
         check_rows(df, ["pid", "mpc"], 48, where="x")
+
+
+def test_the_cli_says_which_chunk_it_recomputes(reference, tmp_path):
+    path, out, df = copy(reference, tmp_path)
+    shutil.copy(chunk(out, 2), chunk(out, 0))
+    res = runner.invoke(app, ["resume", str(out), "--no-progress", "--no-report", "--devices", "1"])
+    assert res.exit_code == 0, res.output
+    assert "Warning: chunk pid-000000 of " in res.output and "recomputing it" in res.output
+    assert_same(pd.read_parquet(out / "results.parquet"), df)

@@ -222,10 +222,14 @@ def test_resume_after_kill_9_equals_an_uninterrupted_run(tmp_path):
     deadline = time.time() + 120
     while time.time() < deadline and not list((out / "chunks").glob("*.parquet")):
         time.sleep(0.05)
+    # While it runs, a second sweep on the folder is refused, naming the process that holds it.
+    with pytest.raises(StudyError, match=rf"is in use by another sweep \(pid {proc.pid} on "):
+        sw.resume_sweep(out, devices=1, progress=False)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     done = list((out / "chunks").glob("*.parquet"))
     assert 1 <= len(done) < 6 and not (out / "results.parquet").exists()
+    # The killed process's lock is gone with it: the resume takes the folder.
     resumed = sweep(path, out, chunk_size=16, resume=True, controllers=["do-afmpc"])
     full = sweep(path, tmp_path / "full", chunk_size=16, controllers=["do-afmpc"])
     pd.testing.assert_frame_equal(resumed, full, check_exact=True)

@@ -131,8 +131,15 @@ def test_tuning_lowers_the_held_out_objective_without_recompiling(tmp_path):
     path = write(tmp_path, PID_STUDY)
     run_sweep(path, out=tmp_path / "run", progress=False)  # tuning kept in a run folder: reported
     with traced() as traces:
-        r = tn.run_tune(path, train_samples=8, test_samples=16, steps=12, learning_rate=0.15,
-                        out=tmp_path / "run" / "tuning", progress=False)  # fmt: skip
+        r = tn.run_tune(
+            path,
+            train_samples=8,
+            test_samples=16,
+            steps=12,
+            learning_rate=0.15,
+            out=tmp_path / "run" / "tuning",
+            progress=False,
+        )
     assert traces["loss"] == 1  # one trace of value_and_grad(loss) for all 13 evaluations
     # Deliberately weak gains: the held-out objective (new plants, another seed) must fall clearly.
     assert r.heldout_objective_after < 0.8 * r.heldout_objective_before

@@ -40,8 +40,9 @@ from jaxquad.search.tune import pick_controller
 from jaxquad.simulate import simulate
 from jaxquad.study.design import draw_design
 from jaxquad.study.errors import StudyError, integer, positive
+from jaxquad.study.nominal import nominal_value
 from jaxquad.study.parameters import PLANT_AND_SCENARIO, LoopInputs, apply_values
-from jaxquad.study.parse import load_study, nominal_value
+from jaxquad.study.parse import load_study
 from jaxquad.study.spec import Study
 from jaxquad.sweep.inputs import design_rows, loop_inputs, nominal_inputs
 from jaxquad.sweep.progress import ProgressBar

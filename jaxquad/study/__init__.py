@@ -8,6 +8,7 @@ and to apply parameters to pytrees). Modules, lowest first:
 - ``parameters``: the registry of uncertain parameters (one entry each, with its ``apply``);
 - ``controllers``: the fixed options of each controller type and the controller a spec builds;
 - ``columns``: the columns of a sweep's results;
+- ``nominal``: a sampled parameter's nominal value in a study;
 - ``paper``: the schema of a study's ``[paper]`` figures and claims;
 - ``parse``: study files read and validated;
 - ``design``: the samples' parameter values, drawn up front from the seed.

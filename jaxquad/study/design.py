@@ -41,7 +41,7 @@ import numpy as np
 from scipy import stats
 from scipy.stats import qmc
 
-from jaxquad.study.parse import nominal_value
+from jaxquad.study.nominal import nominal_value
 from jaxquad.study.spec import SAMPLERS, Distribution, Study, saltelli_base_points
 
 #: The unit design is clipped to [EPS, 1 - EPS] before inverse CDFs.

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from jaxquad.params import LIMITS
-from jaxquad.study.controllers import build_controller, check_sampled_option, parse_controller
+from jaxquad.study.controllers import check_sampled_option, parse_controller
 from jaxquad.study.errors import (
     StudyError,
     boolean,
@@ -26,6 +26,7 @@ from jaxquad.study.errors import (
     text,
     vector,
 )
+from jaxquad.study.nominal import nominal_value
 from jaxquad.study.paper import parse_paper
 from jaxquad.study.parameters import Parameter, lookup
 from jaxquad.study.spec import (
@@ -183,14 +184,6 @@ def _parse_distribution(key: str, t: dict, entry: Parameter, nominal: float | No
                         f"{', in ' + entry.unit if entry.unit else ''}), got {v}{absolute}",
                     )
     return Distribution(dist=dist, relative=relative, **args)
-
-
-def nominal_value(name: str, study_scenario: ScenarioSpec, controllers: dict[str, ControllerSpec]):
-    """A sampled name's nominal value in this study (None: it has none)."""
-    entry = lookup(f"uncertain.{name}", name, controllers)
-    spec = controllers[name.split(".", 1)[0]] if "." in name else None
-    ctrl = build_controller(spec, dt=study_scenario.dt) if spec is not None else None
-    return entry.nominal(study_scenario, spec, ctrl)
 
 
 def _parse_uncertain(t: dict, scenario: ScenarioSpec, controllers: dict[str, ControllerSpec]):
