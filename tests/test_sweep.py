@@ -23,6 +23,7 @@ from jaxquad.dynamics import AXES
 from jaxquad.scenario import paper_scenario
 from jaxquad.simulate import plant, simulate
 from jaxquad.study import StudyError, draw_design, load_study
+from jaxquad.sweep.single import run_single
 
 STUDY = """
 name = "tiny"
@@ -440,11 +441,15 @@ high = 4.0
 
 
 def test_a_sweep_leaves_the_process_precision_as_it_found_it(tmp_path):
-    path = write_study(tmp_path, samples=4, precision="float64")
+    path = tmp_path / "timed.toml"
+    path.write_text(write_study(tmp_path, samples=4, precision="float64").read_text() + "[timing]\nrepeats = 1\n"
+                    "enabled = true\n")  # fmt: skip
     before = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", False)
     try:
-        sweep(path, tmp_path / "r", controllers=["pid"])
+        sweep(path, tmp_path / "r", controllers=["pid"], save_traces=1)  # chunks, timing, traces
+        assert jax.config.jax_enable_x64 is False
+        assert run_single(controller="pid", steps=5, precision="float64").summary["precision"] == "float64"
         assert jax.config.jax_enable_x64 is False
     finally:
         jax.config.update("jax_enable_x64", before)
