@@ -442,8 +442,8 @@ high = 4.0
 
 def test_a_sweep_leaves_the_process_precision_as_it_found_it(tmp_path):
     path = tmp_path / "timed.toml"
-    path.write_text(write_study(tmp_path, samples=4, precision="float64").read_text() + "[timing]\nrepeats = 1\n"
-                    "enabled = true\n")  # fmt: skip
+    timed = write_study(tmp_path, samples=4, precision="float64").read_text()
+    path.write_text(timed + "[timing]\nenabled = true\nrepeats = 1\n")
     before = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", False)
     try:
