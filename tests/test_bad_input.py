@@ -99,12 +99,24 @@ def test_an_output_folder_that_cannot_be_written(tmp_path):
     assert sorted(p.name for p in locked.iterdir()) == before
 
 
+def test_tune_and_worst_case_refuse_an_output_that_is_a_file_before_they_run(tmp_path):
+    study, taken = write_study(tmp_path), tmp_path / "taken"
+    taken.write_text("")
+    for command in ("tune", "worst-case"):
+        res = runner.invoke(
+            app, [command, str(study), "--controller", "pid", "--out", str(taken), "--no-progress"]
+        )
+        assert_refused(res, "--out: ")
+        assert "is a file" in res.output and taken.read_text() == ""
+
+
 def test_simulate_refuses_a_plot_path_that_is_a_folder_before_it_runs(tmp_path):
     folder = tmp_path / "fig.png"
     folder.mkdir()
     res = runner.invoke(app, ["simulate", "--plot", str(folder)])
-    assert res.exit_code == 2 and "--plot" in res.output and "is a folder" in res.output
-    assert "rmse" not in res.output  # refused before the simulation
+    text = " ".join(res.output.replace("│", " ").split())  # typer's box wraps long messages
+    assert res.exit_code == 2 and "--plot" in text and "is a folder" in text
+    assert "rmse" not in text  # refused before the simulation
 
 
 BASE = {

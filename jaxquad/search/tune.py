@@ -59,7 +59,7 @@ from jaxquad.sweep.engine import run_sweep
 from jaxquad.sweep.inputs import loop_inputs
 from jaxquad.sweep.progress import ProgressBar
 from jaxquad.sweep.runtime import precision
-from jaxquad.sweep.storage import write_atomic, write_csv_atomic
+from jaxquad.sweep.storage import check_new_output, write_atomic, write_csv_atomic
 
 #: Tunable parameters per controller family, with their transform to unconstrained coordinates.
 TUNABLE = {
@@ -208,10 +208,7 @@ def run_tune(
     if tuned_name in parsed.controller_names:
         raise StudyError(f"controllers.{tuned_name}", "the study already has it; rename it or tune another")
     out = Path(out) if out is not None else Path("runs") / parsed.name / "tuning"
-    if (out / "summary.json").exists():
-        raise StudyError(
-            "out", f"{str(out)!r} already holds a tuning run; choose another folder or remove it"
-        )
+    check_new_output(out, "summary.json", "tuning")
     spec = TuneSpec(
         study=parsed,
         study_text=text,

@@ -47,7 +47,7 @@ from jaxquad.study.spec import Study
 from jaxquad.sweep.inputs import design_rows, loop_inputs, nominal_inputs
 from jaxquad.sweep.progress import ProgressBar
 from jaxquad.sweep.runtime import precision
-from jaxquad.sweep.storage import write_atomic, write_csv_atomic
+from jaxquad.sweep.storage import check_new_output, write_atomic, write_csv_atomic
 
 #: The parameters the ascent may move: the registry's smooth plant and scenario parameters.
 SEARCHABLE = tuple(name for name, p in PLANT_AND_SCENARIO.items() if p.smooth)
@@ -133,10 +133,7 @@ def run_worst_case(
             "continuous distribution",
         )
     out = Path(out) if out is not None else Path("runs") / study.name / "worst-case"
-    if (out / "summary.json").exists():
-        raise StudyError(
-            "out", f"{str(out)!r} already holds a worst-case run; choose another folder or remove it"
-        )
+    check_new_output(out, "summary.json", "worst-case")
     spec = SearchSpec(
         study=study,
         controller=controller,

@@ -437,16 +437,33 @@ def check_out(out: Path, *, resume: bool) -> None:
             )
     elif out.exists() and any(out.iterdir()):
         raise ResumeError("out", f"{str(out)!r} exists and is not a jaxquad run folder")
+    check_writable(out)
+
+
+def check_writable(out: Path, key: str = "out") -> None:
+    """``out`` is a folder, or can be made one, that this process can write in; StudyError naming ``key``."""
+    if out.exists() and not out.is_dir():
+        raise StudyError(key, f"{str(out)!r} is a file, not a folder")
     parent = out if out.exists() else next(p for p in out.parents if p.exists())
     if not parent.is_dir():
-        raise ResumeError("out", f"{str(parent)!r} is a file, not a folder")
+        raise StudyError(key, f"{str(parent)!r} is a file, not a folder")
     # Try it: os.access says yes to root on a read-only file system.
     probe = parent / f".jaxquad-write-test-{os.getpid()}"
     try:
         probe.mkdir()
         probe.rmdir()
     except OSError as e:
-        raise ResumeError("out", f"cannot write in {str(parent)!r} ({e.strerror})") from None
+        raise StudyError(key, f"cannot write in {str(parent)!r} ({e.strerror})") from None
+
+
+def check_new_output(out: Path, marker: str, what: str) -> None:
+    """``out`` can take a new ``what`` run (tuning, worst-case search): it holds none (no ``marker``
+    file) and can be written; StudyError naming ``out``."""
+    if (out / marker).exists():
+        raise StudyError(
+            "out", f"{str(out)!r} already holds a {what} run; choose another folder or remove it"
+        )
+    check_writable(out)
 
 
 def study_bytes(study, path: Path | None) -> bytes:
