@@ -22,7 +22,7 @@ import typer
 from jaxquad.controllers import CONTROLLER_NAMES
 from jaxquad.params import LIMITS
 from jaxquad.scenario import SCENARIOS
-from jaxquad.study.errors import StudyError
+from jaxquad.study.errors import OptionError, StudyError
 
 app = typer.Typer(
     help="JAX-vectorised robustness studies for quadrotor attitude control (DO-AFMPC and baselines).",
@@ -68,13 +68,18 @@ def _show_warning(default, plain, message, category, *args, **kwargs) -> None:
         default(message, category, *args, **kwargs)
 
 
+#: A keyword of a function a command calls on its behalf, and the command's option that gives it
+#: (the report after ``sweep`` or ``tune`` is about the folder their ``--out`` named).
+_ALIASES = {"run_dir": "out"}
+
+
 def _flag(ctx: typer.Context, key: str) -> str:
-    """The command's flag (or argument name) for a library keyword, else the key itself (a study
-    key such as ``uncertain.inertia_x.low`` stays as it is)."""
-    for p in ctx.command.params:
-        if p.name == key:
-            return p.opts[0] if p.param_type_name == "option" else (p.metavar or p.name.upper())
-    return key
+    """The command's flag (or argument) for a library keyword; the key itself when it has none."""
+    params = {p.name: p for p in ctx.command.params}
+    p = params.get(key) or params.get(_ALIASES.get(key, ""))
+    if p is None:
+        return key
+    return p.opts[0] if p.param_type_name == "option" else (p.metavar or p.name.upper())
 
 
 def _fail(message: str, code: int = 2):
@@ -91,8 +96,9 @@ def _run(ctx: typer.Context, fn, *args, **kwargs):
         with warnings.catch_warnings():  # restores Python's printer afterwards
             warnings.showwarning = functools.partial(_show_warning, warnings.showwarning, RunFolderWarning)
             return fn(*args, **kwargs)
-    except StudyError as e:
-        _fail(f"{_flag(ctx, e.key)}: {e.message}" if e.key else e.message)
+    except StudyError as e:  # an OptionError names a keyword, any other a key of the study file
+        key = _flag(ctx, e.key) if isinstance(e, OptionError) else e.key
+        _fail(f"{key}: {e.message}" if key else e.message)
 
 
 def _bad(param: str, message: str) -> typer.BadParameter:

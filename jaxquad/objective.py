@@ -1,8 +1,8 @@
 """Scalar closed-loop objectives for gradients: a per-sample tracking cost and its batch risk measures.
 
 Pure JAX, differentiable (``jax.grad``) wherever the closed loop is. Used by
-:mod:`jaxquad.tune` (minimised over controller parameters) and
-:mod:`jaxquad.worstcase` (maximised over uncertain parameters).
+:mod:`jaxquad.search.tune` (minimised over controller parameters) and
+:mod:`jaxquad.search.worstcase` (maximised over uncertain parameters).
 
 Per-sample cost: ``J = sum over roll, pitch, yaw of RMSE^2`` (rad^2), the mean
 squared tracking error summed over the axes; smooth everywhere, unlike the

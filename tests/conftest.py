@@ -1,4 +1,5 @@
-"""Shared fixtures: float64 on for numerical tests, no compilation cache, a PRNG key."""
+"""Shared fixtures: float64 on for numerical tests, one compilation cache per test run, a PRNG key,
+JAX's trace counter."""
 
 from __future__ import annotations
 
@@ -10,13 +11,28 @@ import jax
 import numpy as np
 import pytest
 
-# The CLI keeps compiled programs in ~/.cache/jaxquad/xla; tests compile afresh and write nothing
-# outside their temporary folders (tests/test_sweep.py checks the cache in its own folder).
+# The CLI keeps compiled programs in ~/.cache/jaxquad/xla; tests write nothing outside their temporary
+# folders: the CLI's default is off, and the run shares one cache of its own (``compilation_cache``).
 os.environ["JAXQUAD_COMPILE_CACHE"] = "0"
 
 # Numerical tests compare against scipy / daqp in float64; tests that exercise
 # float32 ask for it explicitly with dtype arguments.
 jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compilation_cache(tmp_path_factory):
+    """One JAX compilation cache for the whole test run, in pytest's folder for it (shared by both
+    xdist workers, the subprocesses and the dask workers the tests start, which read the variable):
+    the same programs compile once per run instead of once per process. Same program, same results
+    (tests/test_sweep.py checks that bit for bit in a cache of its own). Pytest removes old runs'."""
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    path = root / "xla-cache"
+    path.mkdir(exist_ok=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(path)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    return path
 
 
 @pytest.fixture

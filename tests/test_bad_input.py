@@ -171,3 +171,18 @@ def test_impossible_options_and_distributions_name_their_key(change, needle):
     with pytest.raises(StudyError) as e:
         parse_study(study)
     assert needle in str(e.value)
+
+
+def test_a_study_key_is_not_shown_as_an_option(tmp_path):
+    # The study's [controllers] table shares its name with the sweep's --controllers option.
+    study = tmp_path / "empty.toml"
+    study.write_text("[sampler]\nsamples = 4\n")
+    res = sweep_cli(study, "--out", tmp_path / "out")
+    assert_refused(res, "Error: controllers: at least one controller is needed", tmp_path / "out")
+
+
+def test_tune_checks_its_batch_sizes_against_the_study_before_writing(tmp_path):
+    saltelli = Path(__file__).parent.parent / "studies" / "sensitivity-sobol.toml"
+    out = tmp_path / "t"
+    res = runner.invoke(app, ["tune", str(saltelli), "--out", str(out), "--no-progress"])
+    assert_refused(res, "--train-samples: with sampler.method = 'saltelli'", out)

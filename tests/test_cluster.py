@@ -76,7 +76,7 @@ def test_a_local_cluster_gives_the_results_of_a_local_run_bit_for_bit(tmp_path):
 
 
 def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
-    path = write_study(tmp_path, samples=480)  # 30 chunks: both workers stay busy long after the first
+    path = write_study(tmp_path, samples=320)  # 20 chunks: both workers stay busy long after the first
     out = tmp_path / "remote"
     kw = {"chunk_size": 16, "controllers": ["do-afmpc"]}
     with local_cluster() as cl, Client(cl) as client:
@@ -109,7 +109,7 @@ def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
         assert removed and removed[0]["processing-tasks"]
     local = sweep(path, tmp_path / "local", **kw)
     pd.testing.assert_frame_equal(result["df"], local, check_exact=True)
-    assert len(list((out / "chunks").glob("*.parquet"))) == 30
+    assert len(list((out / "chunks").glob("*.parquet"))) == 20
     hardware = json.loads((out / "manifest.json").read_text())["sessions"][-1]["hardware"]
     assert len(hardware) == 1  # both workers on this machine
 

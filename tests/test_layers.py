@@ -34,20 +34,24 @@ def test_an_upward_import_breaks_them(tmp_path):
     assert "jaxquad.metrics is not allowed to import jaxquad.sweep" in run.stdout
 
 
-def _messages(tree):
-    """The string pieces of every exception raised and warning issued in a module."""
+def _strings(tree):
+    """Every string constant of a module but its docstrings (which may describe the command line)."""
+    docstrings = {
+        id(node.body[0].value)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Module | ast.FunctionDef | ast.ClassDef)
+        and node.body
+        and isinstance(node.body[0], ast.Expr)
+        and isinstance(node.body[0].value, ast.Constant)
+    }
     for node in ast.walk(tree):
-        call = node.exc if isinstance(node, ast.Raise) else node
-        if isinstance(node, ast.Raise) or (
-            isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", "")) == "warn"
-        ):
-            for sub in ast.walk(call or node):
-                if isinstance(sub, ast.Constant) and isinstance(sub.value, str):
-                    yield node.lineno, sub.value
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings:
+            yield node.lineno, node.value
 
 
 def test_the_library_names_keywords_not_command_line_flags():
-    # Errors name study keys and keyword arguments; only jaxquad/cli.py knows its flags.
+    # Messages name study keys and keyword arguments (any string, also one built before it is raised);
+    # only jaxquad/cli.py knows its flags.
     import typer
 
     from jaxquad.cli import app
@@ -61,7 +65,7 @@ def test_the_library_names_keywords_not_command_line_flags():
         f"{path.relative_to(ROOT)}:{line}: {text!r}"
         for path in sorted((ROOT / "jaxquad").rglob("*.py"))
         if path.name != "cli.py"
-        for line, text in _messages(ast.parse(path.read_text()))
+        for line, text in _strings(ast.parse(path.read_text()))
         if pattern.search(text)
     ]
     assert found == []

@@ -65,6 +65,8 @@ def test_plant_and_scenario_entries_set_their_leaf_and_nothing_else(name):
 def test_pid_options_re_place_the_poles_as_the_factory_does():
     wn, zeta, kd_scale = np.array([2.0, 4.5]), np.array([0.7, 1.3]), np.array([0.5, 2.0])
     _, new = applied({"p.wn": wn, "p.zeta": zeta, "p.kd_scale": kd_scale}, "p")
+    # The gains are the nominal ones times the pole placement's factor for the new wn and zeta: equal to
+    # the factory's placement at them up to the rounding of those factors (a few ulps).
     for i in range(2):
         ref = pid(wn=float(wn[i]), zeta=float(zeta[i]), dtype=jnp.float64)
         np.testing.assert_allclose(new.controller.kp[i], ref.kp, rtol=1e-14)
@@ -115,6 +117,19 @@ def test_apply_is_differentiable():
             return jnp.sum(new.scenario.disturbance.omega) + jnp.sum(new.plant.inertia)
 
         np.testing.assert_allclose(jax.grad(f)(jnp.asarray(V)), 3 * 2 * np.pi + 2, rtol=1e-14)
+
+
+def test_a_relative_option_is_the_same_design_in_float32_and_float64():
+    # The nominal is the study's number (0.01), not its float32 rounding, in any process precision.
+    study = parse_study({**STUDY, "uncertain": {"d.threshold": {"dist": "uniform", "low": 0.5, "high": 1.5,
+                                                                 "relative": True}}})  # fmt: skip
+    with jax.enable_x64(False):
+        single = draw_design(study)["d.threshold"]
+    with jax.enable_x64(True):
+        double = draw_design(study)["d.threshold"]
+    np.testing.assert_array_equal(single, double)
+    u = draw_design(study.with_overrides(samples=2))["d.threshold"] / 0.01  # factors in [0.5, 1.5]
+    assert np.all((u >= 0.5) & (u <= 1.5))
 
 
 def test_one_registry_serves_design_search_and_report():

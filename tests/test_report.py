@@ -12,6 +12,9 @@ from typer.testing import CliRunner
 
 from jaxquad.cli import app
 
+# One worker runs this module, so its module fixture is built once.
+pytestmark = pytest.mark.xdist_group("report")
+
 EVIL = "<script>alert(1)</script>"
 STUDY = f"""
 name = "tiny-report"

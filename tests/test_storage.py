@@ -17,6 +17,9 @@ from jaxquad.report import ReportError, check_run_dir
 from jaxquad.sweep import ResumeError, RunFolderWarning, resume_sweep, run_sweep
 from jaxquad.sweep.storage import check_rows
 
+# One worker runs this module, so its module fixture is built once.
+pytestmark = pytest.mark.xdist_group("storage")
+
 runner = CliRunner()
 KW = {"chunk_size": 16, "controllers": ["pid"], "devices": 1, "progress": False}
 
@@ -103,7 +106,7 @@ def test_corrupt_manifest_or_results_are_clear_errors(reference, tmp_path):
     for args in (["report", str(out)], ["resume", str(out), "--no-progress", "--no-report"]):
         res = runner.invoke(app, args)
         assert res.exit_code == 2 and "manifest" in res.output and "corrupt" in res.output, res.output
-        assert "Traceback" not in res.output
+        assert res.output.startswith("Error: DIR: ") and "Traceback" not in res.output
     res = runner.invoke(app, ["sweep", str(path), "--out", str(out), "--resume", "--no-progress"])
     assert res.exit_code == 2 and "corrupt" in res.output
 
@@ -166,3 +169,60 @@ def test_the_cli_says_which_chunk_it_recomputes(reference, tmp_path):
     assert res.exit_code == 0, res.output
     assert "Warning: chunk pid-000000 of " in res.output and "recomputing it" in res.output
     assert_same(pd.read_parquet(out / "results.parquet"), df)
+
+
+def test_a_folder_from_before_the_records_resumes_and_reports(reference, tmp_path):
+    # As jaxquad wrote run folders before the chunk records: no chunks, outputs, options or study_name,
+    # sessions without their executor, settings_info, and a results file to rebuild.
+    path, out, df = copy(reference, tmp_path)
+    manifest = json.loads((out / "manifest.json").read_text())
+    for k in ("chunks", "outputs", "options", "study_name"):
+        manifest.pop(k)
+    manifest["settings"].pop("lanes")
+    manifest["sessions"] = [
+        {"start": s["start"], "end": s["end"], "wall_s": s["wall_s"]} for s in manifest["sessions"]
+    ]
+    manifest["settings_info"] = {"devices": 1, "device_kind": "cpu", "study_name": "tiny"}
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    (out / "chunks.jsonl").unlink()
+    (out / "results.parquet").unlink()
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").iterdir()}
+    assert_same(resume_sweep(out, devices=1, progress=False), df)
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "chunks").iterdir()} == before  # checked, kept
+    assert set(json.loads((out / "manifest.json").read_text())["chunks"]) == {
+        f"pid-{i:06d}" for i in range(3)
+    }
+    check_run_dir(out)
+
+
+def test_a_start_that_fails_leaves_no_half_made_folder(reference, tmp_path, monkeypatch):
+    path = reference[0]
+    out = tmp_path / "new"
+
+    def fail(*args, **kwargs):
+        raise KeyboardInterrupt  # as if Ctrl-C came while the folder was being set up
+
+    monkeypatch.setattr("jaxquad.sweep.storage.RunDir._write_manifest", fail)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(path, out=out, **KW)
+    assert not out.exists()
+    monkeypatch.undo()
+    run_sweep(path, out=out, samples=16, **KW)  # and the folder can be used
+
+
+def test_a_resume_with_other_versions_says_so(reference, tmp_path):
+    path, out, df = copy(reference, tmp_path)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["versions"]["jax"] = "0.0.1"
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    assert_same(resumed_with_warning(out, "started with other versions .jax 0.0.1 then"), df)
+
+
+def test_the_report_reads_a_study_file_with_a_byte_order_mark(reference, tmp_path):
+    from jaxquad.report.content import collect
+
+    path, out, df = copy(reference, tmp_path)
+    (out / "study.toml").write_bytes(b"\xef\xbb\xbf" + (out / "study.toml").read_bytes())
+    report = collect(out)
+    assert dict(report.provenance)["uncertain parameters"] == "inertia_x, inertia_z, noise_angle_std, x0_roll"
+    assert "note" not in dict(report.provenance)

@@ -1,6 +1,7 @@
 """The sweep engine: loop equivalence, determinism, chunk-size invariance, resume after kill -9,
 the parquet schema, divergence accounting, and the CLI's exit codes."""
 
+import hashlib
 import json
 import os
 import signal
@@ -83,6 +84,7 @@ def sweep(path, out, **kw):
     return sw.run_sweep(path, out=out, progress=False, **kw)
 
 
+@pytest.mark.slow
 def test_determinism_and_chunk_size_invariance_bit_for_bit(tmp_path):
     path = write_study(tmp_path, samples=150)
     kw = {"controllers": ["do-afmpc"]}
@@ -98,12 +100,12 @@ def test_determinism_and_chunk_size_invariance_bit_for_bit(tmp_path):
 
 def test_one_compilation_per_controller(tmp_path):
     path = write_study(tmp_path, samples=50)
+    kw = {"chunk_size": 24, "lanes": 24, "controllers": ["pid"]}  # (a width no other test uses)
     with traced() as traces:
-        sweep(path, tmp_path / "r", chunk_size=16, lanes=8)  # 4 chunks per controller, the last one padded
-    # At most one per controller, whatever the chunk count (none if this process compiled them before).
-    assert traces["chunk_program"] <= 2
-    with traced() as traces:  # other samples, seed and chunk count: the same programs
-        sweep(path, tmp_path / "again", chunk_size=16, lanes=8, samples=70, seed=3)
+        sweep(path, tmp_path / "r", **kw)  # 3 chunks, the last one padded
+    assert traces["chunk_program"] == 1  # once, whatever the chunk count
+    with traced() as traces:  # other samples, seed and chunk count: the same program
+        sweep(path, tmp_path / "again", samples=70, seed=3, **kw)
     assert traces["chunk_program"] == 0
 
 
@@ -131,6 +133,7 @@ def test_sweep_equals_a_loop_of_single_simulations(tmp_path):
             assert rows.loc[i, "diverged"] == bool(m.diverged)
 
 
+@pytest.mark.slow
 def test_parquet_schema_summary_and_manifest(tmp_path):
     path = write_study(tmp_path, samples=20)
     sweep(path, tmp_path / "r", chunk_size=16, save_traces=2)
@@ -230,6 +233,13 @@ def test_resume_after_kill_9_equals_an_uninterrupted_run(tmp_path):
     proc.wait()
     done = list((out / "chunks").glob("*.parquet"))
     assert 1 <= len(done) < 6 and not (out / "results.parquet").exists()
+    # Each chunk stored before the kill has its record in the journal (one line each, appended).
+    lines = (out / "chunks.jsonl").read_text().splitlines()
+    records = {f"{r['controller']}-{r['index']:06d}": r for r in map(json.loads, lines)}
+    for f in done:
+        if f.stem in records:  # (the kill may fall between a chunk's file and its record)
+            assert records[f.stem]["sha256"] == hashlib.sha256(f.read_bytes()).hexdigest()
+    assert len(records) >= len(done) - 1
     # The killed process's lock is gone with it: the resume takes the folder.
     resumed = sweep(path, out, chunk_size=16, resume=True, controllers=["do-afmpc"])
     full = sweep(path, tmp_path / "full", chunk_size=16, controllers=["do-afmpc"])
@@ -237,6 +247,7 @@ def test_resume_after_kill_9_equals_an_uninterrupted_run(tmp_path):
     assert len(json.loads((out / "manifest.json").read_text())["sessions"]) == 2
 
 
+@pytest.mark.slow
 def test_two_cpu_devices_give_the_results_of_one_bit_for_bit(tmp_path):
     # A fresh process: the CPU device count is fixed at JAX's first operation.
     path = write_study(tmp_path, samples=130)
@@ -313,6 +324,7 @@ def test_cli_runs_prints_a_summary_and_refuses_a_changed_study_on_resume(tmp_pat
     assert many.exit_code == 2 and "--devices: must be <=" in many.output and not fresh.exists()
 
 
+@pytest.mark.slow
 def test_block_width_is_a_setting_results_agree_to_rounding_and_resume_keeps_it(tmp_path):
     path = write_study(tmp_path, samples=40)
     narrow = sweep(path, tmp_path / "16", chunk_size=40, lanes=16)  # 3 blocks of 16 per controller
@@ -402,6 +414,7 @@ def test_default_chunk_is_one_block_and_run_folders_from_before_lanes_resume(tmp
     pd.testing.assert_frame_equal(resumed, full, check_exact=True)
 
 
+@pytest.mark.slow
 def test_sampled_controller_options_equal_single_runs_built_by_the_factory(tmp_path):
     # Sampling w_scale crashed before the parameter registry (KeyError in the per-sample build).
     path = tmp_path / "options.toml"

@@ -103,6 +103,7 @@ def test_tracking_cost_penalises_divergence():
     assert float(tracking_cost(good)) == pytest.approx(float(jnp.sum(good.rmse_rad**2)))
 
 
+@pytest.mark.slow
 def test_gradient_window_keeps_values_and_is_exact_when_longer_than_the_run():
     ctrl = make_controller("do-afmpc")
     scen = paper_scenario("tracking", steps=20)
@@ -202,7 +203,7 @@ def test_search_box_follows_the_distributions(tmp_path):
 @pytest.mark.slow
 def test_worst_case_search_beats_its_starts(tmp_path):
     path = write(tmp_path, DISTURBANCE_STUDY)
-    run_sweep(path, out=tmp_path / "run", progress=False)
+    run_sweep(path, out=tmp_path / "run", progress=False)  # the search kept in a run folder: reported
     out = tmp_path / "run" / "worst-case"
     with traced() as traces:
         r = wc.run_worst_case(path, starts=2, steps=10, learning_rate=0.1, out=out, progress=False)
@@ -232,3 +233,9 @@ def test_worst_case_search_beats_its_starts(tmp_path):
         "search_gradient": 20,
         "verification": 4,
     }
+    from jaxquad.report.content import collect
+
+    section = next(s for s in collect(tmp_path / "run").sections if s.id == "worst-case")
+    assert section.title == "Worst-case search for mpc"
+    rows = {row[0]: row for row in section.blocks[1].rows}  # the worst cases table
+    assert float(rows["worst found by the search"][1]) == pytest.approx(r.worst_found["cost"], rel=1e-3)

@@ -74,6 +74,14 @@ class PID:
         return PIDState(integral=integral, u_prev=u), no_qp_output(u, u_c)
 
 
+def pole_placement(inertia, wn, zeta) -> tuple[Array, Array, Array]:
+    """(Kp, Ki, Kd) placing each axis's poles of J theta'' = u at ``wn`` rad/s with damping ``zeta``:
+    Kp = J wn^2, Ki = Kp wn / 4, Kd = 2 zeta wn J (module docstring). Each gain is a product of powers
+    of J, wn and zeta, so changing one of them scales every gain by its own factor."""
+    kp = inertia * wn**2
+    return kp, kp * wn / DEFAULT_KI_RATIO, 2.0 * zeta * wn * inertia
+
+
 def pid(
     *,
     inertia=NOMINAL_INERTIA,
@@ -85,12 +93,11 @@ def pid(
 ) -> PID:
     """PID with the documented pole-placement defaults for ``inertia``."""
     dtype = dtype or default_dtype()
-    J = jnp.asarray(inertia, dtype)
-    kp = J * wn**2
+    kp, ki, kd = pole_placement(jnp.asarray(inertia, dtype), wn, zeta)
     return PID(
         kp=kp,
-        ki=kp * wn / DEFAULT_KI_RATIO,
-        kd=2.0 * zeta * wn * J,
+        ki=ki,
+        kd=kd,
         limits=limits if limits is not None else paper_limits(dtype),
         dt=jnp.asarray(dt, dtype),
     )

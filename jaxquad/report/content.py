@@ -21,11 +21,19 @@ import pandas as pd
 from jaxquad.analysis import claims as claims_mod
 from jaxquad.analysis import stats
 from jaxquad.report import figures as F
-from jaxquad.study.errors import StudyError
+from jaxquad.study.errors import OptionError, StudyError
 from jaxquad.study.paper import parse_paper
 from jaxquad.study.parameters import unit_of
 from jaxquad.study.parse import parse_study
-from jaxquad.sweep.storage import MANIFEST, ResumeError, check_rows, file_sha256, read_json
+from jaxquad.sweep.storage import (
+    LEGACY_SETTINGS,
+    MANIFEST,
+    ResumeError,
+    check_rows,
+    file_sha256,
+    read_json,
+    read_stored_study,
+)
 
 #: The metric the distributions, sensitivity and convergence sections are about.
 KEY_METRIC = "rmse_norm_rad"
@@ -45,7 +53,7 @@ REQUIRED = (MANIFEST, "study.toml", "results.parquet")
 NOTES = "paper-notes.md"
 
 
-class ReportError(StudyError):
+class ReportError(OptionError):
     """A folder that is not a finished run folder; the message names what is missing."""
 
 
@@ -193,7 +201,7 @@ def check_run_dir(run_dir: Path) -> tuple[dict, pd.DataFrame]:
 
 def _load_study(run_dir: Path, name: str):
     """(study text, study or None, paper or None, a note on what could not be read)."""
-    text = (run_dir / "study.toml").read_text()
+    text = read_stored_study(run_dir)
     if text.startswith("# study given as a Python object"):  # storage.study_bytes
         return text, None, None, "the study was given as a Python object; study.toml holds its validated form"
     try:
@@ -729,7 +737,7 @@ def _where(session: dict) -> str:
 
 def _computed_on(manifest: dict) -> str:
     """Where the chunks ran, session by session, and the block width."""
-    lanes = manifest.get("settings", {}).get("lanes", 64)
+    lanes = {**LEGACY_SETTINGS, **manifest.get("settings", {})}["lanes"]
     sessions = [s for s in manifest.get("sessions", []) if "executor" in s or "devices" in s]
     if not sessions:  # folders written before the sessions recorded it
         sessions = [manifest.get("settings_info", {})]

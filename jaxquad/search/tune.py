@@ -51,7 +51,7 @@ from jaxquad.objective import OBJECTIVES, cost, risk, tracking_cost
 from jaxquad.report import figures
 from jaxquad.simulate import simulate
 from jaxquad.study.design import draw_design
-from jaxquad.study.errors import StudyError, integer, positive
+from jaxquad.study.errors import OptionError, StudyError, integer, options, positive
 from jaxquad.study.parameters import family
 from jaxquad.study.parse import load_study, read_study_text, study_from_text
 from jaxquad.study.spec import MAX_SEED, Study
@@ -78,7 +78,7 @@ DEFAULT_GRADIENT_WINDOW = 10
 
 @dataclasses.dataclass(frozen=True)
 class TuneSpec:
-    """A validated tuning run (every option of :func:`run_tune`, checked)."""
+    """A tuning run: every option of :func:`run_tune` (checked and completed by :func:`_checked`)."""
 
     study: Study
     study_text: str
@@ -190,45 +190,70 @@ def run_tune(
         study: the study file (``tuned-study.toml`` extends its text).
 
     Raises:
-        StudyError: a bad study or option (named by its keyword), before anything is written.
+        StudyError: a bad study (named by its key) or option (an OptionError, named by its keyword),
+            before anything is written.
     """
     text = read_study_text(study)
     parsed = study_from_text(text, name=Path(study).stem)
-    controller = pick_controller(parsed, controller)
-    params = _check_params(parsed, controller, params)
-    if objective not in OBJECTIVES:
-        raise StudyError("objective", f"must be one of {', '.join(OBJECTIVES)}; got {objective!r}")
-    if gradient_window is not None:
-        integer("gradient_window", gradient_window, 1, 100_000)
-    seed = parsed.sampler.seed if seed is None else integer("seed", seed, 0, MAX_SEED)
-    test_seed = seed + 1 if test_seed is None else integer("test_seed", test_seed, 0, MAX_SEED)
-    if test_seed == seed:
-        raise StudyError("test_seed", "must differ from seed (the held-out batch must be new plants)")
-    tuned_name = f"{controller}-tuned"
-    if tuned_name in parsed.controller_names:
-        raise StudyError(f"controllers.{tuned_name}", "the study already has it; rename it or tune another")
-    out = Path(out) if out is not None else Path("runs") / parsed.name / "tuning"
-    check_new_output(out, "summary.json", "tuning")
-    spec = TuneSpec(
+    asked = TuneSpec(
         study=parsed,
         study_text=text,
         controller=controller,
-        tuned_name=tuned_name,
+        tuned_name="",
         params=params,
         objective=objective,
-        train_samples=integer("train_samples", train_samples, 2, 100_000),
-        test_samples=integer("test_samples", test_samples, 2, 1_000_000),
-        steps=integer("steps", steps, 1, 100_000),
-        learning_rate=positive("learning_rate", learning_rate),
-        clip=positive("clip", clip),
+        train_samples=train_samples,
+        test_samples=test_samples,
+        steps=steps,
+        learning_rate=learning_rate,
+        clip=clip,
         gradient_window=gradient_window,
         seed=seed,
         test_seed=test_seed,
         out=out,
         progress=progress,
     )
+    with options():
+        spec = _checked(asked)
     with precision(parsed.precision):
         return _tune(spec)
+
+
+def _checked(asked: TuneSpec) -> TuneSpec:
+    """The options as asked (None: a default), checked (errors name the keyword), defaults filled in."""
+    study = asked.study
+    controller = pick_controller(study, asked.controller)
+    if asked.objective not in OBJECTIVES:
+        raise StudyError("objective", f"must be one of {', '.join(OBJECTIVES)}; got {asked.objective!r}")
+    if asked.gradient_window is not None:
+        integer("gradient_window", asked.gradient_window, 1, 100_000)
+    seed = study.sampler.seed if asked.seed is None else integer("seed", asked.seed, 0, MAX_SEED)
+    test_seed = seed + 1 if asked.test_seed is None else integer("test_seed", asked.test_seed, 0, MAX_SEED)
+    if test_seed == seed:
+        raise StudyError("test_seed", "must differ from seed (the held-out batch must be new plants)")
+    for key, most in (("train_samples", 100_000), ("test_samples", 1_000_000)):
+        n = integer(key, getattr(asked, key), 2, most)
+        try:  # each batch is a design of the study (a Saltelli study has only some sizes)
+            study.with_overrides(samples=n)
+        except StudyError as e:
+            raise StudyError(key, e.message) from None
+    tuned_name = f"{controller}-tuned"
+    if tuned_name in study.controller_names:
+        raise StudyError(f"controllers.{tuned_name}", "the study already has it; rename it or tune another")
+    out = Path(asked.out) if asked.out is not None else Path("runs") / study.name / "tuning"
+    check_new_output(out, "summary.json", "tuning")
+    integer("steps", asked.steps, 1, 100_000)
+    return dataclasses.replace(
+        asked,
+        controller=controller,
+        tuned_name=tuned_name,
+        params=_check_params(study, controller, asked.params),
+        seed=seed,
+        test_seed=test_seed,
+        out=out,
+        learning_rate=positive("learning_rate", asked.learning_rate),
+        clip=positive("clip", asked.clip),
+    )
 
 
 def loss_function(spec: TuneSpec):
@@ -262,7 +287,7 @@ def _descend(spec: TuneSpec, inputs) -> tuple[pd.DataFrame, dict, dict, float]:
     start = {p: np.asarray(getattr(inputs.controller, p))[0] for p in spec.params}  # sample 0's: the study's
     for p, v in start.items():
         if transforms[p] == "log" and np.any(v <= 0):
-            raise StudyError(
+            raise OptionError(
                 "params", f"{p} = {v.tolist()} must be > 0 to be tuned (it is optimised as a log)"
             )
     theta = {p: _forward(transforms[p], jnp.asarray(v)) for p, v in start.items()}

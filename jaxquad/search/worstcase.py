@@ -39,7 +39,7 @@ from jaxquad.objective import DIVERGED_COST, tracking_cost
 from jaxquad.search.tune import pick_controller
 from jaxquad.simulate import simulate
 from jaxquad.study.design import draw_design
-from jaxquad.study.errors import StudyError, integer, positive
+from jaxquad.study.errors import OptionError, StudyError, integer, options, positive
 from jaxquad.study.nominal import nominal_value
 from jaxquad.study.parameters import PLANT_AND_SCENARIO, LoopInputs, apply_values
 from jaxquad.study.parse import load_study
@@ -57,7 +57,7 @@ MC_BATCH = 256
 
 @dataclasses.dataclass(frozen=True)
 class SearchSpec:
-    """A validated search (every option of :func:`run_worst_case`, checked)."""
+    """A search: every option of :func:`run_worst_case` (checked and completed by :func:`_checked`)."""
 
     study: Study
     controller: str
@@ -122,9 +122,29 @@ def run_worst_case(
     if not isinstance(study, Study):
         study = load_study(Path(study))
     study = study.with_overrides(samples=samples, seed=seed)
-    controller = pick_controller(study, controller)
-    if gradient_window is not None:
-        integer("gradient_window", gradient_window, 1, 100_000)
+    asked = SearchSpec(
+        study=study,
+        controller=controller,
+        box={},
+        starts=starts,
+        steps=steps,
+        learning_rate=learning_rate,
+        gradient_window=gradient_window,
+        out=out,
+        progress=progress,
+    )
+    with options():
+        spec = _checked(asked)
+    with precision(study.precision):
+        return _search(spec)
+
+
+def _checked(asked: SearchSpec) -> SearchSpec:
+    """The options as asked (None: a default), checked (errors name the keyword), the box filled in."""
+    study = asked.study
+    controller = pick_controller(study, asked.controller)
+    if asked.gradient_window is not None:
+        integer("gradient_window", asked.gradient_window, 1, 100_000)
     box = search_box(study)
     if not box:
         raise StudyError(
@@ -132,21 +152,12 @@ def run_worst_case(
             f"no parameter to search; the box is made of the study's {', '.join(SEARCHABLE)} with a "
             "continuous distribution",
         )
-    out = Path(out) if out is not None else Path("runs") / study.name / "worst-case"
+    out = Path(asked.out) if asked.out is not None else Path("runs") / study.name / "worst-case"
     check_new_output(out, "summary.json", "worst-case")
-    spec = SearchSpec(
-        study=study,
-        controller=controller,
-        box=box,
-        starts=integer("starts", starts, 1, study.sampler.samples),
-        steps=integer("steps", steps, 0, 100_000),
-        learning_rate=positive("learning_rate", learning_rate),
-        gradient_window=gradient_window,
-        out=out,
-        progress=progress,
-    )
-    with precision(study.precision):
-        return _search(spec)
+    integer("starts", asked.starts, 1, study.sampler.samples)
+    integer("steps", asked.steps, 0, 100_000)
+    lr = positive("learning_rate", asked.learning_rate)
+    return dataclasses.replace(asked, controller=controller, box=box, out=out, learning_rate=lr)
 
 
 @functools.partial(jax.jit, static_argnames=("window",))
@@ -182,7 +193,7 @@ def _starts(spec: SearchSpec, mc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     order = np.argsort(-np.nan_to_num(mc, nan=np.inf), kind="stable")
     finite = order[mc[order] < DIVERGED_COST]
     if len(finite) < spec.starts:
-        raise StudyError(
+        raise OptionError(
             "starts",
             f"only {len(finite)} of {n} samples stayed within bounds ({n - len(finite)} diverged); ask "
             f"for at most {len(finite)} starts",

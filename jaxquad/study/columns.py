@@ -27,14 +27,6 @@ def axis_columns(field: str) -> tuple[str, ...]:
     return tuple(f"{stem}_{a}_{unit}" for a in AXES)
 
 
-def metric_columns() -> tuple[str, ...]:
-    """Every metric and certificate column of a results table, in storage order."""
-    out: list[str] = []
-    for f in dataclasses.fields(Metrics):
-        out += axis_columns(f.name) if f.name in PER_AXIS else [f.name]
-    return (*out, *(f"cert_{f.name}" for f in dataclasses.fields(Certificate)))
-
-
 def flatten(metrics: Metrics, cert: Certificate) -> dict[str, np.ndarray]:
     """A batch's metrics (leading axis n) and certificates as columns (n,) named as above."""
     out = {}

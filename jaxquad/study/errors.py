@@ -1,12 +1,15 @@
 """The error of a study or option that cannot run, and the checks that raise it.
 
-Every message starts with the key at fault: a study file's key (``uncertain.inertia_x.low``) or a
-keyword of the library function that was called (``samples``, ``chunk_size``). The library never
-names command-line flags; :mod:`jaxquad.cli` maps keywords to its flags when it prints the error.
+Every message starts with the key at fault: a study file's key (``uncertain.inertia_x.low``), or, for
+an :class:`OptionError`, a keyword of the library function that was called (``samples``,
+``chunk_size``). The library never names command-line flags; :mod:`jaxquad.cli` maps an option's
+keyword to its flag when it prints the error (a study file's key stays as it is, even where it is
+spelt like a keyword: the study's ``controllers`` table is not the ``controllers`` option).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Any
 
@@ -23,6 +26,21 @@ class StudyError(ValueError):
         super().__init__(f"{key}: {message}" if key else message)
         self.key = key
         self.message = message
+
+
+class OptionError(StudyError):
+    """A keyword argument (an option) that cannot be used; ``key`` is the keyword."""
+
+
+@contextlib.contextmanager
+def options():
+    """Checks inside this block are of keyword arguments: their StudyErrors become OptionErrors."""
+    try:
+        yield
+    except OptionError:
+        raise
+    except StudyError as e:
+        raise OptionError(e.key, e.message) from None
 
 
 def type_name(v: Any) -> str:

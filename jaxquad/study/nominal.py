@@ -5,6 +5,9 @@ scenario, or the controller the study builds); this resolves it for one study.
 
 from __future__ import annotations
 
+import jax
+import numpy as np
+
 from jaxquad.study.controllers import build_controller
 from jaxquad.study.parameters import lookup
 from jaxquad.study.spec import ControllerSpec, ScenarioSpec
@@ -15,5 +18,9 @@ def nominal_value(name: str, scenario: ScenarioSpec, controllers: dict[str, Cont
     has none)."""
     entry = lookup(f"uncertain.{name}", name, controllers)
     spec = controllers[name.split(".", 1)[0]] if "." in name else None
-    ctrl = build_controller(spec, dt=scenario.dt) if spec is not None else None
-    return entry.nominal(scenario, spec, ctrl)
+    if spec is None:
+        return entry.nominal(scenario, None, None)
+    # Read off the controller built in float64: the number the study or the factory gives (0.01, not
+    # its float32 rounding), whatever the process's precision.
+    with jax.enable_x64(True):
+        return entry.nominal(scenario, spec, build_controller(spec, dt=scenario.dt, dtype=np.float64))

@@ -7,11 +7,11 @@ batch of values onto the closed loop's pytrees. Study validation, the design, th
 gain tuning, the worst-case search and the report's units all read this registry, so adding a
 parameter is adding one entry.
 
-``apply`` takes :class:`LoopInputs` with a leading batch axis of n and values of shape (n,), and
-returns new inputs. It uses only array arithmetic and ``.at[].set``, so the same function serves
-the sweep, which passes float64 numpy values (rounded once, to the study's precision, where they
-land on a leaf) and the worst-case search, which passes traced values and differentiates through
-it.
+``apply(inputs, values, nominal)`` takes :class:`LoopInputs` with a leading batch axis of n, values
+of shape (n,) and the parameter's nominal value in the study, and returns new inputs. It uses only
+array arithmetic and ``.at[].set``, so the same function serves the sweep, which passes float64
+numpy values (rounded once, to the study's precision, where they land on a leaf) and the worst-case
+search, which passes traced values and differentiates through it.
 
 Three kinds of entries:
 
@@ -36,7 +36,7 @@ import numpy as np
 
 from jaxquad._pytree import pytree_dataclass, replace
 from jaxquad.controllers import MPC, PID
-from jaxquad.controllers.pid import DEFAULT_WN, DEFAULT_ZETA
+from jaxquad.controllers.pid import DEFAULT_WN, DEFAULT_ZETA, pole_placement
 from jaxquad.dynamics import AXES
 from jaxquad.params import NOMINAL_INERTIA
 from jaxquad.scenario import Scenario
@@ -107,10 +107,9 @@ class Parameter:
         nominal: ``nominal(scenario, spec, controller) -> float | None``: the value when not
             sampled, from the study's scenario, the controller's spec and the controller pytree it
             builds (None: there is none, so ``relative`` is refused).
-        conflicts: fixed options of the controller that this parameter cannot be sampled with.
         smooth: values enter the closed loop smoothly (the worst-case search may move them); sensor
             noise scales random draws and is searched no more than a grid is.
-        family: for a controller option, the controller family it belongs to (``mpc``, ``pid``).
+        conflicts: fixed options of the controller that this parameter cannot be sampled with.
     """
 
     name: str
@@ -121,7 +120,6 @@ class Parameter:
     apply: Callable[[LoopInputs, Any, Any], LoopInputs]
     nominal: Callable[[ScenarioSpec, ControllerSpec | None, Any], float | None]
     smooth: bool = True
-    family: str | None = None
     conflicts: tuple[str, ...] = ()
 
 
@@ -160,8 +158,7 @@ def _disturbance(field: str, name: str, unit: str, doc: str, bounds: Bounds, sca
         leaf = _columns(getattr(d, field), (0, 1, 2), values * scale)
         return replace(inputs, scenario=replace(inputs.scenario, disturbance=replace(d, **{field: leaf})))
 
-    spec_field = f"disturbance_{name.removeprefix('disturbance_')}"
-    return Parameter(name, "scenario", unit, doc, bounds, apply, lambda s, spec, c: getattr(s, spec_field))
+    return Parameter(name, "scenario", unit, doc, bounds, apply, lambda s, spec, c: getattr(s, name))
 
 
 def _state(
@@ -245,25 +242,42 @@ def _set_leaf(field: str, per_axis: bool = False):
     return apply
 
 
-def _scale_leaves(powers: dict[str, float], *, relative: bool = False):
-    """``leaf * values ** power`` for each leaf (a factor on the leaves), or with ``relative``
-    ``leaf * (values / nominal) ** power``: an option the leaves are proportional to a power of (the
-    PID's pole placement), changed from the value they were built with."""
+def _scale_leaves(field: str):
+    """A factor on a leaf (one per axis, the same on each): ``leaf * values``."""
 
     def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
+        leaf = getattr(inputs.controller, field)
+        factor = jnp.asarray(values, leaf.dtype)[:, None]
+        return replace(inputs, controller=replace(inputs.controller, **{field: leaf * factor}))
+
+    return apply
+
+
+def _replace_poles(option: str):
+    """A PID's poles re-placed at ``values`` of ``wn`` or ``zeta`` instead of the ``nominal`` its
+    gains were placed with: :func:`jaxquad.controllers.pid.pole_placement` is a product of powers of
+    J, wn and zeta, so each gain changes by the factor it gives for the new value over the old,
+    whatever J and the other option are (one formula, the controller's own)."""
+
+    def apply(inputs: LoopInputs, values, nominal) -> LoopInputs:
         ctrl = inputs.controller
-        ratio = values / nominal if relative else values
-        changes = {}
-        for field, power in powers.items():
-            leaf = getattr(ctrl, field)
-            factor = jnp.asarray(ratio**power, leaf.dtype)
-            changes[field] = leaf * factor[:, None]
-        return replace(inputs, controller=replace(ctrl, **changes))
+        placed = {"wn": 1.0, "zeta": 1.0}
+        new = pole_placement(1.0, **{**placed, option: values})
+        old = pole_placement(1.0, **{**placed, option: nominal})
+        n = inputs.plant.inertia.shape[0]
+        gains = {}
+        for k, a, b in zip(GAINS, new, old, strict=True):
+            leaf = getattr(ctrl, k)
+            factor = jnp.broadcast_to(jnp.asarray(a / b, leaf.dtype), (n,))  # (a gain free of the option: 1)
+            gains[k] = leaf * factor[:, None]
+        return replace(inputs, controller=replace(ctrl, **gains))
 
     return apply
 
 
 def _leaf_value(field: str):
+    """The value a controller pytree holds (one number, whatever the axis), for its nominal."""
+
     def nominal(scenario, spec, controller) -> float | None:
         if controller is None:
             return None
@@ -273,15 +287,16 @@ def _leaf_value(field: str):
     return nominal
 
 
-def _option(family, name, unit, doc, bounds, apply, nominal, conflicts=()) -> Parameter:
-    return Parameter(
-        name, "controller", unit, doc, bounds, apply, nominal, family=family, conflicts=conflicts
-    )
+def _option(name, unit, doc, bounds, apply, nominal, conflicts=()) -> Parameter:
+    return Parameter(name, "controller", unit, doc, bounds, apply, nominal, conflicts=conflicts)
 
 
 def _spec_option(option: str, default: float):
     """The value a controller was built with: its study's fixed option, else the factory default."""
     return lambda scenario, spec, controller: float(spec.option_dict.get(option, default))
+
+
+GAINS = ("kp", "ki", "kd")
 
 
 #: Controller options a study may sample, per controller family, by option name.
@@ -290,7 +305,6 @@ CONTROLLER_OPTIONS: dict[str, dict[str, Parameter]] = {
         p.name: p
         for p in (
             _option(
-                "mpc",
                 "sigma_deg",
                 "deg",
                 "membership width",
@@ -299,7 +313,6 @@ CONTROLLER_OPTIONS: dict[str, dict[str, Parameter]] = {
                 _leaf_value("sigma_deg"),
             ),
             _option(
-                "mpc",
                 "threshold",
                 "rad",
                 "adaptive-horizon error threshold",
@@ -308,7 +321,6 @@ CONTROLLER_OPTIONS: dict[str, dict[str, Parameter]] = {
                 _leaf_value("threshold"),
             ),
             _option(
-                "mpc",
                 "observer_lambda",
                 "",
                 "observer pole on all axes, |lambda| < 1",
@@ -317,21 +329,19 @@ CONTROLLER_OPTIONS: dict[str, dict[str, Parameter]] = {
                 _leaf_value("observer_lambda"),
             ),
             _option(
-                "mpc",
                 "w_scale",
                 "",
                 "factor on the input weights W",
                 _POSITIVE,
-                _scale_leaves({"w": 1.0}),
+                _scale_leaves("w"),
                 _constant(1.0),
             ),
             _option(
-                "mpc",
                 "q_scale",
                 "",
                 "factor on the output weights Q",
                 _NON_NEGATIVE,
-                _scale_leaves({"q": 1.0}),
+                _scale_leaves("q"),
                 _constant(1.0),
             ),
         )
@@ -339,52 +349,46 @@ CONTROLLER_OPTIONS: dict[str, dict[str, Parameter]] = {
     "pid": {
         p.name: p
         for p in (
-            # Pole placement: Kp = J wn^2, Ki = Kp wn / 4, Kd = 2 zeta wn J (jaxquad/controllers/pid.py).
             _option(
-                "pid",
                 "wn",
                 "rad/s",
                 "pole-placement natural frequency",
                 _POSITIVE,
-                _scale_leaves({"kp": 2.0, "ki": 3.0, "kd": 1.0}, relative=True),
+                _replace_poles("wn"),
                 _spec_option("wn", DEFAULT_WN),
                 conflicts=("kp", "ki", "kd"),
             ),
             _option(
-                "pid",
                 "zeta",
                 "",
                 "pole-placement damping",
                 _POSITIVE,
-                _scale_leaves({"kd": 1.0}, relative=True),
+                _replace_poles("zeta"),
                 _spec_option("zeta", DEFAULT_ZETA),
                 conflicts=("kd",),
             ),
             _option(
-                "pid",
                 "kp_scale",
                 "",
                 "factor on Kp",
                 _NON_NEGATIVE,
-                _scale_leaves({"kp": 1.0}),
+                _scale_leaves("kp"),
                 _constant(1.0),
             ),
             _option(
-                "pid",
                 "ki_scale",
                 "",
                 "factor on Ki",
                 _NON_NEGATIVE,
-                _scale_leaves({"ki": 1.0}),
+                _scale_leaves("ki"),
                 _constant(1.0),
             ),
             _option(
-                "pid",
                 "kd_scale",
                 "",
                 "factor on Kd",
                 _NON_NEGATIVE,
-                _scale_leaves({"kd": 1.0}),
+                _scale_leaves("kd"),
                 _constant(1.0),
             ),
         )
@@ -400,8 +404,8 @@ def family(controller_type: str) -> str:
 def link_model(inputs: LoopInputs, nominal_inertia) -> LoopInputs:
     """A ``model = "sampled"`` controller: its model inertia is each sample's true plant inertia.
 
-    MPC: the prediction model's inertia leaf. PID: its gains are proportional to the inertia they
-    were placed for (Kp = J wn^2, Ki = Kp wn / 4, Kd = 2 zeta wn J), so each scales by J / J_nominal.
+    MPC: the prediction model's inertia leaf. PID: its poles placed for that inertia instead of the
+    nominal one (each gain changes by the factor the pole placement gives, as in :func:`_replace_poles`).
     """
     ctrl, inertia = inputs.controller, inputs.plant.inertia
     if isinstance(ctrl, MPC):
@@ -409,19 +413,11 @@ def link_model(inputs: LoopInputs, nominal_inertia) -> LoopInputs:
             inputs, controller=replace(ctrl, model_inertia=inertia.astype(ctrl.model_inertia.dtype))
         )
     if isinstance(ctrl, PID):
-        ratio = inertia / jnp.asarray(nominal_inertia, inertia.dtype)
-        return replace(
-            inputs, controller=replace(ctrl, kp=ctrl.kp * ratio, ki=ctrl.ki * ratio, kd=ctrl.kd * ratio)
-        )
+        new = pole_placement(inertia, 1.0, 1.0)
+        old = pole_placement(jnp.asarray(nominal_inertia, inertia.dtype), 1.0, 1.0)
+        gains = {k: getattr(ctrl, k) * (a / b) for k, a, b in zip(GAINS, new, old, strict=True)}
+        return replace(inputs, controller=replace(ctrl, **gains))
     raise TypeError(f"model = 'sampled' needs an MPC or PID controller, got {type(ctrl).__name__}")
-
-
-def names_for(controllers: tuple[ControllerSpec, ...] = ()) -> list[str]:
-    """Every name a study with these controllers may sample, in the registry's order."""
-    out = list(PLANT_AND_SCENARIO)
-    for c in controllers:
-        out += [f"{c.name}.{k}" for k in CONTROLLER_OPTIONS[family(c.type)]]
-    return out
 
 
 def lookup(key: str, name: str, controllers: dict[str, ControllerSpec]) -> Parameter:

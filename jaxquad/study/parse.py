@@ -16,6 +16,7 @@ from typing import Any
 from jaxquad.params import LIMITS
 from jaxquad.study.controllers import check_sampled_option, parse_controller
 from jaxquad.study.errors import (
+    OptionError,
     StudyError,
     boolean,
     check_keys,
@@ -252,23 +253,24 @@ def parse_study(data: dict, *, name: str = "study") -> Study:
 
 
 def read_study_text(path: str | Path, key: str = "study") -> str:
-    """A study file's text; StudyError naming ``key`` for a missing file, a folder, unreadable or
-    non-UTF-8 bytes. A UTF-8 byte-order mark (as some Windows editors write) is accepted."""
+    """A study file's text; OptionError naming ``key`` (the keyword that gave the file) for a missing
+    file, a folder, unreadable or non-UTF-8 bytes. A UTF-8 byte-order mark (as some Windows editors
+    write) is accepted."""
     path = Path(path)
     if path.is_dir():
-        raise StudyError(
+        raise OptionError(
             key, f"{str(path)!r} is a folder; give a study file (TOML), e.g. studies/paper-inertia.toml"
         )
     if not path.is_file():
-        raise StudyError(key, f"file {str(path)!r} does not exist")
+        raise OptionError(key, f"file {str(path)!r} does not exist")
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise StudyError(key, f"cannot read {str(path)!r} ({e.strerror})") from None
+        raise OptionError(key, f"cannot read {str(path)!r} ({e.strerror})") from None
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        raise StudyError(
+        raise OptionError(
             key,
             f"{path.name} is not UTF-8 text (byte {data[e.start]:#04x} at offset {e.start}); save it as "
             "UTF-8",
@@ -276,11 +278,12 @@ def read_study_text(path: str | Path, key: str = "study") -> str:
 
 
 def study_from_text(source: str, *, name: str, key: str = "study") -> Study:
-    """Parse and validate a study file's text; ``name`` is the default study name (the file stem)."""
+    """Parse and validate a study file's text; ``name`` is the default study name (the file stem).
+    Invalid TOML is an OptionError naming ``key``; an invalid study, a StudyError naming its key."""
     try:
         data = tomllib.loads(source)
     except tomllib.TOMLDecodeError as e:
-        raise StudyError(key, f"not valid TOML: {e}") from None
+        raise OptionError(key, f"not valid TOML: {e}") from None
     return parse_study(data, name=name)
 
 

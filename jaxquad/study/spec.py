@@ -12,7 +12,7 @@ import hashlib
 import json
 from typing import Any
 
-from jaxquad.study.errors import StudyError, integer
+from jaxquad.study.errors import StudyError, integer, options
 
 PRECISIONS = ("float32", "float64")
 SAMPLERS = ("random", "sobol", "lhs", "saltelli")
@@ -122,18 +122,19 @@ class Study:
         samples: int | None = None,
         seed: int | None = None,
         controllers: list[str] | tuple[str, ...] | None = None,
-        name: str | None = None,
     ) -> Study:
         """The study with a caller's overrides, validated as the study file's own keys are; errors
-        name the keyword (``samples``, ``seed``, ``controllers``, ``name``)."""
+        are OptionErrors naming the keyword (``samples``, ``seed``, ``controllers``)."""
+        with options():
+            return self._overridden(samples, seed, controllers)
+
+    def _overridden(self, samples, seed, controllers) -> Study:
         sampler = self.sampler
         if samples is not None:
             sampler = dataclasses.replace(sampler, samples=integer("samples", samples, 1, MAX_SAMPLES))
         if seed is not None:
             sampler = dataclasses.replace(sampler, seed=integer("seed", seed, 0, MAX_SEED))
-        study = dataclasses.replace(
-            self, sampler=sampler, name=self.name if name is None else check_name("name", name)
-        )
+        study = dataclasses.replace(self, sampler=sampler)
         if controllers:
             unknown = [c for c in controllers if c not in self.controller_names]
             if unknown:
@@ -147,11 +148,8 @@ class Study:
                 (k, v) for k, v in self.uncertain if "." not in k or k.split(".", 1)[0] in controllers
             )
             study = dataclasses.replace(study, controllers=keep, uncertain=unc)
-        check_saltelli(
-            study.sampler,
-            study.uncertain,
-            samples_key="samples" if samples is not None else "sampler.samples",
-        )
+        key = "samples" if samples is not None else "sampler.samples"
+        check_saltelli(study.sampler, study.uncertain, samples_key=key)
         return study
 
 

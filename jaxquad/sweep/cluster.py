@@ -28,7 +28,7 @@ from collections.abc import Iterator
 import jax
 import pandas as pd
 
-from jaxquad.study.errors import StudyError
+from jaxquad.study.errors import OptionError
 from jaxquad.sweep.chunk import ChunkTask, run_chunk
 from jaxquad.sweep.runtime import use_compilation_cache, use_cpu_devices
 from jaxquad.sweep.storage import versions
@@ -74,26 +74,26 @@ def compute_chunk(task: ChunkTask) -> tuple[pd.DataFrame, dict, str]:
 
 def connect(address: str):
     """A ``distributed.Client`` on the scheduler at ``address`` with at least one worker running
-    the client's versions; StudyError naming ``scheduler`` when dask is missing, the address is
+    the client's versions; OptionError naming ``scheduler`` when dask is missing, the address is
     malformed or nothing answers."""
     if "://" not in address or address.endswith("://"):
-        raise StudyError(
+        raise OptionError(
             "scheduler",
             f"{address!r} is not a scheduler address; expected PROTOCOL://HOST:PORT, e.g. tcp://127.0.0.1:8786",
         )
     try:  # an optional extra: imported only when a cluster is asked for
         from distributed import Client
     except ImportError:
-        raise StudyError(
+        raise OptionError(
             "scheduler", "needs dask.distributed, which is not installed: pip install 'jaxquad[cluster]'"
         ) from None
     try:
         client = Client(address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as e:
-        raise StudyError("scheduler", f"no dask scheduler answered at {address!r} ({e})") from None
+        raise OptionError("scheduler", f"no dask scheduler answered at {address!r} ({e})") from None
     try:
         _check_workers(client)
-    except StudyError:
+    except OptionError:
         client.close()
         raise
     return client
@@ -105,7 +105,7 @@ def _check_workers(client) -> None:
     try:
         client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
     except TimeoutError:
-        raise StudyError(
+        raise OptionError(
             "scheduler",
             f"no worker joined the scheduler at {address!r} within {CONNECT_TIMEOUT_S} s; start one with: "
             f"dask worker {address} --nthreads 1",
@@ -114,12 +114,12 @@ def _check_workers(client) -> None:
     try:
         found = client.run(_versions)
     except Exception as e:  # noqa: BLE001 - e.g. ModuleNotFoundError: jaxquad is not installed on a worker
-        raise StudyError("scheduler", f"a worker of {address!r} cannot run jaxquad ({e!r})") from None
+        raise OptionError("scheduler", f"a worker of {address!r} cannot run jaxquad ({e!r})") from None
     for worker, theirs in found.items():
         diff = {k: (mine[k], theirs.get(k)) for k in mine if theirs.get(k) != mine[k]}
         if diff:
             what = ", ".join(f"{k} {a} here, {b} there" for k, (a, b) in diff.items())
-            raise StudyError(
+            raise OptionError(
                 "scheduler", f"worker {worker} runs other versions ({what}); install the same ones"
             )
 

@@ -24,8 +24,8 @@ import pandas as pd
 
 from jaxquad.analysis.summary import summarise
 from jaxquad.study.design import draw_design
-from jaxquad.study.errors import StudyError, integer
-from jaxquad.study.parse import load_study, study_from_text
+from jaxquad.study.errors import StudyError, integer, options
+from jaxquad.study.parse import load_study
 from jaxquad.study.spec import Study
 from jaxquad.sweep import cluster
 from jaxquad.sweep.chunk import DEFAULT_CHUNK_SIZE, LANES, ChunkTask
@@ -36,10 +36,10 @@ from jaxquad.sweep.runtime import usable_cores
 from jaxquad.sweep.storage import (
     LEGACY_SETTINGS,
     MANIFEST,
-    ResumeError,
     RunDir,
     check_out,
     read_json,
+    stored_study,
     study_bytes,
 )
 from jaxquad.sweep.timing import time_per_step
@@ -47,6 +47,8 @@ from jaxquad.sweep.traces import traces
 
 MAX_LANES = 65536
 MAX_CHUNK_SIZE = 1_000_000
+#: What a caller may give (None: the default, or on resume the run folder's).
+SETTINGS_GIVEN = ("samples", "seed", "controllers", "chunk_size", "lanes", "save_traces")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +62,7 @@ class Plan:
     lanes: int
     save_traces: int
     resume: bool
+    key: str = "out"
 
     @property
     def chunks(self) -> list[np.ndarray]:
@@ -78,7 +81,6 @@ class Plan:
             "controllers": list(s.controller_names),
             "precision": s.precision,
             "lanes": self.lanes,
-            "save_traces": self.save_traces,
         }
 
 
@@ -138,10 +140,7 @@ def run_sweep(
         "lanes": lanes,
         "save_traces": save_traces,
     }
-    if resume and (out / MANIFEST).is_file():
-        stored = {**LEGACY_SETTINGS, **read_json(out / MANIFEST, "manifest").get("settings", {})}
-        given = {k: stored.get(k) if v is None else v for k, v in given.items()}
-    plan = _plan(study, study_bytes(study, path), out, resume=resume, settings=given)
+    plan = _plan(study, study_bytes(study, path), out, resume=resume, given=given, key="out")
     return _run(plan, devices=devices, scheduler=scheduler, progress=progress)
 
 
@@ -150,70 +149,74 @@ def resume_sweep(
 ) -> pd.DataFrame:
     """Continue the sweep in ``run_dir`` with the study and settings it was started with (from its
     ``study.toml`` and manifest); ``devices`` and ``scheduler`` say where it runs now (results do
-    not depend on them). Raises StudyError (ResumeError) naming what is wrong with the folder."""
+    not depend on them). Raises ResumeError naming what is wrong with the folder (key ``run_dir``)."""
     out = Path(run_dir)
-    if not (out / MANIFEST).is_file():
-        why = "does not exist" if not out.exists() else f"holds no sweep (no {MANIFEST})"
-        raise ResumeError("run_dir", f"{str(out)!r} {why}")
-    manifest = read_json(out / MANIFEST, "manifest")
-    settings = {**LEGACY_SETTINGS, **manifest.get("settings", {})}
-    text = (out / "study.toml").read_bytes() if (out / "study.toml").is_file() else b""
-    if text.startswith(b"# study given as a Python object"):
-        raise ResumeError(
-            "run_dir",
-            f"the sweep in {str(out)!r} was given its study as a Python object; resume it with "
-            "run_sweep(study, out=..., resume=True)",
-        )
-    name = manifest.get("study_name") or manifest.get("settings_info", {}).get("study_name") or out.name
-    try:
-        study = study_from_text(text.decode("utf-8-sig"), name=name, key="run_dir")
-    except (StudyError, UnicodeDecodeError) as e:
-        raise ResumeError("run_dir", f"{str(out / 'study.toml')!r} no longer validates ({e})") from None
-    keep = ("samples", "seed", "controllers", "chunk_size", "lanes", "save_traces")
-    plan = _plan(study, text, out, resume=True, settings={k: settings.get(k) for k in keep})
+    text, study = stored_study(out, key="run_dir")
+    plan = _plan(study, text, out, resume=True, given=dict.fromkeys(SETTINGS_GIVEN), key="run_dir")
     return _run(plan, devices=devices, scheduler=scheduler, progress=progress)
 
 
-def _plan(study: Study, text: bytes, out: Path, *, resume: bool, settings: dict) -> Plan:
-    """Validate the overrides and settings (samples, seed, controllers, chunk_size, lanes, save_traces;
-    None: the default), and check the folder; nothing is written."""
-    s = settings
-    study = study.with_overrides(samples=s["samples"], seed=s["seed"], controllers=s["controllers"])
-    lanes = LANES if s["lanes"] is None else integer("lanes", s["lanes"], 1, MAX_LANES)
-    # Chunks are padded to whole blocks: by default a chunk is at least one block.
-    chunk_size = max(DEFAULT_CHUNK_SIZE, lanes) if s["chunk_size"] is None else s["chunk_size"]
-    chunk_size = min(integer("chunk_size", chunk_size, 1, MAX_CHUNK_SIZE), study.sampler.samples)
-    traces_ = 0 if s["save_traces"] is None else s["save_traces"]
-    save_traces = integer("save_traces", traces_, 0, study.sampler.samples)
-    check_out(out, resume=resume)
-    return Plan(study, text, out, chunk_size, lanes, save_traces, resume)
+def _plan(study: Study, text: bytes, out: Path, *, resume: bool, given: dict, key: str) -> Plan:
+    """Validate the caller's settings (``given``: :data:`SETTINGS_GIVEN`, None for the default; on
+    resume, the run folder's) and check the folder; nothing is written."""
+    if resume and (out / MANIFEST).is_file():
+        stored = _stored(out, key)
+        given = {k: stored.get(k) if v is None else v for k, v in given.items()}
+    study = study.with_overrides(
+        samples=given["samples"], seed=given["seed"], controllers=given["controllers"]
+    )
+    with options():
+        lanes = LANES if given["lanes"] is None else integer("lanes", given["lanes"], 1, MAX_LANES)
+        # Chunks are padded to whole blocks: by default a chunk is at least one block.
+        chunk_size = max(DEFAULT_CHUNK_SIZE, lanes) if given["chunk_size"] is None else given["chunk_size"]
+        chunk_size = min(integer("chunk_size", chunk_size, 1, MAX_CHUNK_SIZE), study.sampler.samples)
+        traces_ = 0 if given["save_traces"] is None else given["save_traces"]
+        save_traces = integer("save_traces", traces_, 0, study.sampler.samples)
+    check_out(out, resume=resume, key=key)
+    return Plan(study, text, out, chunk_size, lanes, save_traces, resume, key)
+
+
+def _stored(out: Path, key: str) -> dict:
+    """The run folder's value of every setting a caller may give (:data:`SETTINGS_GIVEN`)."""
+    manifest = read_json(out / MANIFEST, "manifest", key)
+    stored = {**LEGACY_SETTINGS, **manifest.get("settings", {}), **manifest.get("options", {})}
+    if "save_traces" not in stored:  # a folder from before it was recorded: what its traces file holds
+        traces_file = out / "traces.parquet"
+        stored["save_traces"] = (
+            int(pd.read_parquet(traces_file).groupby("controller")["sample"].nunique().max())
+            if traces_file.is_file()
+            else 0
+        )
+    return stored
 
 
 def _executor(devices: int | None, scheduler: str | None) -> Executor:
-    if scheduler is not None:
-        if devices is not None:
+    with options():
+        if scheduler is not None:
+            if devices is not None:
+                raise StudyError(
+                    "devices",
+                    "applies to a local sweep; with a scheduler each worker uses all of its own devices "
+                    "(set JAX_NUM_CPU_DEVICES when starting a worker to choose)",
+                )
+            return cluster.ClusterExecutor(cluster.connect(scheduler))
+        available = jax.local_device_count()
+        if devices is not None and devices > available:
             raise StudyError(
                 "devices",
-                "applies to a local sweep; with a scheduler each worker uses all of its own devices "
-                "(set JAX_NUM_CPU_DEVICES when starting a worker to choose)",
+                f"must be <= {available}, got {devices} (the JAX devices of this process, on "
+                f"{usable_cores()} usable core(s); JAX_NUM_CPU_DEVICES sets the count of CPU devices)",
             )
-        return cluster.ClusterExecutor(cluster.connect(scheduler))
-    available = jax.local_device_count()
-    if devices is not None and devices > available:
-        cores = usable_cores()
-        hint = f"this process has {available} JAX device(s) on {cores} usable core(s)" + (
-            "; call jaxquad.sweep.use_cpu_devices() before JAX's first operation" if available < cores else ""
-        )
-        raise StudyError("devices", f"must be <= {available}, got {devices} ({hint})")
-    return LocalExecutor(available if devices is None else integer("devices", devices, 1, available))
+        return LocalExecutor(available if devices is None else integer("devices", devices, 1, available))
 
 
 def _run(plan: Plan, *, devices: int | None, scheduler: str | None, progress: bool) -> pd.DataFrame:
     executor = _executor(devices, scheduler)  # before anything is written: a bad address exits 2
-    run = RunDir(plan.out, plan.settings)
+    run = RunDir(plan.out, plan.settings, plan.key)
     status = "interrupted"
     try:
-        run.open(plan.study_text, resume=plan.resume, session=executor.describe(), study_name=plan.study.name)
+        info = {"study_name": plan.study.name, "options": {"save_traces": plan.save_traces}}
+        run.open(plan.study_text, session=executor.describe(), info=info)
         results = _execute(plan, run, executor, progress)
         status = "complete"
         return results
@@ -230,7 +233,7 @@ def _execute(plan: Plan, run: RunDir, executor: Executor, progress: bool) -> pd.
     """The chunks still to compute, then the consolidated files."""
     study, chunks, names = plan.study, plan.chunks, list(plan.study.controller_names)
     design = draw_design(study)
-    todo = run.verified_chunks(names, chunks)
+    todo = run.verified_chunks(names, chunks, design)
     tasks = [
         ChunkTask(study, c, i, chunks[i], design_rows(design, chunks[i]), plan.chunk_size, plan.lanes)
         for c, i in todo
@@ -244,7 +247,8 @@ def _execute(plan: Plan, run: RunDir, executor: Executor, progress: bool) -> pd.
     results = run.read_chunks(names, chunks)
     run.write_output("results.parquet", results)
     run.write_output("summary.csv", summarise(results))
-    if study.timing.enabled:
+    # Times are measurements: a resumed sweep keeps those it made (traces are recomputed, the same).
+    if study.timing.enabled and not run.has_output("timing.csv"):
         run.write_output("timing.csv", time_per_step(study))
     if plan.save_traces:
         run.write_output(

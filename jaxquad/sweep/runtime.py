@@ -8,22 +8,16 @@ makes (and a Python caller may make) before JAX's first operation.
 
 from __future__ import annotations
 
-import contextlib
 import os
 from pathlib import Path
 
 import jax
 
 
-@contextlib.contextmanager
 def precision(name: str):
-    """``jax_enable_x64`` on for ``"float64"``, off for ``"float32"``, restored afterwards."""
-    before = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", name == "float64")
-    try:
-        yield
-    finally:
-        jax.config.update("jax_enable_x64", before)
+    """A context with ``jax_enable_x64`` on for ``"float64"``, off for ``"float32"``: JAX's own
+    scoped setting (``jax.enable_x64``), for this thread, restored on exit."""
+    return jax.enable_x64(name == "float64")
 
 
 def usable_cores() -> int:

@@ -39,6 +39,7 @@ import io
 import json
 import os
 import platform
+import shutil
 import socket
 import sys
 import time
@@ -47,20 +48,26 @@ from importlib import metadata
 from pathlib import Path
 
 import filelock
+import numpy as np
 import pandas as pd
 
-from jaxquad.study.errors import StudyError
+from jaxquad.study.errors import OptionError, StudyError
+from jaxquad.study.parse import study_from_text
+from jaxquad.study.spec import Study
 
 MANIFEST = "manifest.json"
 CHUNKS = "chunks"
 JOURNAL = "chunks.jsonl"
 LOCK = ".lock"
-#: Settings a run folder written before they existed implicitly had.
-LEGACY_SETTINGS = {"lanes": 64, "save_traces": 0}
+#: Settings a run folder written before they existed implicitly had (the block width was fixed at 64).
+LEGACY_SETTINGS = {"lanes": 64}
+#: Versions whose change can change results in the last bits: a resume across them is said so.
+RESULT_VERSIONS = ("jaxquad", "jax", "jaxlib", "numpy")
 
 
-class ResumeError(StudyError):
-    """A run folder that cannot be resumed, reported on, or would be overwritten."""
+class ResumeError(OptionError):
+    """A run folder that cannot be resumed, reported on, or would be overwritten; ``key`` is the
+    keyword that named the folder (``out`` or ``run_dir``) or the setting in conflict."""
 
 
 class RunFolderWarning(UserWarning):
@@ -167,18 +174,18 @@ def chunk_key(controller: str, index: int) -> str:
     return f"{controller}-{index:06d}"
 
 
-def read_json(path: Path, what: str) -> dict:
+def read_json(path: Path, what: str, key: str = "out") -> dict:
     """A JSON file of the run folder; ResumeError naming it if it is unreadable or not JSON."""
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ResumeError(
-            "out",
+            key,
             f"{what} {str(path)!r} is unreadable or corrupt ({type(e).__name__}: {e}); the folder cannot be "
             "verified: start the sweep again in another folder",
         ) from None
     if not isinstance(data, dict):
-        raise ResumeError("out", f"{what} {str(path)!r} is not a jaxquad manifest (not a JSON object)")
+        raise ResumeError(key, f"{what} {str(path)!r} is not a jaxquad manifest (not a JSON object)")
     return data
 
 
@@ -188,12 +195,14 @@ class RunDir:
     Args:
         out: the folder.
         settings: what the results depend on (study hash, samples, seed, chunk size, controllers,
-            precision, block width, saved traces); a resumed sweep must have the same.
+            precision, block width); a resumed sweep must have the same.
+        key: the keyword that named the folder, for errors (``out``; ``run_dir`` for a resume).
     """
 
-    def __init__(self, out: Path, settings: dict):
+    def __init__(self, out: Path, settings: dict, key: str = "out"):
         self.out = Path(out)
         self.settings = settings
+        self.key = key
         self.manifest: dict = {}
         self._lock: filelock.BaseFileLock | None = None
         self.opened = False
@@ -210,10 +219,14 @@ class RunDir:
 
     # -- opening and closing -------------------------------------------------------------------
 
-    def open(self, study_text: bytes, *, resume: bool, session: dict, study_name: str) -> None:
-        """Create the folder, or check that ``resume`` continues the same sweep; take the lock and
-        start a session (``session``: devices, executor, ... for the manifest)."""
-        check_out(self.out, resume=resume)
+    def open(self, study_text: bytes, *, session: dict, info: dict) -> None:
+        """Create the folder, or check that this sweep continues the one in it; take the lock and
+        start a session. ``session``: this session's record (devices, executor, ...); ``info``:
+        top-level entries of the manifest (study name, options). The folder must have passed
+        :func:`check_out`."""
+        created = [
+            p for p in (self.out, self.out / LOCK, self.chunks, self.out / "study.toml") if not p.exists()
+        ]
         self.out.mkdir(parents=True, exist_ok=True)
         self._lock = filelock.FileLock(self.out / LOCK, timeout=0)
         try:
@@ -221,38 +234,16 @@ class RunDir:
         except filelock.Timeout:
             self._lock = None
             raise ResumeError(
-                "out", f"{str(self.out)!r} is in use by another sweep{_holder(self.out)}"
+                self.key, f"{str(self.out)!r} is in use by another sweep{_holder(self.out)}"
             ) from None
         try:
-            manifest_path = self.out / MANIFEST
-            if manifest_path.exists():
-                old = read_json(manifest_path, "manifest")
-                settings = {**LEGACY_SETTINGS, **old.get("settings", {})}
-                diff = [k for k, v in self.settings.items() if settings.get(k) != v]
-                if diff:
-                    what = ", ".join(f"{k} (was {settings.get(k)!r}, now {self.settings[k]!r})" for k in diff)
-                    # Named by the first option in conflict (the study's hash follows samples, seed and
-                    # controllers too); a changed study file or precision is the study's.
-                    options = [k for k in diff if k not in ("study_sha256", "precision")]
-                    key = options[0] if options else "study"
-                    raise ResumeError(
-                        key,
-                        f"the sweep in {str(self.out)!r} was started with other settings: {what}; resume it "
-                        "with the same ones (or none: they are taken from the run folder), or choose another "
-                        "folder",
-                    )
-                old["settings"] = settings
-                self.manifest = old
-            else:
-                self.manifest = {"settings": self.settings, "sessions": [], "chunks": {}}
+            self.manifest = self._continued() if (self.out / MANIFEST).exists() else self._new()
             self.chunks.mkdir(exist_ok=True)
             if not (self.out / "study.toml").exists():
                 write_atomic(self.out / "study.toml", study_text)
-            self.manifest.setdefault("chunks", {})
             self.manifest["chunks"].update({r.key: dataclasses.asdict(r) for r in self._journal()})
-            self.manifest.update(
-                versions=versions(), machine=machine(), status="running", study_name=study_name
-            )
+            here = versions()
+            self.manifest.update(versions=here, machine=machine(), status="running", **info)
             self.manifest["sessions"].append(
                 {
                     "start": _now(),
@@ -261,7 +252,7 @@ class RunDir:
                     "status": "running",
                     "pid": os.getpid(),
                     "host": socket.gethostname(),
-                    "versions": versions(),
+                    "versions": here,
                     **session,
                 }
             )
@@ -269,7 +260,49 @@ class RunDir:
             self.opened = True
         except BaseException:
             self.release()
+            if not (self.out / MANIFEST).exists():  # a start that failed leaves no half-made folder
+                for path in reversed(created):
+                    shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
             raise
+
+    def _new(self) -> dict:
+        return {"settings": self.settings, "sessions": [], "chunks": {}}
+
+    def _continued(self) -> dict:
+        """The manifest of the sweep this one continues: same settings, or ResumeError naming the first
+        that differs; a RunFolderWarning if the earlier session ran other versions."""
+        old = read_json(self.out / MANIFEST, "manifest", self.key)
+        settings = {**LEGACY_SETTINGS, **old.get("settings", {})}
+        settings.pop("save_traces", None)  # an option, not a setting, since it changes no result
+        diff = [k for k, v in self.settings.items() if settings.get(k) != v]
+        if diff:
+            what = ", ".join(f"{k} (was {settings.get(k)!r}, now {self.settings[k]!r})" for k in diff)
+            # Named by the first option in conflict (the study's hash follows samples, seed and
+            # controllers too); a changed study file or precision is the study's.
+            named = [k for k in diff if k not in ("study_sha256", "precision")]
+            raise ResumeError(
+                named[0] if named else "study",
+                f"the sweep in {str(self.out)!r} was started with other settings: {what}; resume it with the "
+                "same ones (or none: they are taken from the run folder), or choose another folder",
+            )
+        before = old.get("versions", {})
+        changed = {
+            k: (before.get(k), v)
+            for k, v in versions().items()
+            if k in RESULT_VERSIONS and before.get(k) != v
+        }
+        if before and changed:
+            what = ", ".join(f"{k} {a} then, {b} now" for k, (a, b) in changed.items())
+            warnings.warn(
+                RunFolderWarning(
+                    f"the sweep in {str(self.out)!r} was started with other versions ({what}): the chunks "
+                    "computed now may differ from the earlier ones in the last bits"
+                ),
+                stacklevel=3,
+            )
+        old["settings"] = settings
+        old.setdefault("chunks", {})
+        return old
 
     def finish(self, status: str) -> None:
         """End the session: move the journal into the manifest, record the status; release the lock."""
@@ -322,16 +355,18 @@ class RunDir:
         data = parquet_bytes(df)
         write_atomic(self.chunk_path(controller, index), data)
         rec = ChunkRecord(controller, index, int(samples[0]), int(samples[-1]) + 1, len(df), sha256(data))
-        with open(self.out / JOURNAL, "a") as f:
-            f.write(json.dumps(dataclasses.asdict(rec)) + "\n")
+        with open(self.out / JOURNAL, "a+b") as f:
+            # A line cut short by a kill ends without a newline: this record starts on a line of its own.
+            cut = f.tell() > 0 and (f.seek(-1, os.SEEK_END), f.read(1))[1] != b"\n"
+            f.write((b"\n" if cut else b"") + json.dumps(dataclasses.asdict(rec)).encode() + b"\n")
             f.flush()
             os.fsync(f.fileno())
         self.manifest["chunks"][rec.key] = dataclasses.asdict(rec)
         return rec
 
-    def check_chunk(self, controller: str, index: int, indices) -> str | None:
-        """Why the stored chunk ``index`` of ``controller`` (samples ``indices``) cannot be used, or
-        None if it can (module docstring); a missing file is "missing"."""
+    def check_chunk(self, controller: str, index: int, indices, rows: dict) -> str | None:
+        """Why the stored chunk ``index`` of ``controller`` (samples ``indices``, design ``rows``)
+        cannot be used, or None if it can (module docstring); a missing file is "missing"."""
         path = self.chunk_path(controller, index)
         if not path.is_file():
             return "missing"
@@ -343,15 +378,15 @@ class RunDir:
             if file_sha256(path) != rec.sha256:
                 return "its bytes do not match the recorded sha256 (truncated, corrupt or replaced)"
             return None
-        return _content_problem(path, controller, start, stop)
+        return _content_problem(path, controller, start, stop, rows)
 
-    def verified_chunks(self, names, chunks) -> list[tuple[str, int]]:
+    def verified_chunks(self, names, chunks, design: dict) -> list[tuple[str, int]]:
         """The (controller, index) pairs that must be computed: missing, or stored but unusable (each
         of those is reported with a :class:`RunFolderWarning`, and its record dropped)."""
         todo = []
         for c in names:
             for i, idx in enumerate(chunks):
-                why = self.check_chunk(c, i, idx)
+                why = self.check_chunk(c, i, idx, {k: v[idx] for k, v in design.items()})
                 if why is None:
                     if self.record(c, i) is None:  # verified by its content: recorded from now on
                         rec = ChunkRecord(
@@ -372,10 +407,24 @@ class RunDir:
 
     def read_chunks(self, names, chunks) -> pd.DataFrame:
         """Every chunk's rows, merged; exactly one row per (controller, sample) or ResumeError."""
-        frames = [pd.read_parquet(self.chunk_path(c, i)) for c in names for i in range(len(chunks))]
+        frames = []
+        for c in names:
+            for i in range(len(chunks)):
+                try:
+                    frames.append(pd.read_parquet(self.chunk_path(c, i)))
+                except Exception as e:  # noqa: BLE001 - changed since it was verified
+                    why = f"is unreadable ({type(e).__name__}); resume the sweep to recompute it"
+                    raise ResumeError(
+                        self.key, f"chunk {chunk_key(c, i)} of {str(self.out)!r} {why}"
+                    ) from None
         results = pd.concat(frames, ignore_index=True)
         check_rows(results, names, sum(len(c) for c in chunks), where=str(self.chunks))
         return results.sort_values(["controller", "sample"], kind="stable").reset_index(drop=True)
+
+    def has_output(self, name: str) -> bool:
+        """Whether the consolidated file ``name`` is there as recorded (its sha256)."""
+        rec, path = self.manifest.get("outputs", {}).get(name), self.out / name
+        return rec is not None and path.is_file() and file_sha256(path) == rec["sha256"]
 
     def write_output(self, name: str, df: pd.DataFrame) -> None:
         """A consolidated file (results.parquet, summary.csv, ...) with its sha256 in the manifest."""
@@ -404,63 +453,62 @@ def check_rows(results: pd.DataFrame, names, samples: int, *, where: str) -> Non
         )
 
 
-def _content_problem(path: Path, controller: str, start: int, stop: int) -> str | None:
+def _content_problem(path: Path, controller: str, start: int, stop: int, rows: dict) -> str | None:
+    """Why a chunk without a record is not this chunk: it must read, and hold exactly these samples of
+    this controller with this run's design values (a chunk of another seed or study has others)."""
     try:
-        df = pd.read_parquet(path, columns=["controller", "sample"])
+        df = pd.read_parquet(path)
     except Exception as e:  # noqa: BLE001 - any unreadable file is a corrupt chunk
         return f"unreadable ({type(e).__name__})"
-    samples = df["sample"].to_numpy()
-    if len(df) != stop - start or not (samples == range(start, stop)).all():
+    samples = df["sample"].to_numpy() if "sample" in df else None
+    if samples is None or len(df) != stop - start or not (samples == range(start, stop)).all():
         return f"does not hold exactly samples {start}..{stop - 1}"
-    if not (df["controller"] == controller).all():
+    if "controller" not in df or not (df["controller"] == controller).all():
         return f"holds rows of another controller than {controller!r}"
+    for name, values in rows.items():
+        if name not in df or not np.array_equal(df[name].to_numpy(np.float64), values, equal_nan=True):
+            return f"its {name} values are not this run's design (another seed or study)"
     return None
 
 
 def _holder(out: Path) -> str:
-    """Who holds the lock, from the manifest's last session (best effort, for the message)."""
+    """Who holds the lock: the manifest's running session, if it has one (for the message)."""
     try:
         s = json.loads((out / MANIFEST).read_text())["sessions"][-1]
-        return f" (pid {s['pid']} on {s['host']}, started {s['start']})"
     except Exception:  # noqa: BLE001 - the message is complete without it
         return ""
+    return f" (pid {s['pid']} on {s['host']}, started {s['start']})" if s.get("status") == "running" else ""
 
 
-def check_out(out: Path, *, resume: bool) -> None:
+def check_out(out: Path, *, resume: bool, key: str = "out") -> None:
     """``out`` can hold this sweep: a new or empty folder, or (``resume``) a run folder; writable."""
-    if out.exists() and not out.is_dir():
-        raise ResumeError("out", f"{str(out)!r} is a file, not a folder")
     if (out / MANIFEST).exists():
         if not resume:
-            raise ResumeError(
-                "out", f"{str(out)!r} already holds a sweep: resume it, or choose another folder"
-            )
-    elif out.exists() and any(out.iterdir()):
-        raise ResumeError("out", f"{str(out)!r} exists and is not a jaxquad run folder")
-    check_writable(out)
+            raise ResumeError(key, f"{str(out)!r} already holds a sweep: resume it, or choose another folder")
+    elif out.is_dir() and any(out.iterdir()):
+        raise ResumeError(key, f"{str(out)!r} exists and is not a jaxquad run folder")
+    check_writable(out, key)
 
 
 def check_writable(out: Path, key: str = "out") -> None:
-    """``out`` is a folder, or can be made one, that this process can write in; StudyError naming ``key``."""
-    if out.exists() and not out.is_dir():
-        raise StudyError(key, f"{str(out)!r} is a file, not a folder")
+    """``out`` is a folder, or can be made one, that this process can write in; OptionError naming ``key``."""
     parent = out if out.exists() else next(p for p in out.parents if p.exists())
     if not parent.is_dir():
-        raise StudyError(key, f"{str(parent)!r} is a file, not a folder")
+        raise OptionError(key, f"{str(parent)!r} is a file, not a folder")
     # Try it: os.access says yes to root on a read-only file system.
     probe = parent / f".jaxquad-write-test-{os.getpid()}"
     try:
         probe.mkdir()
         probe.rmdir()
     except OSError as e:
-        raise StudyError(key, f"cannot write in {str(parent)!r} ({e.strerror})") from None
+        raise OptionError(key, f"cannot write in {str(parent)!r} ({e.strerror})") from None
 
 
 def check_new_output(out: Path, marker: str, what: str) -> None:
     """``out`` can take a new ``what`` run (tuning, worst-case search): it holds none (no ``marker``
-    file) and can be written; StudyError naming ``out``."""
+    file) and can be written; OptionError naming ``out``."""
     if (out / marker).exists():
-        raise StudyError(
+        raise OptionError(
             "out", f"{str(out)!r} already holds a {what} run; choose another folder or remove it"
         )
     check_writable(out)
@@ -473,3 +521,39 @@ def study_bytes(study, path: Path | None) -> bytes:
     return (
         "# study given as a Python object; validated form:\n# " + json.dumps(study.to_json(), default=str)
     ).encode()
+
+
+def read_stored_study(out: Path) -> str:
+    """The text of a run folder's ``study.toml`` (UTF-8, a byte-order mark allowed, as the sweep read
+    it), or "" if it is missing or unreadable."""
+    try:
+        return (out / "study.toml").read_bytes().decode("utf-8-sig")
+    except (OSError, UnicodeDecodeError):
+        return ""
+
+
+def stored_study(out: Path, key: str = "run_dir") -> tuple[bytes, Study]:
+    """The study a run folder's sweep was started with (its ``study.toml``, named as its manifest
+    says), for resuming it; ResumeError naming ``key`` if the folder holds none that validates."""
+    if not (out / MANIFEST).is_file():
+        raise ResumeError(
+            key,
+            f"{str(out)!r} " + ("does not exist" if not out.exists() else f"holds no sweep (no {MANIFEST})"),
+        )
+    manifest = read_json(out / MANIFEST, "manifest", key)
+    text = read_stored_study(out)
+    if text.startswith("# study given as a Python object"):  # study_bytes
+        raise ResumeError(
+            key,
+            f"the sweep in {str(out)!r} was given its study as a Python object; resume it with "
+            "run_sweep(study, out=..., resume=True)",
+        )
+    if not text:
+        raise ResumeError(key, f"{str(out)!r} has no readable study.toml; the sweep cannot be resumed")
+    # The name the study had (a file's stem when it sets none); folders from before recorded it elsewhere.
+    name = manifest.get("study_name") or manifest.get("settings_info", {}).get("study_name") or out.name
+    try:
+        study = study_from_text(text, name=name)
+    except StudyError as e:
+        raise ResumeError(key, f"its study.toml no longer validates ({e})") from None
+    return (out / "study.toml").read_bytes(), study
