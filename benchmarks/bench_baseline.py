@@ -40,7 +40,7 @@ def bench_baseline(solver: str, steps: int, repeats: int, controller: str = "do-
         t0 = time.perf_counter()
         traj = run_baseline(ctrl, scen, pl, solver=solver)
         times.append(time.perf_counter() - t0)
-        iters = traj.control.qp_iterations
+        iters = traj.qp_iterations  # (the numpy baseline's own trajectory)
     median = statistics.median(times)
     return {
         "solver": solver,

@@ -230,6 +230,9 @@ PLANT_AND_SCENARIO: dict[str, Parameter] = {
 # ---------------------------------------------------------------------------
 # Controller options. Each applies to the controller pytree's leaves.
 
+#: A PID's gain leaves, in the order :func:`jaxquad.controllers.pid.pole_placement` returns them.
+GAINS = ("kp", "ki", "kd")
+
 
 def _set_leaf(field: str, per_axis: bool = False):
     def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
@@ -294,9 +297,6 @@ def _option(name, unit, doc, bounds, apply, nominal, conflicts=()) -> Parameter:
 def _spec_option(option: str, default: float):
     """The value a controller was built with: its study's fixed option, else the factory default."""
     return lambda scenario, spec, controller: float(spec.option_dict.get(option, default))
-
-
-GAINS = ("kp", "ki", "kd")
 
 
 #: Controller options a study may sample, per controller family, by option name.

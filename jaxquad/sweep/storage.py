@@ -434,22 +434,31 @@ class RunDir:
 
 
 def check_rows(results: pd.DataFrame, names, samples: int, *, where: str) -> None:
-    """Exactly one row per (controller, sample) for every controller of ``names`` and sample 0..n-1."""
-    counts = results.groupby(["controller", "sample"]).size()
-    duplicated = counts[counts > 1]
-    expected = pd.MultiIndex.from_product([list(names), range(samples)], names=["controller", "sample"])
-    missing = expected.difference(counts.index)
-    extra = counts.index.difference(expected)
-    if len(duplicated) or len(missing) or len(extra):
-        what = []
-        for label, idx in (("duplicated", duplicated.index), ("missing", missing), ("unexpected", extra)):
-            if len(idx):
-                shown = ", ".join(f"{c}/{s}" for c, s in list(idx)[:5])
-                what.append(
-                    f"{len(idx)} {label} (controller/sample: {shown}{' ...' if len(idx) > 5 else ''})"
+    """Exactly one row per (controller, sample) for every controller of ``names`` and sample 0..n-1
+    (counted with numpy: a million rows cost a few MB, not a pandas index)."""
+    controller = results["controller"].to_numpy()
+    sample = results["sample"].to_numpy()
+    problems = []
+    for name in names:
+        s = sample[controller == name]
+        inside = (s >= 0) & (s < samples)
+        counts = np.bincount(s[inside], minlength=samples)
+        for label, found in (
+            ("duplicated", np.flatnonzero(counts > 1)),
+            ("missing", np.flatnonzero(counts == 0)),
+            ("unexpected", s[~inside]),
+        ):
+            if len(found):
+                shown = ", ".join(f"{name}/{i}" for i in found[:5])
+                problems.append(
+                    f"{len(found)} {label} (controller/sample: {shown}{' ...' if len(found) > 5 else ''})"
                 )
+    others = sorted(set(np.unique(controller)) - set(names))
+    if others:
+        problems.append(f"rows of controllers not in this sweep: {', '.join(map(str, others))}")
+    if problems:
         raise ResumeError(
-            "out", f"the rows in {where} are not one per controller and sample: {'; '.join(what)}"
+            "out", f"the rows in {where} are not one per controller and sample: {'; '.join(problems)}"
         )
 
 
