@@ -24,7 +24,15 @@ pytestmark = pytest.mark.slow
 
 def local_cluster():
     # Processes, not threads: each worker has its own JAX runtime and jit cache, as on a real cluster.
-    return LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+    # One CPU device each, as this process has: the same programs, so the workers find them in the
+    # compilation cache the test run shares (a worker with other devices compiles for itself).
+    return LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        env={"JAX_NUM_CPU_DEVICES": "1"},
+    )
 
 
 def count_traces(client) -> None:
@@ -53,6 +61,8 @@ def trace_counts(client) -> list[int]:
 
 def test_a_local_cluster_gives_the_results_of_a_local_run_bit_for_bit(tmp_path):
     path = write_study(tmp_path, samples=100)
+    # The local run first: the workers then take its programs from the test run's compilation cache.
+    local = sweep(path, tmp_path / "local", chunk_size=32)
     with local_cluster() as cl, Client(cl) as client:
         count_traces(client)
         remote = sweep(path, tmp_path / "remote", chunk_size=32, devices=None, scheduler=cl.scheduler_address)
@@ -60,7 +70,6 @@ def test_a_local_cluster_gives_the_results_of_a_local_run_bit_for_bit(tmp_path):
         counts = trace_counts(client)
         assert sum(counts) >= 2 and max(counts) <= 2
         workers = sorted(client.scheduler_info()["workers"])
-    local = sweep(path, tmp_path / "local", chunk_size=32)
     pd.testing.assert_frame_equal(remote, local, check_exact=True)
     on_disk = pd.read_parquet(tmp_path / "remote" / "results.parquet")
     pd.testing.assert_frame_equal(on_disk, local, check_exact=True)
@@ -79,6 +88,7 @@ def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
     path = write_study(tmp_path, samples=320)  # 20 chunks: both workers stay busy long after the first
     out = tmp_path / "remote"
     kw = {"chunk_size": 16, "controllers": ["do-afmpc"]}
+    local = sweep(path, tmp_path / "local", **kw)  # first: the workers take its program from the cache
     with local_cluster() as cl, Client(cl) as client:
         result, errors = {}, []
 
@@ -107,7 +117,6 @@ def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
         # The scheduler saw the worker go with at least one chunk in progress, and ran it elsewhere.
         removed = [e for _, e in client.get_events(victim) if e.get("action") == "remove-worker"]
         assert removed and removed[0]["processing-tasks"]
-    local = sweep(path, tmp_path / "local", **kw)
     pd.testing.assert_frame_equal(result["df"], local, check_exact=True)
     assert len(list((out / "chunks").glob("*.parquet"))) == 20
     hardware = json.loads((out / "manifest.json").read_text())["sessions"][-1]["hardware"]
@@ -118,6 +127,7 @@ def test_a_killed_client_resumes_on_the_cluster(tmp_path):
     path = write_study(tmp_path, samples=192)  # 12 chunks
     out = tmp_path / "remote"
     args = ["--chunk-size", "16", "--controllers", "do-afmpc", "--no-progress", "--no-report"]
+    local = sweep(path, tmp_path / "local", chunk_size=16, controllers=["do-afmpc"])  # first: see above
     with local_cluster() as cl:
         cmd = [sys.executable, "-m", "jaxquad.cli", "sweep", str(path), "--out", str(out), *args]
         proc = subprocess.Popen([*cmd, "--scheduler", cl.scheduler_address])
@@ -135,7 +145,6 @@ def test_a_killed_client_resumes_on_the_cluster(tmp_path):
         assert resumed.exit_code == 0, resumed.output
     # Finished chunks were kept, not recomputed.
     assert all((out / "chunks" / name).stat().st_mtime_ns == t for name, t in kept.items())
-    local = sweep(path, tmp_path / "local", chunk_size=16, controllers=["do-afmpc"])
     pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), local, check_exact=True)
     assert len(json.loads((out / "manifest.json").read_text())["sessions"]) == 2
 

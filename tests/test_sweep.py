@@ -251,6 +251,8 @@ def test_resume_after_kill_9_equals_an_uninterrupted_run(tmp_path):
 def test_two_cpu_devices_give_the_results_of_one_bit_for_bit(tmp_path):
     # A fresh process: the CPU device count is fixed at JAX's first operation.
     path = write_study(tmp_path, samples=130)
+    # This process's single-device sweep first: the subprocess's takes the program from the cache.
+    here = sweep(path, tmp_path / "here", chunk_size=130)
     code = textwrap.dedent(f"""
         import jax
         from jaxquad.sweep import run_sweep, use_cpu_devices
@@ -267,7 +269,6 @@ def test_two_cpu_devices_give_the_results_of_one_bit_for_bit(tmp_path):
     manifest = json.loads((tmp_path / "two" / "manifest.json").read_text())
     assert manifest["sessions"][-1]["devices"] == 2
     # And both equal this process's single-device sweep: the device count is not part of the result.
-    here = sweep(path, tmp_path / "here", chunk_size=64)
     pd.testing.assert_frame_equal(here, one, check_exact=True)
 
 
@@ -383,13 +384,15 @@ def test_a_second_run_takes_its_programs_from_the_compilation_cache(tmp_path):
             "--no-report",
             "--devices",
             "1",
+            "--controllers",
+            "do-afmpc",  # (PID's chunk program may compile in under JAX's 1 s threshold for caching)
         ]
         run = subprocess.run(
             [sys.executable, "-c", code, *args], env=env, capture_output=True, text=True, timeout=600
         )
         assert run.returncode == 0, run.stderr
         hits.append(int(run.stdout.rsplit("HITS", 1)[1]))
-    # JAX caches compilations over 1 s: DO-AFMPC's chunk function at least (PID's may be quicker).
+    # JAX caches compilations over 1 s: DO-AFMPC's chunk function at least.
     assert hits[0] == 0 and hits[1] >= 1
     assert any((tmp_path / "cache" / "jaxquad" / "xla").iterdir())
     first, second = (pd.read_parquet(tmp_path / n / "results.parquet") for n in ("first", "second"))

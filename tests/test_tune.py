@@ -203,8 +203,7 @@ def test_search_box_follows_the_distributions(tmp_path):
 @pytest.mark.slow
 def test_worst_case_search_beats_its_starts(tmp_path):
     path = write(tmp_path, DISTURBANCE_STUDY)
-    run_sweep(path, out=tmp_path / "run", progress=False)  # the search kept in a run folder: reported
-    out = tmp_path / "run" / "worst-case"
+    out = tmp_path / "run" / "worst-case"  # as kept in a run folder, which the report shows
     with traced() as traces:
         r = wc.run_worst_case(path, starts=2, steps=10, learning_rate=0.1, out=out, progress=False)
     # The gradient and the per-start cost are traced once each for all 10 steps.
@@ -233,9 +232,9 @@ def test_worst_case_search_beats_its_starts(tmp_path):
         "search_gradient": 20,
         "verification": 4,
     }
-    from jaxquad.report.content import collect
+    from jaxquad.report.content import _worst_case_section
 
-    section = next(s for s in collect(tmp_path / "run").sections if s.id == "worst-case")
+    section = _worst_case_section(tmp_path / "run")  # the report's section of a run folder
     assert section.title == "Worst-case search for mpc"
     rows = {row[0]: row for row in section.blocks[1].rows}  # the worst cases table
     assert float(rows["worst found by the search"][1]) == pytest.approx(r.worst_found["cost"], rel=1e-3)
