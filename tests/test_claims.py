@@ -162,8 +162,14 @@ def test_less_ordering_and_missing(base_values):
     order = Claim(text="t", kind="ordering", metric="rmse_roll_rad", order=("a", "b", "c"))
     frames = {"a": b * 0.8, "b": b, "c": b * 1.2}
     assert evaluate_claim(order, _frame(frames)).verdict == "reproduced"
+    # The first pair (the claim's own method) holds, a later one is reversed: partly.
     v = evaluate_claim(order, _frame({**frames, "c": b * 0.9}))
     assert v.verdict == "partly reproduced" and "1 of 2 steps hold" in v.reason and "reversed" in v.reason
+    # The first pair reversed: not reproduced, even though the other pair holds (the paper-inertia case:
+    # DO-AFMPC above AFMPC while AFMPC < MPC holds).
+    v = evaluate_claim(order, _frame({"a": b * 1.05, "b": b, "c": b * 1.2}))
+    assert v.verdict == "not reproduced" and "1 of 2 steps hold" in v.reason
+    assert "the step of a, the method the claim is about, fails" in v.reason
     assert evaluate_claim(order, _frame({"a": b * 1.2, "b": b, "c": b * 0.8})).verdict == "not reproduced"
     assert evaluate_claim(order, _frame({"a": b, "b": b})).verdict == "not evaluated"
 

@@ -18,8 +18,10 @@ The verdict rule (:func:`evaluate`), with 95% paired bootstrap CIs from
 - ``less`` without a value: *reproduced* when the CI lies below 0, else *not
   reproduced*.
 - ``ordering``: each neighbouring pair of ``order`` is a ``less`` claim;
-  *reproduced* when all hold, *partly reproduced* when some do, *not
-  reproduced* when none does.
+  *reproduced* when all hold; *not reproduced* when the first pair fails (the
+  claim is about its first method: "DO-AFMPC < AFMPC < MPC < PID" says most
+  of all that DO-AFMPC is below AFMPC), whatever the others do; *partly
+  reproduced* when the first pair holds and another fails.
 - ``us_per_step`` (timing.csv) is one measurement per controller without a CI:
   the comparisons use the numbers themselves, with the same magnitude rule.
 
@@ -204,19 +206,21 @@ def evaluate_claim(claim: Claim, results, timing=None) -> Verdict:
             # No valid pair is a measured outcome (nothing to support the claim); a missing file is not.
             return Verdict(claim, "not reproduced" if cmp.startswith("no sample") else "not evaluated", cmp)
         return Verdict(claim, *_judge_pair(claim, cmp))
-    held, notes = 0, []
+    holds, notes = [], []
     for a, b in zip(claim.order, claim.order[1:], strict=False):
         cmp = _compare(res, timing, claim.metric, a, b)
         if isinstance(cmp, str):
+            holds.append(False)
             notes.append(f"{a} < {b}: {cmp}")
             continue
-        ok = cmp.significant_below
-        held += ok
-        mark = "holds" if ok else ("reversed" if cmp.significant_above else "not significant")
+        holds.append(cmp.significant_below)
+        mark = "holds" if holds[-1] else ("reversed" if cmp.significant_above else "not significant")
         notes.append(f"{a} < {b} {mark} ({cmp.rel:+.1%})")
-    n = len(claim.order) - 1
-    verdict = "reproduced" if held == n else "partly reproduced" if held else "not reproduced"
-    return Verdict(claim, verdict, f"{held} of {n} steps hold: " + "; ".join(notes))
+    n = len(holds)
+    # The claim is about its first method: without its own step the ordering is not reproduced.
+    verdict = "reproduced" if all(holds) else "partly reproduced" if holds[0] else "not reproduced"
+    lead = "" if holds[0] else f"; the step of {claim.order[0]}, the method the claim is about, fails"
+    return Verdict(claim, verdict, f"{sum(holds)} of {n} steps hold: " + "; ".join(notes) + lead)
 
 
 def evaluate(paper: Paper, results, timing=None) -> list[Verdict]:

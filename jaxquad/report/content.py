@@ -571,7 +571,9 @@ CLAIM_RULE = (
     "the claimed side and the estimate reaches at least half the claimed change; partly reproduced when it "
     "is significant on that side but smaller; not reproduced otherwise. A 'less' claim without a number is "
     "reproduced when the CI lies below 0. An ordering is reproduced when every neighbouring pair holds "
-    "significantly, partly when some do. Compute times are single measurements without a CI."
+    "significantly; it is not reproduced when its first pair fails (the method the claim is about, e.g. "
+    "DO-AFMPC below AFMPC), whatever the other pairs do, and partly reproduced when that first pair holds but "
+    "another fails. Compute times are single measurements without a CI."
 )
 
 
