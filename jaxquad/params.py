@@ -171,8 +171,11 @@ def saturate(u: Array, u_prev: Array, limits: InputLimits) -> Array:
 
     Both limits are boxes on the first move, so their intersection is a box and
     clipping is the exact projection. It is non-empty whenever ``u_prev`` obeys
-    the amplitude limit, which holds inductively from ``u_prev = 0``.
+    the amplitude limit, which holds inductively from ``u_prev = 0``. A non-finite
+    ``u_prev`` is no previous input (the reading ``previous_input = "none"`` of the
+    first sample): the amplitude limit alone applies.
     """
-    lo = jnp.maximum(-limits.u_max, u_prev - limits.du_max)
-    hi = jnp.minimum(limits.u_max, u_prev + limits.du_max)
+    known = jnp.isfinite(u_prev)
+    lo = jnp.maximum(-limits.u_max, jnp.where(known, u_prev - limits.du_max, -jnp.inf))
+    hi = jnp.minimum(limits.u_max, jnp.where(known, u_prev + limits.du_max, jnp.inf))
     return jnp.clip(u, lo, hi)

@@ -4,7 +4,8 @@ Per sample k: the controller reads the measured state x(k) (plus sensor
 noise when the scenario has it) and the reference preview
 r(k..k+preview) and returns the applied input u(k); the plant is integrated
 over [k dt, (k+1) dt] with RK4 substeps, u held and the disturbance
-evaluated in continuous time.
+evaluated in continuous time at every stage (the reading ``disturbance_step =
+"continuous"``), or held at d(k dt) over the sample (``"held"``).
 
 A run that diverges (a non-finite state, |phi| or |theta| beyond
 ``attitude_bound``, where the Euler-angle model nears its singularity, or a
@@ -34,6 +35,9 @@ from jaxquad.trajectory import Trajectory
 
 DEFAULT_ATTITUDE_BOUND = 1.5  # rad (86 deg): the Euler model is singular at 90 deg pitch
 DEFAULT_YAW_ERROR_BOUND = float(np.pi)  # rad: half a turn off the yaw reference
+#: Readings of the disturbance inside the plant step (the first is the default): a function of
+#: continuous time, evaluated at every RK4 stage, or held at its value at the sample time.
+DISTURBANCE_STEPS = ("continuous", "held")
 
 
 @pytree_dataclass
@@ -45,12 +49,15 @@ class Plant:
         attitude_bound: |phi| or |theta| beyond which a run counts as diverged, rad.
         yaw_error_bound: |psi - r_psi| beyond which a run counts as diverged, rad
             (yaw has no singularity; losing it by half a turn is a failure).
+        disturbance_held: bool, the disturbance held over each sample instead of evaluated at every
+            RK4 stage (:data:`DISTURBANCE_STEPS`).
         substeps: static number of RK4 substeps per sample.
     """
 
     inertia: Array
     attitude_bound: Array
     yaw_error_bound: Array
+    disturbance_held: Array
     substeps: int = static_field(default=10)
 
 
@@ -60,13 +67,20 @@ def plant(
     attitude_bound=DEFAULT_ATTITUDE_BOUND,
     yaw_error_bound=DEFAULT_YAW_ERROR_BOUND,
     substeps=10,
+    disturbance_step: str = "continuous",
     dtype=None,
 ) -> Plant:
+    """The plant with true ``inertia``; ``disturbance_step`` one of :data:`DISTURBANCE_STEPS`."""
     dtype = dtype or default_dtype()
+    if disturbance_step not in DISTURBANCE_STEPS:
+        raise ValueError(
+            f"disturbance_step must be one of {', '.join(DISTURBANCE_STEPS)}; got {disturbance_step!r}"
+        )
     return Plant(
         inertia=jnp.asarray(inertia, dtype),
         attitude_bound=jnp.asarray(attitude_bound, dtype),
         yaw_error_bound=jnp.asarray(yaw_error_bound, dtype),
+        disturbance_held=jnp.asarray(disturbance_step == "held"),
         substeps=substeps,
     )
 
@@ -134,7 +148,9 @@ def simulate(
         measured = scenario.measure(x, k)
         probed = None if probe is None else probe(ctrl_state, measured, preview)
         ctrl_state_new, out = controller.step(ctrl_state, measured, preview)
-        x_next = rk4_step(x, out.u, plant.inertia, t, dt, scenario.disturbance, substeps=plant.substeps)
+        d_now = scenario.disturbance(t)
+        stage = lambda s: jnp.where(plant.disturbance_held, d_now, scenario.disturbance(s))  # noqa: E731
+        x_next = rk4_step(x, out.u, plant.inertia, t, dt, stage, substeps=plant.substeps)
         alive_next = alive & ~_is_diverged(x_next, scenario.reference(t + dt), plant)
         # Freeze a diverged run at its last good state, with zero input, so no
         # non-finite value is ever fed back into the controller.
@@ -143,7 +159,7 @@ def simulate(
         ctrl_state = jax.tree_util.tree_map(
             lambda new, old: jnp.where(alive_next, new, old), ctrl_state_new, ctrl_state
         )
-        record = (x_next, out, scenario.disturbance(t), alive_next, probed)
+        record = (x_next, out, d_now, alive_next, probed)
         return (x_next, ctrl_state, alive_next), record
 
     alive0 = ~_is_diverged(x0, scenario.reference(jnp.zeros_like(dt)), plant)

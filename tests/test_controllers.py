@@ -165,11 +165,29 @@ def test_observer_removes_a_constant_matched_disturbance():
     assert np.all(np.asarray(with_obs) < 1e-3)
 
 
-def test_adaptive_horizon_stays_in_bounds_and_moves():
-    traj = run(do_afmpc(), paper_scenario("hover-disturbance", steps=100), plant(NOMINAL)).trajectory
-    h = np.asarray(traj.control.horizon)
-    assert h.min() >= 6 and h.max() <= 20 and len(np.unique(h)) > 3
-    assert np.all(np.abs(np.diff(h)) <= 1)
+def law(np_prev: int, e: float, threshold: float, np_min=6, np_max=20, alpha=1) -> int:
+    """Section 4.3 by hand: shrink by alpha above the threshold, grow below, within [Np_min, Np_max]."""
+    return max(np_prev - alpha, np_min) if e > threshold else min(np_prev + alpha, np_max)
+
+
+@pytest.mark.parametrize("order", ["before-solve", "after-solve"])
+def test_the_horizon_sequence_is_the_law_applied_to_the_run(order):
+    # Threshold 0.05 rad: the tracking run's errors cross it both ways, so both branches of the law act.
+    threshold = 0.05
+    ctrl = do_afmpc(threshold=threshold, horizon_update=order)
+    traj = run(ctrl, paper_scenario("tracking", steps=STEPS), plant(NOMINAL)).trajectory
+    used = np.asarray(traj.control.horizon)  # the Np each step's QP used
+    x, r = np.asarray(traj.x), np.asarray(traj.reference)
+    e = np.linalg.norm(x[:-1, [0, 2, 4]] - r[:-1], axis=1)  # e(k) = ||y(k) - r(k)||, what step k saw
+    expected, np_ = [], 10  # start Np = 10 (note 11)
+    for k in range(STEPS):
+        adapted = law(np_, e[k], threshold)
+        # before-solve: step k solves with the Np adapted from e(k); after-solve: with the one it had.
+        expected.append(adapted if order == "before-solve" else np_)
+        np_ = adapted
+    np.testing.assert_array_equal(used, expected)
+    assert (np.diff(expected) > 0).any() and (np.diff(expected) < 0).any()  # both branches taken
+    assert expected[0] == (9 if order == "before-solve" else 10)
 
 
 @pytest.mark.parametrize(

@@ -136,12 +136,20 @@ def test_motor_limits_reproduce_the_papers_numbers():
 
 
 def test_saturate_is_the_projection_onto_both_limits(rng):
+    # The projection of u onto {v : |v| <= u_max, |v - u_prev| <= du_max}, min ||v - u||^2, solved as a
+    # QP by DAQP (an independent active-set solver); with no previous input (NaN) the rate rows go.
+    daqp = pytest.importorskip("daqp")
     lim = paper_limits()
-    for _ in range(200):
-        u_prev = rng.uniform(-1, 1, 3) * np.asarray(lim.u_max)
+    u_max, du_max = np.asarray(lim.u_max), np.asarray(lim.du_max)
+    for trial in range(200):
+        u_prev = rng.uniform(-1, 1, 3) * u_max if trial % 4 else np.full(3, np.nan)
         u = rng.normal(0, 2, 3)
         s = np.asarray(saturate(jnp.asarray(u), jnp.asarray(u_prev), lim))
-        lo = np.maximum(-lim.u_max, u_prev - lim.du_max)
-        hi = np.minimum(lim.u_max, u_prev + lim.du_max)
-        np.testing.assert_array_equal(s, np.minimum(np.maximum(u, lo), hi))
-        assert np.all(np.abs(s) <= np.asarray(lim.u_max))
+        rows = [np.eye(3)] + ([np.eye(3)] if trial % 4 else [])
+        upper = np.concatenate([u_max] + ([u_prev + du_max] if trial % 4 else []))
+        lower = np.concatenate([-u_max] + ([u_prev - du_max] if trial % 4 else []))
+        A = np.vstack(rows)
+        v, _, exitflag, _ = daqp.solve(np.eye(3), -u, A, upper, lower, np.zeros(len(upper), dtype=np.int32))
+        assert exitflag >= 1
+        np.testing.assert_allclose(s, v, atol=1e-12)
+        assert np.all(np.abs(s) <= u_max)

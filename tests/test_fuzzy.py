@@ -59,11 +59,14 @@ def test_affine_term_general_formula(rng):
         np.testing.assert_allclose(pred, attitude_rhs(x, jnp.zeros(3), J) * DT, atol=1e-7)
 
 
-def test_blend_at_a_centre_is_close_to_that_rule():
+def test_blend_is_the_membership_weighted_sum_of_the_rules():
     model = fuzzy_model(J, DT)
-    mu = jax.nn.one_hot(4, 9)
-    lin = blend(model, mu)
-    np.testing.assert_allclose(lin.A, model.local.A[4])
+    # Any weights: the blend is the weighted sum of the local matrices (computed here by hand).
+    mu = np.random.default_rng(0).dirichlet(np.ones(9))
+    lin = blend(model, jnp.asarray(mu))
+    for name in ("A", "B", "R"):
+        local = np.asarray(getattr(model.local, name))
+        np.testing.assert_allclose(getattr(lin, name), np.tensordot(mu, local, 1), rtol=1e-12, atol=1e-15)
     # At hover the Gaussian neighbours 45 deg away carry exp(-2) relative weight.
     mid = model_at(model, jnp.zeros(6))
     w = np.exp(-np.sum(np.deg2rad(PAPER_OPERATING_POINTS_DEG) ** 2, 1) / (2 * np.deg2rad(22.5) ** 2))

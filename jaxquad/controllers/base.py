@@ -22,6 +22,24 @@ from jax import Array
 from jaxquad._pytree import pytree_dataclass
 from jaxquad.params import InputLimits
 
+#: Readings of u(-1), the input before the first sample (docs/paper-notes.md): "zero", the
+#: first move is rate-limited from rest (the default); "none", there is no previous input, so the
+#: first move is limited in amplitude only.
+PREVIOUS_INPUTS = ("zero", "none")
+
+
+def check_reading(name: str, value: str, allowed: tuple[str, ...]) -> bool:
+    """Whether ``value`` is the default (first) reading of ``allowed``; ValueError naming ``name``."""
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(allowed)}; got {value!r}")
+    return value == allowed[0]
+
+
+def initial_input(previous_input_zero: Array, dtype) -> Array:
+    """u(-1): zeros, or NaN for no previous input (:func:`jaxquad.params.saturate` then applies the
+    amplitude limit alone to the first move)."""
+    return jnp.where(previous_input_zero, jnp.zeros(3, dtype), jnp.full(3, jnp.nan, dtype))
+
 
 @pytree_dataclass
 class ControlOutput:

@@ -17,6 +17,18 @@ the previously applied input. The decision is U = [u_c(k), ..., u_c(k+Nc-1)];
 with G_Z = B_Z the compensation cancels d_hat in the prediction, so it
 predicts with u_c alone, and W penalises u_c (penalising u would make the
 controller fight its own compensation).
+
+Where the paper leaves a choice open, each reading is an option (the first value of each is the
+default; docs/paper-notes.md says which is which). They are boolean leaves, not static fields, so a
+study may compare readings without recompiling:
+
+- ``horizon_update``: ``before-solve`` adapts Np from e(k), then solves step k's QP with the new Np;
+  ``after-solve`` solves with the current Np and adapts it for k+1.
+- ``input_weight``: ``feedback`` (W on u_c) or ``applied`` (W on u = u_c + u_d).
+- ``constraints``: ``applied`` (bounds on u = u_c + u_d) or ``feedback`` (the QP's bounds ignore
+  u_d: u_c itself within the amplitude limits and the rate limit of the previously applied input;
+  the applied input is still projected onto the limits).
+- ``previous_input``: u(-1) ``zero``, or ``none`` (the first move limited in amplitude only).
 """
 
 from __future__ import annotations
@@ -26,7 +38,7 @@ import numpy as np
 from jax import Array
 
 from jaxquad._pytree import pytree_dataclass, static_field
-from jaxquad.controllers.base import ControlOutput
+from jaxquad.controllers.base import PREVIOUS_INPUTS, ControlOutput, check_reading, initial_input
 from jaxquad.controllers.horizon import adapt_horizon
 from jaxquad.dynamics import OUTPUT_INDEX
 from jaxquad.fuzzy import (
@@ -49,6 +61,12 @@ from jaxquad.observer import (
 from jaxquad.params import NOMINAL_INERTIA, InputLimits, default_dtype, paper_limits, saturate
 from jaxquad.prediction import condense
 from jaxquad.qp import box_and_rate_constraints, solve_qp
+
+#: Readings of the horizon update, the input weight and the constraints (module docstring); the
+#: first of each is the default.
+HORIZON_UPDATES = ("before-solve", "after-solve")
+INPUT_WEIGHTS = ("feedback", "applied")
+CONSTRAINTS = ("applied", "feedback")
 
 
 @pytree_dataclass
@@ -83,6 +101,7 @@ class MPCProblem:
     K: Array
     d_hat: Array
     horizon: Array
+    next_horizon: Array
 
 
 @pytree_dataclass
@@ -99,6 +118,8 @@ class MPC:
     np_init, np_min, alpha: horizon start, lower bound and step (ints).
     dt: sample time, s.
     qp_tol: QP tolerance.
+    adapt_before_solve, weight_applied, constrain_applied, previous_input_zero: the readings of the
+        module docstring as booleans (True: ``before-solve``, ``applied``, ``applied``, ``zero``).
     Static: np_max, n_c, adaptive, observer, qp_max_iter, qp_polish.
     """
 
@@ -115,6 +136,10 @@ class MPC:
     alpha: Array
     dt: Array
     qp_tol: Array
+    adapt_before_solve: Array
+    weight_applied: Array
+    constrain_applied: Array
+    previous_input_zero: Array
     np_max: int = static_field(default=20)
     n_c: int = static_field(default=3)
     adaptive: bool = static_field(default=True)
@@ -162,7 +187,7 @@ class MPC:
         K = observer_gain(lin.B, self.observer_lambda)
         return MPCState(
             model=model,
-            u_prev=jnp.zeros(3, x0.dtype),
+            u_prev=initial_input(self.previous_input_zero, x0.dtype),
             horizon=jnp.asarray(self.np_init, jnp.int32),
             observer=observer_init(K, x0),
             multipliers=jnp.zeros(6 * self.n_c, x0.dtype),
@@ -184,8 +209,9 @@ class MPC:
         u_d = compensation(problem.d_hat)
         u_c = sol.x[:3]
         # The QP's accuracy is finite; the projection makes the applied input
-        # obey the limits exactly. A non-finite solution falls back to u_prev.
-        command = jnp.where(jnp.isfinite(u_c + u_d), u_c + u_d, state.u_prev)
+        # obey the limits exactly. A non-finite solution falls back to u_prev (0 if there is none).
+        fallback = jnp.where(jnp.isfinite(state.u_prev), state.u_prev, 0.0)
+        command = jnp.where(jnp.isfinite(u_c + u_d), u_c + u_d, fallback)
         u = saturate(command, state.u_prev, self.limits)
         observer = state.observer
         if self.observer:
@@ -193,7 +219,7 @@ class MPC:
         new_state = MPCState(
             model=state.model,
             u_prev=u,
-            horizon=problem.horizon,
+            horizon=problem.next_horizon,
             observer=observer,
             multipliers=jnp.where(jnp.isfinite(sol.multipliers), sol.multipliers, 0.0),
         )
@@ -216,7 +242,7 @@ class MPC:
         d_hat = estimate(state.observer, K, x) if self.observer else jnp.zeros(3, x.dtype)
         if self.adaptive:
             error = jnp.linalg.norm(x[jnp.array(OUTPUT_INDEX)] - reference_preview[0])
-            horizon = adapt_horizon(
+            adapted = adapt_horizon(
                 state.horizon,
                 error,
                 threshold=self.threshold,
@@ -224,13 +250,18 @@ class MPC:
                 np_min=self.np_min,
                 np_max=self.np_max,
             )
+            # Step k's QP uses the Np adapted from e(k), or the one it had (then adapted for k+1).
+            horizon = jnp.where(self.adapt_before_solve, adapted, state.horizon)
         else:
-            horizon = state.horizon
+            horizon = adapted = state.horizon
+        u_d = compensation(d_hat)
         cost = condense(lin, x, reference_preview[1:], self.q, self.w, horizon, n_c=self.n_c)
-        lower, upper = self._bounds(state.u_prev, compensation(d_hat))
+        # W on the applied u = u_c + u_d: (u_c + u_d)' W (u_c + u_d) adds 2 W u_d to each move's gradient.
+        g = jnp.where(self.weight_applied, cost.g + 2.0 * jnp.tile(self.w * u_d, self.n_c), cost.g)
+        lower, upper = self._bounds(state.u_prev, jnp.where(self.constrain_applied, u_d, 0.0))
         return MPCProblem(
             H=cost.H,
-            g=cost.g,
+            g=g,
             C=box_and_rate_constraints(3, self.n_c, dtype=x.dtype),
             lower=lower,
             upper=upper,
@@ -239,16 +270,21 @@ class MPC:
             K=K,
             d_hat=d_hat,
             horizon=horizon,
+            next_horizon=adapted,
         )
 
     def _bounds(self, u_prev: Array, u_d: Array) -> tuple[Array, Array]:
-        """Bounds on the rows of ``box_and_rate_constraints`` for the u_c moves."""
+        """Bounds on the rows of ``box_and_rate_constraints`` for the u_c moves (the first rate row
+        unbounded when there is no previous input)."""
         n_c = self.n_c
         u_max, du_max = self.limits.u_max, self.limits.du_max
         amp_lo = jnp.tile(-u_max - u_d, n_c)
         amp_hi = jnp.tile(u_max - u_d, n_c)
-        rate_lo = jnp.concatenate([u_prev - u_d - du_max, jnp.tile(-du_max, n_c - 1)])
-        rate_hi = jnp.concatenate([u_prev - u_d + du_max, jnp.tile(du_max, n_c - 1)])
+        known = jnp.isfinite(u_prev)
+        first_lo = jnp.where(known, u_prev - u_d - du_max, -jnp.inf)
+        first_hi = jnp.where(known, u_prev - u_d + du_max, jnp.inf)
+        rate_lo = jnp.concatenate([first_lo, jnp.tile(-du_max, n_c - 1)])
+        rate_hi = jnp.concatenate([first_hi, jnp.tile(du_max, n_c - 1)])
         return jnp.concatenate([amp_lo, rate_lo]), jnp.concatenate([amp_hi, rate_hi])
 
 
@@ -285,9 +321,14 @@ def _mpc(
     qp_max_iter: int = 100,
     qp_tol: float = 1e-6,
     qp_polish: bool = True,
+    horizon_update: str = "before-solve",
+    input_weight: str = "feedback",
+    constraints: str = "applied",
+    previous_input: str = "zero",
     dtype=None,
 ) -> MPC:
     dtype = dtype or default_dtype()
+    reading = lambda name, value, allowed: jnp.asarray(check_reading(name, value, allowed))  # noqa: E731
     f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
     i = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
     return MPC(
@@ -304,6 +345,11 @@ def _mpc(
         alpha=i(alpha),
         dt=f(dt),
         qp_tol=f(qp_tol),
+        adapt_before_solve=reading("horizon_update", horizon_update, HORIZON_UPDATES),
+        # True is the default of check_reading; these two readings' defaults say "not applied" / "applied".
+        weight_applied=~reading("input_weight", input_weight, INPUT_WEIGHTS),
+        constrain_applied=reading("constraints", constraints, CONSTRAINTS),
+        previous_input_zero=reading("previous_input", previous_input, PREVIOUS_INPUTS),
         np_max=np_max,
         n_c=n_c,
         adaptive=adaptive,

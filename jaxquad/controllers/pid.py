@@ -23,7 +23,13 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxquad._pytree import pytree_dataclass
-from jaxquad.controllers.base import ControlOutput, no_qp_output
+from jaxquad.controllers.base import (
+    PREVIOUS_INPUTS,
+    ControlOutput,
+    check_reading,
+    initial_input,
+    no_qp_output,
+)
 from jaxquad.dynamics import OUTPUT_INDEX, euler_rates
 from jaxquad.params import NOMINAL_INERTIA, InputLimits, default_dtype, paper_limits, saturate
 
@@ -43,13 +49,15 @@ class PIDState:
 @pytree_dataclass
 class PID:
     """Attributes: kp (3,) N m/rad, ki (3,) N m/(rad s), kd (3,) N m s/rad,
-    limits, dt (s)."""
+    limits, dt (s), previous_input_zero (bool: u(-1) = 0, else no u(-1); see
+    :data:`jaxquad.controllers.base.PREVIOUS_INPUTS`)."""
 
     kp: Array
     ki: Array
     kd: Array
     limits: InputLimits
     dt: Array
+    previous_input_zero: Array
 
     @property
     def preview(self) -> int:
@@ -62,7 +70,9 @@ class PID:
                 raise ValueError(f"PID {name} must be 3 non-negative gains, got {v}")
 
     def init(self, x0: Array) -> PIDState:
-        return PIDState(integral=jnp.zeros(3, x0.dtype), u_prev=jnp.zeros(3, x0.dtype))
+        return PIDState(
+            integral=jnp.zeros(3, x0.dtype), u_prev=initial_input(self.previous_input_zero, x0.dtype)
+        )
 
     def step(self, state: PIDState, x: Array, reference_preview: Array) -> tuple[PIDState, ControlOutput]:
         e = reference_preview[0] - x[jnp.array(OUTPUT_INDEX)]
@@ -89,9 +99,11 @@ def pid(
     zeta: float = DEFAULT_ZETA,
     limits: InputLimits | None = None,
     dt: float = 0.2,
+    previous_input: str = "zero",
     dtype=None,
 ) -> PID:
-    """PID with the documented pole-placement defaults for ``inertia``."""
+    """PID with the documented pole-placement defaults for ``inertia``; ``previous_input`` is the
+    reading of u(-1) (:data:`jaxquad.controllers.base.PREVIOUS_INPUTS`)."""
     dtype = dtype or default_dtype()
     kp, ki, kd = pole_placement(jnp.asarray(inertia, dtype), wn, zeta)
     return PID(
@@ -100,4 +112,5 @@ def pid(
         kd=kd,
         limits=limits if limits is not None else paper_limits(dtype),
         dt=jnp.asarray(dt, dtype),
+        previous_input_zero=jnp.asarray(check_reading("previous_input", previous_input, PREVIOUS_INPUTS)),
     )
