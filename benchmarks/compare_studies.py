@@ -53,6 +53,10 @@ def record(out: Path, studies: list[Path]) -> None:
 def compare(old: Path, new: Path) -> bool:
     same = True
     for folder in sorted(p for p in old.iterdir() if p.is_dir()):
+        if not (new / folder.name / "results.parquet").is_file():
+            print(f"{folder.name}: not in {new}")
+            same = False
+            continue
         a, b = (
             pd.read_parquet(folder / "results.parquet"),
             pd.read_parquet(new / folder.name / "results.parquet"),

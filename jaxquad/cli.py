@@ -20,8 +20,11 @@ import numpy as np
 import typer
 
 from jaxquad.controllers import CONTROLLER_NAMES
+from jaxquad.controllers.base import PREVIOUS_INPUTS
+from jaxquad.controllers.mpc import CONSTRAINTS, HORIZON_UPDATES, INPUT_WEIGHTS
 from jaxquad.params import LIMITS
 from jaxquad.scenario import SCENARIOS
+from jaxquad.simulate import DISTURBANCE_STEPS
 from jaxquad.study.errors import OptionError, StudyError
 
 app = typer.Typer(
@@ -33,6 +36,17 @@ app = typer.Typer(
 ControllerName = Enum("ControllerName", {n.replace("-", "_"): n for n in CONTROLLER_NAMES}, type=str)
 ScenarioName = Enum("ScenarioName", {n.replace("-", "_"): n for n in SCENARIOS}, type=str)
 LimitsName = Enum("LimitsName", {n.replace("-", "_"): n for n in LIMITS}, type=str)
+
+
+def _choices(name: str, values: tuple[str, ...]):
+    return Enum(name, {v.replace("-", "_"): v for v in values}, type=str)
+
+
+HorizonUpdate = _choices("HorizonUpdate", HORIZON_UPDATES)
+InputWeight = _choices("InputWeight", INPUT_WEIGHTS)
+Constraints = _choices("Constraints", CONSTRAINTS)
+PreviousInput = _choices("PreviousInput", PREVIOUS_INPUTS)
+DisturbanceStep = _choices("DisturbanceStep", DISTURBANCE_STEPS)
 
 
 class Precision(StrEnum):
@@ -138,8 +152,47 @@ def simulate(
             help="Write a figure of angles vs references and inputs vs limits (.png, .pdf or .svg)."
         ),
     ] = None,
+    horizon_update: Annotated[
+        HorizonUpdate | None,
+        typer.Option(
+            help="Reading (MPC family): adapt Np from e(k) before solving step k's QP, or solve with the "
+            "current Np and adapt after. Default: before-solve.",
+            show_default=False,
+        ),
+    ] = None,
+    input_weight: Annotated[
+        InputWeight | None,
+        typer.Option(
+            help="Reading (MPC family): W penalises the feedback u_c or the applied u = u_c + u_d. "
+            "Default: feedback.",
+            show_default=False,
+        ),
+    ] = None,
+    constraints: Annotated[
+        Constraints | None,
+        typer.Option(
+            help="Reading (MPC family): the QP's limits on the applied u = u_c + u_d, or on u_c alone. "
+            "Default: applied.",
+            show_default=False,
+        ),
+    ] = None,
+    previous_input: Annotated[
+        PreviousInput | None,
+        typer.Option(
+            help="Reading: u(-1) = 0 (the first move rate-limited from rest), or none (amplitude limit "
+            "only). Default: zero.",
+            show_default=False,
+        ),
+    ] = None,
+    disturbance_step: Annotated[
+        DisturbanceStep,
+        typer.Option(help="Reading: the disturbance evaluated at every RK4 stage, or held over each sample."),
+    ] = "continuous",
 ) -> None:
-    """Simulate one closed loop with the paper's defaults and print its metrics."""
+    """Simulate one closed loop with the paper's defaults and print its metrics.
+
+    The reading options choose between the paper's open readings (docs/paper-notes.md); their
+    defaults are jaxquad's."""
     if not (math.isfinite(inertia_scale) and inertia_scale > 0):
         raise _bad("--inertia-scale", f"must be a finite number > 0, got {inertia_scale}")
     if disturbance is not None and not math.isfinite(disturbance):
@@ -160,7 +213,15 @@ def simulate(
     from jaxquad.report.figures import save_figure_atomically, trajectory_figure
     from jaxquad.sweep.single import run_single
 
-    result = run_single(
+    given = {
+        "horizon_update": horizon_update,
+        "input_weight": input_weight,
+        "constraints": constraints,
+        "previous_input": previous_input,
+    }
+    result = _run(
+        ctx,
+        run_single,
         controller=ControllerName(controller).value,
         scenario=ScenarioName(scenario).value,
         inertia_scale=inertia_scale,
@@ -168,6 +229,8 @@ def simulate(
         steps=steps,
         limits=LimitsName(limits).value,
         precision=Precision(precision).value,
+        readings={k: v.value for k, v in given.items() if v is not None},
+        disturbance_step=DisturbanceStep(disturbance_step).value,
     )
     if plot is not None:
         try:
@@ -243,6 +306,10 @@ def sweep(
     report: Annotated[
         bool, typer.Option(help="Write OUT/report.html, report.pdf and figures/ at the end (jaxquad report).")
     ] = True,
+    readings: Annotated[
+        bool,
+        typer.Option(help="Run the study's [readings] at the end when it enables them (jaxquad readings)."),
+    ] = True,
 ) -> None:
     """Run a Monte Carlo study: every sample through every controller, vmapped and chunked.
 
@@ -269,7 +336,7 @@ def sweep(
         lanes=lanes,
         progress=progress,
     )
-    _finish_sweep(ctx, _sweep_or_exit(ctx, run_sweep, study, **options), report)
+    _finish_sweep(ctx, _sweep_or_exit(ctx, run_sweep, study, **options), report, readings, devices, progress)
 
 
 @app.command("resume")
@@ -291,6 +358,9 @@ def resume_command(
     ] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar (on standard error).")] = True,
     report: Annotated[bool, typer.Option(help="Write the report at the end.")] = True,
+    readings: Annotated[
+        bool, typer.Option(help="Run the study's [readings] at the end when it enables them.")
+    ] = True,
 ) -> None:
     """Continue an interrupted sweep with the study and settings it was started with.
 
@@ -306,7 +376,7 @@ def resume_command(
     results = _sweep_or_exit(
         ctx, resume_sweep, run_dir, devices=devices, scheduler=scheduler, progress=progress
     )
-    _finish_sweep(ctx, results, report)
+    _finish_sweep(ctx, results, report, readings, devices, progress)
 
 
 def _sweep_or_exit(ctx: typer.Context, fn, *args, **kwargs):
@@ -320,13 +390,19 @@ def _sweep_or_exit(ctx: typer.Context, fn, *args, **kwargs):
         _fail(str(e), 1)
 
 
-def _finish_sweep(ctx: typer.Context, results, report: bool) -> None:
+def _finish_sweep(ctx: typer.Context, results, report: bool, readings: bool, devices, progress: bool) -> None:
+    """The summary table, then the study's readings (when it enables them) and the report."""
     from jaxquad.analysis.summary import summarise, table
+    from jaxquad.sweep.readings import enabled, run_readings
 
     typer.echo(table(summarise(results)))
-    typer.echo(f"results: {results.attrs['out']}")
+    out = Path(results.attrs["out"])
+    typer.echo(f"results: {out}")
+    if readings and enabled(out):
+        runs = _sweep_or_exit(ctx, run_readings, out, devices=devices, progress=progress)
+        typer.echo(f"readings: {len(runs)} run(s) in {out / 'readings'}")
     if report:
-        _write_report(ctx, Path(results.attrs["out"]), after_sweep=True)
+        _write_report(ctx, out, after_sweep=True)
 
 
 def _write_report(ctx: typer.Context, run_dir: Path, *, after_sweep: bool = False) -> None:
@@ -344,6 +420,60 @@ def _write_report(ctx: typer.Context, run_dir: Path, *, after_sweep: bool = Fals
             1,
         )
     typer.echo(f"report: {paths['html']} and {paths['pdf']}")
+
+
+@app.command("readings")
+def readings_command(
+    ctx: typer.Context,
+    run_dir: Annotated[
+        Path,
+        typer.Argument(
+            metavar="DIR", help="A finished run folder of jaxquad sweep (its --out).", show_default=False
+        ),
+    ],
+    samples: Annotated[
+        int | None,
+        typer.Option(
+            help="Run the first N samples. Default: the study's [readings] samples, else 256.",
+            show_default=False,
+        ),
+    ] = None,
+    names: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--reading",
+            help="Only this reading (repeat the option). Default: every reading.",
+            show_default=False,
+        ),
+    ] = None,
+    devices: Annotated[
+        int | None,
+        typer.Option(
+            help="Devices each chunk is sharded over. Default: all (one per CPU core).", show_default=False
+        ),
+    ] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar (on standard error).")] = True,
+    report: Annotated[bool, typer.Option(help="Write the report at the end.")] = True,
+) -> None:
+    """Run a finished sweep again under each of the paper's alternative readings, one at a time.
+
+    Each reading (horizon update order, input weight, constraints, u(-1), disturbance within a
+    sample, torque limit; docs/paper-notes.md) runs on the study's first samples for the controllers
+    it can change, into DIR/readings/; the report then shows each reading's paired change of the key
+    metrics and every paper claim whose verdict it flips ("Which readings move the result").
+    """
+    from jaxquad.sweep.readings import run_readings
+    from jaxquad.sweep.runtime import use_cpu_devices
+
+    use_cpu_devices()
+    given = tuple(names) if names else None
+    runs = _sweep_or_exit(
+        ctx, run_readings, run_dir, samples=samples, names=given, devices=devices, progress=progress
+    )
+    for r in runs:
+        typer.echo(f"{r.reading}: {', '.join(r.controllers)} on {r.samples} samples -> {run_dir / r.folder}")
+    if report:
+        _write_report(ctx, run_dir)
 
 
 @app.command("report")

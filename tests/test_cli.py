@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -117,3 +118,18 @@ def test_core_modules_do_not_import_pandas_or_matplotlib():
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_horizon_update_order_is_a_reading_of_simulate():
+    # An independent numpy + OSQP implementation of the loop (shared/PAPER-NOTES.md) gives these RMSEs
+    # for AFMPC on the tracking scenario under each order of Section 4.3's update (issue 13).
+    expected = {None: (0.0848, 0.0388, 0.1083), "after-solve": (0.0860, 0.0327, 0.1080)}
+    for order, rmse in expected.items():
+        args = ["simulate", "--controller", "afmpc", "--scenario", "tracking", "--json"]
+        res = runner.invoke(app, args + (["--horizon-update", order] if order else []))
+        assert res.exit_code == 0, res.output
+        out = json.loads(res.stdout)
+        np.testing.assert_allclose(out["rmse_rad"], rmse, rtol=0.01)
+        assert out["readings"].get("horizon_update") == order
+    res = runner.invoke(app, ["simulate", "--controller", "pid", "--horizon-update", "after-solve"])
+    assert res.exit_code == 2 and "--horizon-update: is a reading of the MPC family" in res.output

@@ -41,6 +41,9 @@ dist = "uniform"
 low = 0.9
 high = 1.1
 relative = true
+[readings]
+enabled = true
+samples = 8
 [paper]
 source = "Table 4"
 [paper.tables.t4]
@@ -70,12 +73,14 @@ def _browser():
 def run(tmp_path_factory):
     from jaxquad.report import build_report
     from jaxquad.sweep import run_sweep
+    from jaxquad.sweep.readings import run_readings
 
     root = tmp_path_factory.mktemp("report")
     study = root / "tiny.toml"
     study.write_text(STUDY)
     out = root / "run"
     run_sweep(study, out=out, save_traces=2, progress=False)
+    run_readings(out, progress=False)
     return out, build_report(out)
 
 
@@ -124,6 +129,31 @@ def test_html_is_self_contained_and_escaped(run):
     ):
         assert text in html, text
     assert re.search(r"(not reproduced|partly reproduced|reproduced)</td>", html)
+
+
+def test_the_readings_section_is_computed_from_the_readings_runs(run):
+    import pandas as pd
+
+    from jaxquad.report.content import collect
+
+    out, paths = run
+    assert "Which readings move the result" in paths["html"].read_text()
+    section = next(s for s in collect(out).sections if s.id == "readings")
+    changes = next(
+        b for b in section.blocks if getattr(b, "title", "").startswith("Change under each reading")
+    )
+    rows = {(r[0], r[2]): r for r in changes.rows}
+    assert ("horizon_update", "do-afmpc") in rows and ("horizon_update", "pid") not in rows  # PID has no Np
+    # The roll RMSE change under the other horizon update order, computed here from the two run folders.
+    base = pd.read_parquet(out / "results.parquet")
+    base = base[(base.controller == "do-afmpc") & (base["sample"] < 8)]
+    late = pd.read_parquet(out / "readings" / "horizon_update" / "results.parquet")
+    change = late["rmse_roll_rad"].mean() / base["rmse_roll_rad"].mean() - 1
+    assert rows[("horizon_update", "do-afmpc")][4].startswith(f"{100 * change:+.1f}%")
+    flips = next(
+        b for b in section.blocks if getattr(b, "title", "") == "Claims whose verdict a reading changes"
+    )
+    assert flips.rows  # a row per flipped verdict, or one saying there is none
 
 
 def test_provenance_says_where_the_chunks_ran(run, tmp_path):

@@ -19,12 +19,15 @@ import numpy as np
 import pandas as pd
 
 from jaxquad.analysis import claims as claims_mod
+from jaxquad.analysis import readings as readings_mod
 from jaxquad.analysis import stats
 from jaxquad.report import figures as F
 from jaxquad.study.errors import OptionError, StudyError
 from jaxquad.study.paper import parse_paper
 from jaxquad.study.parameters import unit_of
 from jaxquad.study.parse import parse_study
+from jaxquad.study.readings import READINGS, reading
+from jaxquad.sweep.readings import read_readings
 from jaxquad.sweep.storage import (
     LEGACY_SETTINGS,
     MANIFEST,
@@ -566,14 +569,69 @@ def _paper_section(paper, res, timing, source: str) -> Section | None:
     return Section("paper", f"The paper's figures beside ours ({source})", tuple(blocks))
 
 
+READING_METRICS = ("rmse_norm_rad", "rmse_roll_rad", "rmse_pitch_rad", "rmse_yaw_rad")
+
+
+def _readings_section(run_dir: Path, paper) -> Section | None:
+    """How much each of the paper's open readings moves the result (``jaxquad readings``)."""
+    found = read_readings(run_dir)
+    if found is None:
+        return None
+    index, base, runs = found
+    for r in index["runs"]:
+        check_run_dir(run_dir / r["folder"])
+    rows, flips = [], []
+    for name, results in runs.items():
+        r = reading(name)
+        eff = readings_mod.effects(base, results, READING_METRICS).set_index(["controller", "metric"])
+        for c in results["controller"].unique():
+            cells = [pct_ci(*(eff.loc[(c, m), k] for k in ("rel_diff", "rel_ci_low", "rel_ci_high")))
+                     for m in READING_METRICS]  # fmt: skip
+            rows.append((name, r.alternative, c, *cells))
+        if paper is not None:
+            for before, after in readings_mod.flipped(paper, base, results):
+                flips.append((name, before.claim.text, before.verdict, after.verdict))
+    n = index["samples"]
+    intro = Text(
+        f"The study's first {n} samples, run again under each alternative reading of the paper alone (the "
+        "controllers it can change; docs/paper-notes.md says what each reading is), against the same samples "
+        "under jaxquad's default readings. A change is the paired relative change of the mean with its 95% "
+        "bootstrap CI. Single closed loops can move much more than these means: the comparison that holds "
+        "is the distribution over samples."
+    )
+    what = Table(
+        "The readings",
+        ("reading", "default", "alternative", "what the alternative does"),
+        tuple((x.key, x.default, x.alternative, x.doc) for x in READINGS if x.key in runs),
+        wrap=True,
+    )
+    changes = Table(
+        f"Change under each reading [95% CI], n = {n} samples",
+        ("reading", "alternative", "controller", *(F.display(m)[0] for m in READING_METRICS)),
+        tuple(rows),
+        note="Positive: the metric is higher (worse) under the alternative reading.",
+    )
+    blocks = [intro, what, changes]
+    if paper is not None and paper.claims:
+        blocks.append(
+            Table(
+                "Claims whose verdict a reading changes",
+                ("reading", "claim", f"verdict (default readings, n = {n})", "verdict under the reading"),
+                tuple(flips) or (("-", "no reading changes any claim's verdict", "-", "-"),),
+                wrap=True,
+            )
+        )
+    return Section("readings", "Which readings move the result", tuple(blocks))
+
+
 CLAIM_RULE = (
     "Rule: a relative claim is reproduced when the 95% paired bootstrap CI of the difference excludes 0 on "
     "the claimed side and the estimate reaches at least half the claimed change; partly reproduced when it "
     "is significant on that side but smaller; not reproduced otherwise. A 'less' claim without a number is "
     "reproduced when the CI lies below 0. An ordering is reproduced when every neighbouring pair holds "
     "significantly; it is not reproduced when its first pair fails (the method the claim is about, e.g. "
-    "DO-AFMPC below AFMPC), whatever the other pairs do, and partly reproduced when that first pair holds but "
-    "another fails. Compute times are single measurements without a CI."
+    "DO-AFMPC below AFMPC), whatever the other pairs do, and partly reproduced when that first pair holds "
+    "but another fails. Compute times are single measurements without a CI."
 )
 
 
@@ -789,6 +847,7 @@ def collect(run_dir: Path) -> Report:
     source = paper.source if paper is not None and paper.source else "paper"
     sections = [
         _paper_section(paper, res, timing, source),
+        _readings_section(run_dir, paper),
         _summary_section(res, controllers),
         _paired_section(res, controllers, baseline),
         _sensitivity_section(res, controllers, study, params),

@@ -15,7 +15,9 @@ import jax.numpy as jnp
 
 from jaxquad._pytree import replace
 from jaxquad.controllers import CONTROLLER_NAMES, make_controller
-from jaxquad.study.errors import StudyError, boolean, integer, number, vector
+from jaxquad.controllers.base import PREVIOUS_INPUTS
+from jaxquad.controllers.mpc import CONSTRAINTS, HORIZON_UPDATES, INPUT_WEIGHTS
+from jaxquad.study.errors import StudyError, boolean, choice, integer, number, vector
 from jaxquad.study.parameters import CONTROLLER_OPTIONS, Bounds, family
 from jaxquad.study.spec import ControllerSpec
 
@@ -25,10 +27,12 @@ MAX_STATIC = 1000
 
 @dataclasses.dataclass(frozen=True)
 class Option:
-    """A fixed controller option: ``kind`` one of ``bool``, ``int``, ``float``, ``vector3``."""
+    """A fixed controller option: ``kind`` one of ``bool``, ``int``, ``float``, ``vector3``, ``choice``
+    (one of ``values``: a reading of the paper, the first the default)."""
 
     kind: str
     bounds: Bounds = Bounds()
+    values: tuple[str, ...] = ()
 
 
 def _sampled(fam: str, name: str, kind: str = "float") -> Option:
@@ -36,6 +40,7 @@ def _sampled(fam: str, name: str, kind: str = "float") -> Option:
 
 
 _INT = Option("int", Bounds(1, MAX_STATIC))
+_PREVIOUS_INPUT = Option("choice", values=PREVIOUS_INPUTS)
 _MPC_OPTIONS = {
     "q": Option("vector3", Bounds(low=0.0)),
     "w": Option("vector3", Bounds(low=0.0, strict_low=True)),
@@ -51,6 +56,10 @@ _MPC_OPTIONS = {
     "qp_max_iter": Option("int", Bounds(1, 100_000)),
     "qp_tol": Option("float", Bounds(low=0.0, strict_low=True)),
     "qp_polish": Option("bool"),
+    "horizon_update": Option("choice", values=HORIZON_UPDATES),
+    "input_weight": Option("choice", values=INPUT_WEIGHTS),
+    "constraints": Option("choice", values=CONSTRAINTS),
+    "previous_input": _PREVIOUS_INPUT,
 }
 #: Fixed options per controller type.
 OPTIONS: dict[str, dict[str, Option]] = {
@@ -60,6 +69,7 @@ OPTIONS: dict[str, dict[str, Option]] = {
         "kp": Option("vector3", Bounds(low=0.0)),
         "ki": Option("vector3", Bounds(low=0.0)),
         "kd": Option("vector3", Bounds(low=0.0)),
+        "previous_input": _PREVIOUS_INPUT,
     },
     "mpc": {**_MPC_OPTIONS, "np_horizon": _INT},
     "afmpc": _MPC_OPTIONS,
@@ -73,6 +83,8 @@ def parse_option(key: str, option: Option, v: Any):
     """A fixed option's value from a study file, checked against its kind and bounds."""
     if option.kind == "bool":
         return boolean(key, v)
+    if option.kind == "choice":
+        return choice(key, v, option.values)
     if option.kind == "int":
         return integer(key, v, option.bounds.low, option.bounds.high)
     value = vector(key, v, 3) if option.kind == "vector3" else number(key, v)

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from jaxquad.params import LIMITS
+from jaxquad.simulate import DISTURBANCE_STEPS
 from jaxquad.study.controllers import check_sampled_option, parse_controller
 from jaxquad.study.errors import (
     OptionError,
@@ -30,6 +31,7 @@ from jaxquad.study.errors import (
 from jaxquad.study.nominal import nominal_value
 from jaxquad.study.paper import parse_paper
 from jaxquad.study.parameters import Parameter, lookup
+from jaxquad.study.readings import parse_readings
 from jaxquad.study.spec import (
     DISTRIBUTIONS,
     MAX_SAMPLES,
@@ -74,6 +76,7 @@ def _parse_scenario(t: dict) -> ScenarioSpec:
         "noise_std",
         "substeps",
         "attitude_bound",
+        "disturbance_step",
     )
     check_keys("scenario", t, allowed)
     d = ScenarioSpec()
@@ -105,6 +108,9 @@ def _parse_scenario(t: dict) -> ScenarioSpec:
         noise_std=noise,
         substeps=integer("scenario.substeps", t.get("substeps", d.substeps), 1, 1000),
         attitude_bound=bound,
+        disturbance_step=choice(
+            "scenario.disturbance_step", t.get("disturbance_step", d.disturbance_step), DISTURBANCE_STEPS
+        ),
     )
 
 
@@ -212,6 +218,7 @@ def parse_study(data: dict, *, name: str = "study") -> Study:
         "uncertain",
         "timing",
         "paper",
+        "readings",
     )
     check_keys("", data, top)
     sname = check_name("name", data.get("name", name))
@@ -239,6 +246,7 @@ def parse_study(data: dict, *, name: str = "study") -> Study:
     )
     paper = table("paper", data.get("paper", {}))
     parse_paper(paper, controllers=tuple(controllers), timing=timing.enabled)
+    readings = parse_readings(data.get("readings", {}), sampler.samples)
     return Study(
         name=sname,
         description=desc,
@@ -249,6 +257,7 @@ def parse_study(data: dict, *, name: str = "study") -> Study:
         uncertain=uncertain,
         timing=timing,
         paper=paper,
+        readings=readings,
     )
 
 

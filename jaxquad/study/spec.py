@@ -23,6 +23,8 @@ MODELS = ("nominal", "sampled")
 #: float64, samples x parameters, so a larger count needs more memory than a sweep's chunks do.
 MAX_SAMPLES = 10_000_000
 MAX_SEED = 2**32 - 1
+#: (table, key, default) of spec fields added since the study hash was first recorded.
+LATER_KEYS = (("scenario", "disturbance_step", "continuous"),)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +62,7 @@ class ScenarioSpec:
     noise_std: tuple[float, ...] = (0.0,) * 6
     substeps: int = 10
     attitude_bound: float = 1.5
+    disturbance_step: str = "continuous"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +87,17 @@ class TimingSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class ReadingsSpec:
+    """A study's ``[readings]`` (:mod:`jaxquad.study.readings`): run the study again under each of the
+    paper's alternative readings ``names`` (all of them by default), one at a time, on its first
+    ``samples`` samples, when ``enabled``."""
+
+    enabled: bool = False
+    samples: int = 256
+    names: tuple[str, ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
 class Study:
     name: str
     description: str
@@ -94,6 +108,7 @@ class Study:
     uncertain: tuple[tuple[str, Distribution], ...]
     timing: TimingSpec
     paper: dict = dataclasses.field(default_factory=dict, compare=False)
+    readings: ReadingsSpec = dataclasses.field(default_factory=ReadingsSpec, compare=False)
 
     @property
     def controller_names(self) -> tuple[str, ...]:
@@ -114,6 +129,12 @@ class Study:
         d = self.to_json()
         d.pop("paper", None)
         d.pop("description", None)
+        d.pop("readings", None)  # the readings' own runs are separate sweeps
+        # Keys added after run folders began to record this hash count only when set, so that the
+        # folders of studies that do not set them keep their hash (and resume).
+        for table, key, default in LATER_KEYS:
+            if d[table].get(key) == default:
+                del d[table][key]
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
     def with_overrides(

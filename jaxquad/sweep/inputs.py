@@ -71,6 +71,7 @@ def nominal_inputs(study: Study, controller: str, samples: np.ndarray) -> LoopIn
         inertia=f(rows(NOMINAL_INERTIA)),
         attitude_bound=f(np.full(n, sc.attitude_bound)),
         yaw_error_bound=f(np.full(n, DEFAULT_YAW_ERROR_BOUND)),
+        disturbance_held=jnp.full(n, sc.disturbance_step == "held"),
         substeps=sc.substeps,
     )
     one = nominal_controller(study, controller)

@@ -17,10 +17,13 @@ from jaxquad.controllers import make_controller
 from jaxquad.params import InputLimits, make_limits, nominal_params, scale_inertia
 from jaxquad.scenario import paper_scenario
 from jaxquad.simulate import plant, simulate
+from jaxquad.study.errors import OptionError
 from jaxquad.sweep.runtime import precision as precision_of
 from jaxquad.trajectory import Trajectory
 
 _simulate = jax.jit(simulate)
+#: The readings only the MPC family has (PID has previous_input too).
+MPC_READINGS = ("horizon_update", "input_weight", "constraints")
 
 
 def _py(v: Any) -> Any:
@@ -70,15 +73,31 @@ def run_single(
     steps: int = 150,
     limits: str = "paper",
     precision: str = "float64",
+    readings: dict[str, str] | None = None,
+    disturbance_step: str = "continuous",
 ) -> SingleRun:
-    """Simulate one closed loop; the plant's inertias are scaled, the controller's model is nominal."""
+    """Simulate one closed loop; the plant's inertias are scaled, the controller's model is nominal.
+
+    Args:
+        readings: the controller's readings of the paper that differ from the defaults (keyword ->
+            value: ``horizon_update``, ``input_weight``, ``constraints`` for the MPC family,
+            ``previous_input`` for every controller; docs/paper-notes.md).
+        disturbance_step: the plant's reading of the disturbance within a sample.
+
+    Raises:
+        OptionError: a reading the controller does not have.
+    """
+    readings = dict(readings or {})
+    mpc_only = sorted(set(readings) & set(MPC_READINGS))
+    if controller == "pid" and mpc_only:
+        raise OptionError(mpc_only[0], "is a reading of the MPC family (mpc, afmpc, do-afmpc), not of pid")
     dtype = np.float64 if precision == "float64" else np.float32
     with precision_of(precision):
         lim = make_limits(limits, dtype)
-        ctrl = make_controller(controller, limits=lim, dtype=dtype)
+        ctrl = make_controller(controller, limits=lim, dtype=dtype, **readings)
         scen = paper_scenario(scenario, disturbance_amplitude=disturbance, steps=steps, dtype=dtype)
         true = scale_inertia(nominal_params(dtype), inertia_scale)
-        result = _simulate(ctrl, scen, plant(true.inertia, dtype=dtype))
+        result = _simulate(ctrl, scen, plant(true.inertia, disturbance_step=disturbance_step, dtype=dtype))
     metrics = {f.name: _py(getattr(result.metrics, f.name)) for f in dataclasses.fields(result.metrics)}
     metrics["rmse_deg"] = [None if v is None else math.degrees(v) for v in metrics["rmse_rad"]]
     amp = float(np.max(np.asarray(scen.disturbance.amplitude)))
@@ -91,6 +110,7 @@ def run_single(
         "dt": float(scen.dt),
         "limits": limits,
         "precision": precision,
+        "readings": {**readings, "disturbance_step": disturbance_step},
         **metrics,
     }
     title = (
