@@ -19,8 +19,8 @@ def tests(session: nox.Session) -> None:
 def lint(session: nox.Session) -> None:
     """ruff lint and format check, and the import contracts of pyproject.toml (lint-imports)."""
     session.install("ruff>=0.5", "import-linter>=2.1")
-    session.run("ruff", "check", "jaxquad", "tests", "benchmarks", "noxfile.py")
-    session.run("ruff", "format", "--check", "jaxquad", "tests", "benchmarks", "noxfile.py")
+    session.run("ruff", "check", "jaxquad", "tests", "benchmarks", "examples", "noxfile.py")
+    session.run("ruff", "format", "--check", "jaxquad", "tests", "benchmarks", "examples", "noxfile.py")
     # grimp reads the source; it only needs to find the package, not its dependencies.
     session.run("lint-imports", "--no-cache", env={"PYTHONPATH": str(Path(__file__).parent)})
 

@@ -33,7 +33,6 @@ app = typer.Typer(
     add_completion=False,
 )
 
-ControllerName = Enum("ControllerName", {n.replace("-", "_"): n for n in CONTROLLER_NAMES}, type=str)
 ScenarioName = Enum("ScenarioName", {n.replace("-", "_"): n for n in SCENARIOS}, type=str)
 LimitsName = Enum("LimitsName", {n.replace("-", "_"): n for n in LIMITS}, type=str)
 
@@ -122,7 +121,14 @@ def _bad(param: str, message: str) -> typer.BadParameter:
 @app.command()
 def simulate(
     ctx: typer.Context,
-    controller: Annotated[ControllerName, typer.Option(help="Controller under test.")] = "do-afmpc",
+    controller: Annotated[
+        str,
+        typer.Option(
+            help=f"Controller under test: {', '.join(CONTROLLER_NAMES)}, an installed entry point of "
+            "jaxquad.controllers, or your factory as module:function (from the current folder, then "
+            "sys.path; docs/controllers.md)."
+        ),
+    ] = "do-afmpc",
     scenario: Annotated[
         ScenarioName, typer.Option(help="tracking: Section 6.1 references; hover-disturbance: Section 6.2.")
     ] = "tracking",
@@ -222,7 +228,7 @@ def simulate(
     result = _run(
         ctx,
         run_single,
-        controller=ControllerName(controller).value,
+        controller=controller,
         scenario=ScenarioName(scenario).value,
         inertia_scale=inertia_scale,
         disturbance=disturbance,
@@ -514,12 +520,19 @@ def tune(
         typer.Option(help="Risk of the per-sample cost J = sum of squared per-axis RMSE over the batch."),
     ] = Objective.mean,
     controller: Annotated[
-        str | None, typer.Option(help="The study's controller to tune. Default: do-afmpc, else the first.")
+        str | None,
+        typer.Option(
+            help="The study's controller to tune, or a user factory module:function (added to the study; "
+            "docs/controllers.md). Default: do-afmpc, else the first."
+        ),
     ] = None,
     train_samples: Annotated[int, typer.Option(help="Plants in the training batch.")] = 64,
     test_samples: Annotated[int, typer.Option(help="Plants in the held-out batch.")] = 256,
     steps: Annotated[int, typer.Option(help="Optimiser (Adam) steps.")] = 40,
-    learning_rate: Annotated[float, typer.Option(help="Adam step, in log (or atanh) coordinates.")] = 0.05,
+    learning_rate: Annotated[
+        float,
+        typer.Option(help="Adam step, in log (or atanh) coordinates; a user field of mixed sign as it is."),
+    ] = 0.05,
     clip: Annotated[float, typer.Option(help="Global-norm gradient clipping threshold.")] = 1.0,
     gradient_window: Annotated[
         int, typer.Option(help="Truncated backpropagation window, samples (see README, Gradients).")
@@ -528,6 +541,7 @@ def tune(
     test_seed: Annotated[int | None, typer.Option(help="Held-out design seed. Default: seed + 1.")] = None,
     out: Annotated[Path | None, typer.Option(help="Output folder. Default: runs/<study>/tuning.")] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    report: Annotated[bool, typer.Option(help="Write the held-out sweep's report (OUT/heldout/).")] = True,
 ) -> None:
     """Tune controller gains by gradient descent through the closed loop, judged on held-out plants.
 
@@ -567,7 +581,8 @@ def tune(
     change = (after / before - 1) * 100 if before else float("nan")
     typer.echo(f"held-out {objective.value} J: {before:.6g} -> {after:.6g} rad^2 ({change:+.1f}%)")
     typer.echo(f"output: {result.out}")
-    _write_report(ctx, result.out / "heldout", after_sweep=True)
+    if report:
+        _write_report(ctx, result.out / "heldout", after_sweep=True)
 
 
 @app.command("worst-case")
@@ -575,7 +590,11 @@ def worst_case(
     ctx: typer.Context,
     study: Annotated[Path, typer.Argument(help="Study file (TOML): its uncertain parameters are the box.")],
     controller: Annotated[
-        str | None, typer.Option(help="The study's controller. Default: do-afmpc, else the first.")
+        str | None,
+        typer.Option(
+            help="The study's controller, or a user factory module:function (added to the study). "
+            "Default: do-afmpc, else the first."
+        ),
     ] = None,
     samples: Annotated[int | None, typer.Option(help="Monte Carlo samples. Default: the study's.")] = None,
     seed: Annotated[int | None, typer.Option(help="Design seed. Default: the study's.")] = None,

@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import importlib.util
 import os
+import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -65,3 +68,13 @@ def traced():
         yield counts
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
+
+
+def import_file(path: Path):
+    """The module of one Python file (a user's controller or signal), imported under a name of its own
+    (``_test_<stem>``), apart from the module jaxquad imports for a study."""
+    spec = importlib.util.spec_from_file_location(f"_test_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while the file runs
+    spec.loader.exec_module(module)
+    return module

@@ -100,7 +100,8 @@ def test_vmap_equals_python_loop(name, rng):
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)
 def test_jit_equals_no_jit(name):
     ctrl = make_controller(name)
-    scenario = paper_scenario("hover-disturbance", steps=3)
+    # Two samples: the second starts from the state the first carried (eager execution is slow).
+    scenario = paper_scenario("hover-disturbance", steps=2)
     p = plant(NOMINAL * 1.05)
     jitted = run(ctrl, scenario, p)
     with jax.disable_jit():

@@ -37,7 +37,10 @@ def applied(values: dict, controller: str = "d"):
         return base, apply_values(base, values, controller=controller, study=study)
 
 
-@pytest.mark.parametrize("name", list(PLANT_AND_SCENARIO))
+SIGNALS = ("reference_scale", "reference_shift_s", "disturbance_scale", "disturbance_shift_s")
+
+
+@pytest.mark.parametrize("name", [n for n in PLANT_AND_SCENARIO if n not in SIGNALS])
 def test_plant_and_scenario_entries_set_their_leaf_and_nothing_else(name):
     base, new = applied({name: V})
     where = {
@@ -60,6 +63,23 @@ def test_plant_and_scenario_entries_set_their_leaf_and_nothing_else(name):
     np.testing.assert_array_equal(leaf(new), expected)
     changed = [a is not b for a, b in zip(jax.tree.leaves(base), jax.tree.leaves(new), strict=True)]
     assert sum(changed) == 1  # no other leaf touched
+
+
+@pytest.mark.parametrize("name", SIGNALS)
+def test_signal_entries_set_their_leaf_of_a_user_signal_and_nothing_else(name, tmp_path):
+    (tmp_path / "s.csv").write_text("t,roll,pitch,yaw\n-5,0,0,0\n10,0.1,0.2,0.3\n")
+    data = {
+        **STUDY,
+        "scenario": {"reference": {"csv": "s.csv"}, "steps": 10, "disturbance": {"csv": "s.csv"}},
+    }
+    study = parse_study(data, base=tmp_path)
+    with precision("float64"):
+        base = nominal_inputs(study, "d", np.arange(2))
+        new = apply_values(base, {name: V}, controller="d", study=study)
+    which, field = name.split("_", 1)[0], "scale" if name.endswith("scale") else "shift"
+    np.testing.assert_array_equal(np.asarray(getattr(getattr(new.scenario, which), field)), V)
+    changed = [a is not b for a, b in zip(jax.tree.leaves(base), jax.tree.leaves(new), strict=True)]
+    assert sum(changed) == 1
 
 
 def test_pid_options_re_place_the_poles_as_the_factory_does():

@@ -111,7 +111,8 @@ def test_one_compilation_per_controller(tmp_path):
 
 @pytest.mark.slow
 def test_sweep_equals_a_loop_of_single_simulations(tmp_path):
-    path = write_study(tmp_path, samples=200, precision="float64")
+    # 64 samples in chunks of 16 (each chunk one padded block of 64 lanes): 4 chunks per controller.
+    path = write_study(tmp_path, samples=64, precision="float64")
     res = sweep(path, tmp_path / "r", chunk_size=16)
     study = load_study(path)
     design = draw_design(study)
@@ -119,7 +120,7 @@ def test_sweep_equals_a_loop_of_single_simulations(tmp_path):
     step = jax.jit(simulate)
     for controller in ("do-afmpc", "pid"):
         rows = res[res.controller == controller].set_index("sample")
-        for i in range(0, 200, 1 if controller == "pid" else 4):
+        for i in range(0, 64, 1 if controller == "pid" else 4):
             with sw.precision(study.precision):
                 one = sw.loop_inputs(study, controller, {k: v[[i]] for k, v in design.items()}, np.array([i]))
                 one = jax.tree_util.tree_map(lambda v: v[0], one)

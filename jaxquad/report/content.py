@@ -36,6 +36,7 @@ from jaxquad.sweep.storage import (
     file_sha256,
     read_json,
     read_stored_study,
+    study_folder,
 )
 
 #: The metric the distributions, sensitivity and convergence sections are about.
@@ -202,8 +203,9 @@ def check_run_dir(run_dir: Path) -> tuple[dict, pd.DataFrame]:
     return manifest, results
 
 
-def _load_study(run_dir: Path, name: str):
-    """(study text, study or None, paper or None, a note on what could not be read)."""
+def _load_study(run_dir: Path, name: str, folder: Path | None = None):
+    """(study text, study or None, paper or None, a note on what could not be read); ``folder`` is
+    where the study found its files and modules."""
     text = read_stored_study(run_dir)
     if text.startswith("# study given as a Python object"):  # storage.study_bytes
         return text, None, None, "the study was given as a Python object; study.toml holds its validated form"
@@ -213,7 +215,7 @@ def _load_study(run_dir: Path, name: str):
         return text, None, None, f"study.toml is not valid TOML ({e})"
     paper_raw = data.pop("paper", {})
     try:
-        study = parse_study(data, name=name)
+        study = parse_study(data, name=name, base=folder)
     except StudyError as e:
         return text, None, None, f"study.toml no longer validates ({e})"
     try:
@@ -808,7 +810,9 @@ def _computed_on(manifest: dict) -> str:
 def collect(run_dir: Path) -> Report:
     run_dir = Path(run_dir)
     manifest, results = check_run_dir(run_dir)
-    text, study, paper, load_note = _load_study(run_dir, manifest.get("study_name", run_dir.name))
+    text, study, paper, load_note = _load_study(
+        run_dir, manifest.get("study_name", run_dir.name), study_folder(manifest)
+    )
     res = claims_mod.with_derived(results)
     settings = manifest.get("settings", {})
     controllers = [c for c in settings.get("controllers", []) if c in set(res["controller"])] or list(

@@ -16,6 +16,9 @@ overflows for some plants, while the windowed one stays informative.
 
 Parameters stay valid by construction: positive ones (Q and W diagonals, sigma, PID gains) are
 optimised as logarithms, the observer pole Lambda as ``atanh(lambda)`` so that ``|lambda| < 1``.
+A user controller's tunable parameters are its pytree's float fields (all but ``dt`` by default),
+optimised as logarithms when every entry is positive at the start, else as they are; the tuned
+values go to the tuned table's ``leaves``.
 Optimiser: optax Adam on those coordinates, after clipping the gradient to a global norm (``clip``,
 default 1): a second guard, bounding the step whatever the gradient's size. Non-finite gradients
 skip the step (``optax.apply_if_finite``) and are counted. Every step's objective, gradient norm
@@ -46,15 +49,18 @@ import optax
 import pandas as pd
 
 from jaxquad._pytree import replace
+from jaxquad.controllers.user import UserController, float_leaves, with_leaves
 from jaxquad.dynamics import AXES
 from jaxquad.objective import OBJECTIVES, cost, risk, tracking_cost
 from jaxquad.report import figures
 from jaxquad.simulate import simulate
+from jaxquad.study.controllers import build_controller, named_controller
 from jaxquad.study.design import draw_design
 from jaxquad.study.errors import OptionError, StudyError, integer, options, positive
 from jaxquad.study.parameters import family
-from jaxquad.study.parse import load_study, read_study_text, study_from_text
-from jaxquad.study.spec import MAX_SEED, Study
+from jaxquad.study.parse import load_study, read_study_text, study_folder, study_from_text
+from jaxquad.study.spec import MAX_SEED, ControllerSpec, Study
+from jaxquad.study.user import entry_points
 from jaxquad.sweep.engine import run_sweep
 from jaxquad.sweep.inputs import loop_inputs
 from jaxquad.sweep.progress import ProgressBar
@@ -82,6 +88,7 @@ class TuneSpec:
 
     study: Study
     study_text: str
+    root: Path | None
     controller: str
     tuned_name: str
     params: tuple[str, ...]
@@ -99,7 +106,11 @@ class TuneSpec:
 
     @property
     def transforms(self) -> dict[str, str]:
-        return {p: TUNABLE[family(self.study.controller(self.controller).type)][p] for p in self.params}
+        spec = self.study.controller(self.controller)
+        if spec.user:
+            leaves = user_leaves(self.study, self.controller)
+            return {p: "log" if np.all(leaves[p] > 0) else "identity" for p in self.params}
+        return {p: TUNABLE[family(spec.type)][p] for p in self.params}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,11 +131,41 @@ class TuneResult:
 
 
 def _forward(kind: str, value):
-    return jnp.log(value) if kind == "log" else jnp.arctanh(value)
+    return {"log": jnp.log, "atanh": jnp.arctanh, "identity": jnp.asarray}[kind](value)
 
 
 def _inverse(kind: str, theta):
-    return jnp.exp(theta) if kind == "log" else jnp.tanh(theta)
+    return {"log": jnp.exp, "atanh": jnp.tanh, "identity": jnp.asarray}[kind](theta)
+
+
+def user_leaves(study: Study, controller: str) -> dict[str, np.ndarray]:
+    """A user controller's float fields as the study builds it (float64), but its ``dt``."""
+    with jax.enable_x64(True):
+        ctrl = build_controller(study.controller(controller), dtype=np.float64, dt=study.scenario.dt)
+    return {k: np.asarray(v) for k, v in float_leaves(ctrl).items() if k != "dt"}
+
+
+def _leaf(ctrl, name: str):
+    return float_leaves(ctrl)[name] if isinstance(ctrl, UserController) else getattr(ctrl, name)
+
+
+def _with(ctrl, values: dict):
+    return with_leaves(ctrl, **values) if isinstance(ctrl, UserController) else replace(ctrl, **values)
+
+
+def add_named_controller(study: Study, controller: str | None) -> tuple[Study, ControllerSpec | None]:
+    """The study with the user controller a command names (``module:function`` or an installed
+    entry point, :func:`jaxquad.study.controllers.named_controller`) added, and its spec; the study
+    as it is when ``controller`` is None or one of its own."""
+    if controller is None or controller in study.controller_names:
+        return study, None
+    if ":" not in controller and controller not in entry_points():
+        return study, None  # pick_controller names the study's controllers
+    with options():
+        spec = named_controller("controller", controller, Path.cwd())
+    if spec.name in study.controller_names:
+        raise OptionError("controller", f"the study already has a controller named {spec.name!r}")
+    return dataclasses.replace(study, controllers=(*study.controllers, spec)), spec
 
 
 def pick_controller(study: Study, controller: str | None) -> str:
@@ -139,9 +180,13 @@ def pick_controller(study: Study, controller: str | None) -> str:
 
 
 def _check_params(study: Study, controller: str, params) -> tuple[str, ...]:
-    fam = family(study.controller(controller).type)
-    allowed = TUNABLE[fam]
-    params = tuple(params) if params else DEFAULT_PARAMS[fam]
+    if study.controller(controller).user:
+        allowed = tuple(user_leaves(study, controller))
+        default = allowed
+    else:
+        fam = family(study.controller(controller).type)
+        allowed, default = tuple(TUNABLE[fam]), DEFAULT_PARAMS[fam]
+    params = tuple(params) if params else default
     for p in params:
         if p not in allowed:
             raise StudyError(
@@ -156,14 +201,19 @@ def _check_params(study: Study, controller: str, params) -> tuple[str, ...]:
     return params
 
 
-def tuned_study_text(text: str, name: str, fragment: str) -> str:
+def tuned_study_text(text: str, name: str, fragment: str, root: Path | None = None) -> str:
     """The study file ``text`` renamed ``name`` (its top-level ``name`` key replaced, or added) with
-    the tuned controller's table ``fragment`` appended: a study of its own, with its own run folder."""
+    the tuned controller's table ``fragment`` appended: a study of its own, with its own run folder.
+    ``root``: the folder the study found its files and modules in, which the new file (elsewhere)
+    names as its ``root``."""
     head, rest = re.match(r"(?s)(.*?)(^\s*\[.*|\Z)", text, re.M).groups()
-    line = f"name = {json.dumps(name)}"
-    head, count = re.subn(r"(?m)^\s*name\s*=.*$", line, head, count=1)
-    if not count:
-        head = f"{line}\n{head}"
+    for key, value in (("name", name), ("root", None if root is None else str(root))):
+        if value is None:
+            continue
+        line = f"{key} = {json.dumps(value)}"
+        head, count = re.subn(rf"(?m)^\s*{key}\s*=.*$", line, head, count=1)
+        if not count:
+            head = f"{line}\n{head}"
     return f"{head}{rest}\n# Added by `jaxquad tune` ({time.strftime('%Y-%m-%d')}).\n{fragment}"
 
 
@@ -194,10 +244,24 @@ def run_tune(
             before anything is written.
     """
     text = read_study_text(study)
-    parsed = study_from_text(text, name=Path(study).stem)
+    base = Path(study).resolve().parent
+    parsed = study_from_text(text, name=Path(study).stem, base=base)
+    parsed, added = add_named_controller(parsed, controller)
+    if added is not None:  # the tuned study compares it too: its table joins the study's text
+        note = f"# Added by `jaxquad tune`: {controller}, the controller it was asked to tune."
+        text = f"{text.rstrip()}\n\n{note}\n{user_table(added, added.name)}"
+        parsed, controller = study_from_text(text, name=Path(study).stem, base=base), added.name
+    # Only a study with files of its own needs its folder named in the tuned study (written elsewhere).
+    own_files = (
+        any(c.user for c in parsed.controllers)
+        or parsed.scenario.reference_signal
+        or parsed.scenario.disturbance_signal
+    )
+    root = study_folder(tomllib.loads(text), base) if own_files else None
     asked = TuneSpec(
         study=parsed,
         study_text=text,
+        root=root,
         controller=controller,
         tuned_name="",
         params=params,
@@ -265,8 +329,8 @@ def loss_function(spec: TuneSpec):
     def loss(theta, inputs):
         n = inputs.plant.inertia.shape[0]
         values = {p: _inverse(transforms[p], theta[p]) for p in spec.params}
-        ctrl = replace(
-            inputs.controller, **{p: jnp.broadcast_to(v, (n, *jnp.shape(v))) for p, v in values.items()}
+        ctrl = _with(
+            inputs.controller, {p: jnp.broadcast_to(v, (n, *jnp.shape(v))) for p, v in values.items()}
         )
         run = functools.partial(simulate, gradient_window=spec.gradient_window)
         metrics = jax.vmap(run)(ctrl, inputs.scenario, inputs.plant).metrics
@@ -284,7 +348,7 @@ def _training_batch(spec: TuneSpec):
 def _descend(spec: TuneSpec, inputs) -> tuple[pd.DataFrame, dict, dict, float]:
     """Adam from the study's values; returns (curve, start, tuned values, best training objective)."""
     transforms = spec.transforms
-    start = {p: np.asarray(getattr(inputs.controller, p))[0] for p in spec.params}  # sample 0's: the study's
+    start = {p: np.asarray(_leaf(inputs.controller, p))[0] for p in spec.params}  # sample 0's: the study's
     for p, v in start.items():
         if transforms[p] == "log" and np.any(v <= 0):
             raise OptionError(
@@ -332,7 +396,7 @@ def _tune(spec: TuneSpec) -> TuneResult:
     out.mkdir(parents=True, exist_ok=True)
     fragment = _controller_table(spec.study, spec.controller, spec.tuned_name, tuned)
     write_atomic(out / "tuned.toml", fragment.encode())
-    tuned_text = tuned_study_text(spec.study_text, f"{spec.study.name}-tuned", fragment)
+    tuned_text = tuned_study_text(spec.study_text, f"{spec.study.name}-tuned", fragment, spec.root)
     tomllib.loads(tuned_text)  # the file written must read back
     tuned_study = out / "tuned-study.toml"
     write_atomic(tuned_study, tuned_text.encode())
@@ -406,11 +470,30 @@ def heldout_objective(results: pd.DataFrame, controller: str, objective: str) ->
         return float(risk(cost(jnp.asarray(rmse), jnp.asarray(g["diverged"].to_numpy(bool))), objective))
 
 
+def user_table(spec, name: str, leaves: dict | None = None) -> str:
+    """The study table of a user controller ``spec`` named ``name``, with ``leaves`` set."""
+    lines = [f'[controllers."{name}"]', f"type = {_toml_value(spec.type)}"]
+    if spec.type == "python":
+        lines.append(f"factory = {_toml_value(spec.factory)}")
+        opts = ", ".join(f"{k} = {_toml_value(v)}" for k, v in spec.options)
+        lines.append(f"options = {{ {opts} }}" if opts else "options = {}")
+    else:
+        lines += [f"{k} = {_toml_value(v)}" for k, v in spec.options]
+    if leaves:
+        lines.append(f'[controllers."{name}".leaves]')
+        lines += [f"{k} = {_toml_value(v)}" for k, v in sorted(leaves.items())]
+    return "\n".join(lines) + "\n"
+
+
 def _toml_value(v) -> str:
     if isinstance(v, str):
         return json.dumps(v)
     if isinstance(v, bool):
         return "true" if v else "false"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, np.ndarray) and v.ndim == 0:
+        return _toml_value(v.item())
     if isinstance(v, list | tuple | np.ndarray):
         return "[" + ", ".join(_toml_value(x) for x in np.asarray(v).tolist()) + "]"
     return repr(float(v)) if isinstance(v, float | np.floating) else str(v)
@@ -418,6 +501,8 @@ def _toml_value(v) -> str:
 
 def _controller_table(study: Study, controller: str, name: str, tuned: dict) -> str:
     spec = study.controller(controller)
+    if spec.user:
+        return user_table(spec, name, {**spec.leaves_dict, **{p: np.asarray(v) for p, v in tuned.items()}})
     options = {**spec.option_dict, **{p: np.atleast_1d(v) for p, v in tuned.items()}}
     if "sigma_deg" in tuned:
         options["sigma_deg"] = float(np.asarray(tuned["sigma_deg"]).ravel()[0])

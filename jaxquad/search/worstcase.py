@@ -36,7 +36,7 @@ import optax
 import pandas as pd
 
 from jaxquad.objective import DIVERGED_COST, tracking_cost
-from jaxquad.search.tune import pick_controller
+from jaxquad.search.tune import add_named_controller, pick_controller
 from jaxquad.simulate import simulate
 from jaxquad.study.design import draw_design
 from jaxquad.study.errors import OptionError, StudyError, integer, options, positive
@@ -121,6 +121,8 @@ def run_worst_case(
     """
     if not isinstance(study, Study):
         study = load_study(Path(study))
+    study, added = add_named_controller(study, controller)
+    controller = added.name if added is not None else controller
     study = study.with_overrides(samples=samples, seed=seed)
     asked = SearchSpec(
         study=study,

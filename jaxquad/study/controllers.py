@@ -11,15 +11,20 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxquad._pytree import replace
 from jaxquad.controllers import CONTROLLER_NAMES, make_controller
 from jaxquad.controllers.base import PREVIOUS_INPUTS
 from jaxquad.controllers.mpc import CONSTRAINTS, HORIZON_UPDATES, INPUT_WEIGHTS
-from jaxquad.study.errors import StudyError, boolean, choice, integer, number, vector
-from jaxquad.study.parameters import CONTROLLER_OPTIONS, Bounds, family
+from jaxquad.controllers.user import check_controller, float_leaves, wrap
+from jaxquad.params import default_dtype, make_limits
+from jaxquad.study.errors import StudyError, boolean, choice, integer, number, table, text, vector
+from jaxquad.study.parameters import CONTROLLER_OPTIONS, Bounds, family, user_field
 from jaxquad.study.spec import ControllerSpec
+from jaxquad.study.user import entry_points, resolve
 
 #: Horizons, iteration counts: a static size, so bounded to what compiles in reasonable time.
 MAX_STATIC = 1000
@@ -92,13 +97,17 @@ def parse_option(key: str, option: Option, v: Any):
     return value
 
 
-def build_controller(spec: ControllerSpec, *, dtype=None, limits=None, dt: float = 0.2):
+def build_controller(spec: ControllerSpec, *, dtype=None, limits=None, dt: float = 0.2, check: bool = True):
     """The controller of ``spec`` with its fixed options (unbatched); sampled options are applied to
-    a batch of it by the parameter registry (:func:`jaxquad.study.parameters.apply_values`).
+    a batch of it by the parameter registry (:func:`jaxquad.study.parameters.apply_values`). A user
+    controller is checked (:func:`jaxquad.controllers.user.check_controller`) unless ``check`` is
+    False (a validated study's, built again for each chunk).
 
     Raises:
         ValueError: the controller's own checks failed (e.g. ``np_min > np_max``).
     """
+    if spec.user:
+        return build_user_controller(spec, dtype=dtype, limits=limits, dt=dt, check=check)
     opts = spec.option_dict
     after = {k: opts.pop(k) for k in _AFTER_BUILD if k in opts}
     if limits is not None:
@@ -112,14 +121,140 @@ def build_controller(spec: ControllerSpec, *, dtype=None, limits=None, dt: float
     return ctrl
 
 
-def parse_controller(name: str, t: dict) -> ControllerSpec:
-    """Validate ``[controllers.NAME]``; the controller's own checks run on its nominal build."""
+#: Keywords every user factory receives from jaxquad (the study's own options come on top).
+USER_KEYWORDS = ("dt", "dtype", "limits")
+
+
+def build_user_controller(
+    spec: ControllerSpec, *, dtype=None, limits=None, dt: float = 0.2, check: bool = True
+):
+    """A user controller: ``factory(dt=, dtype=, limits=, **options)`` imported from where the study
+    found it, its ``leaves`` set, wrapped so that the loop saturates its input
+    (:class:`jaxquad.controllers.user.UserController`). ValueError saying what failed."""
+    dtype = dtype or default_dtype()
+    found = resolve(spec.factory, path=spec.path)
+    if spec.sha256 and found.sha256 != spec.sha256:
+        raise ValueError(f"{spec.factory}: its source file changed since the study was validated")
+    kwargs = {
+        "dt": dt,
+        "dtype": dtype,
+        "limits": limits if limits is not None else make_limits("paper", dtype),
+    }
+    try:
+        ctrl = found.obj(**kwargs, **spec.option_dict)
+    except Exception as e:  # noqa: BLE001 - the factory's own error, shown as it is
+        raise ValueError(f"the factory {spec.factory} failed: {type(e).__name__}: {e}") from None
+    if check:
+        check_controller(ctrl, dtype)
+    if spec.leaves:
+        fields = float_leaves(ctrl)
+        unknown = [k for k, _ in spec.leaves if k not in fields]
+        if unknown:
+            raise ValueError(
+                f"leaves: no float field {', '.join(unknown)}; the controller has "
+                f"{', '.join(fields) or 'none'}"
+            )
+        ctrl = replace(
+            ctrl, **{k: jnp.asarray(v, fields[k].dtype).reshape(fields[k].shape) for k, v in spec.leaves}
+        )
+        if check:
+            check_controller(ctrl, dtype)
+    return wrap(ctrl)
+
+
+def _frozen(v):
+    """A TOML value with its arrays as tuples, as a study's own options hold them."""
+    if isinstance(v, list):
+        return tuple(_frozen(x) for x in v)
+    if isinstance(v, dict):
+        return {k: _frozen(x) for k, x in v.items()}
+    return v
+
+
+def _parse_user(
+    name: str, t: dict, ctype: str, base, key: str | None = None, dt: float = 0.2
+) -> ControllerSpec:
+    """``[controllers.NAME]`` of ``type = "python"`` (``factory``, ``options``) or of an installed
+    entry point (its options as keys), checked by building it (:func:`check_controller`); errors
+    name ``key`` (default the table's)."""
+    table_key = f"controllers.{name}"
+    key = key or table_key
+    if ctype == "python":
+        allowed = ("type", "factory", "options", "leaves")
+        for k in t:
+            if k not in allowed:
+                raise StudyError(
+                    f"{key}.{k}",
+                    f"unknown key; allowed: {', '.join(allowed)} (the factory's keywords go in options)",
+                )
+        if "factory" not in t:
+            raise StudyError(f"{key}.factory", "missing; 'module:function', e.g. 'my_controller:make'")
+        factory = text(f"{key}.factory", t["factory"])
+        opts = table(f"{key}.options", t.get("options", {}))
+    else:
+        factory = entry_points()[ctype]
+        opts = {k: v for k, v in t.items() if k not in ("type", "leaves")}
+    clash = [k for k in opts if k in USER_KEYWORDS]
+    if clash:
+        raise StudyError(
+            f"{key}.options.{clash[0]}" if ctype == "python" else f"{key}.{clash[0]}",
+            f"is given by jaxquad ({', '.join(USER_KEYWORDS)}: the scenario's dt and limits, the study's "
+            "precision)",
+        )
+    leaves = table(f"{key}.leaves", t.get("leaves", {}))
+    try:
+        found = resolve(factory, base)
+    except ValueError as e:
+        where = key if key != table_key else f"{key}.factory" if ctype == "python" else f"{key}.type"
+        raise StudyError(where, str(e)) from None
+    spec = ControllerSpec(
+        name=name,
+        type=ctype,
+        options=tuple(sorted((k, _frozen(v)) for k, v in opts.items())),
+        factory=factory,
+        path=found.path,
+        sha256=found.sha256,
+        leaves=tuple(sorted((k, _frozen(v)) for k, v in leaves.items())),
+    )
+    for dtype in (np.float32, np.float64):  # both precisions trace: a study may run either
+        try:
+            with jax.enable_x64(dtype == np.float64):
+                build_controller(spec, dtype=dtype, dt=dt)
+        except ValueError as e:
+            raise StudyError(key, str(e)) from None
+    return spec
+
+
+def controller_types() -> tuple[str, ...]:
+    """What a controller's ``type`` may be: a built-in, ``python``, or an installed entry point."""
+    return (*CONTROLLER_NAMES, "python", *sorted(set(entry_points()) - set(CONTROLLER_NAMES)))
+
+
+def named_controller(key: str, given: str, base=None) -> ControllerSpec:
+    """The user controller a command names (``module:function``, found in ``base``, the current
+    folder, then ``sys.path``; or an installed entry point), with its factory's defaults, named after
+    its module (or entry). StudyError naming ``key`` if it is neither or fails its checks."""
+    if given in entry_points() and given not in CONTROLLER_NAMES:
+        return _parse_user(given, {"type": given}, given, base, key=key)
+    if ":" not in given:
+        named = [t for t in controller_types() if t != "python"]
+        raise StudyError(key, f"must be one of {', '.join(named)} or 'module:function'; got {given!r}")
+    name = given.split(":", 1)[0].rsplit(".", 1)[-1]
+    return _parse_user(name, {"type": "python", "factory": given}, "python", base, key=key)
+
+
+def parse_controller(name: str, t: dict, base=None, dt: float = 0.2) -> ControllerSpec:
+    """Validate ``[controllers.NAME]``; the controller's own checks run on its nominal build (a user
+    controller's module is looked for in ``base``, the study file's folder, first)."""
     key = f"controllers.{name}"
+    types = controller_types()
     if "type" not in t:
-        raise StudyError(f"{key}.type", f"missing; must be one of {', '.join(CONTROLLER_NAMES)}")
+        raise StudyError(f"{key}.type", f"missing; must be one of {', '.join(types)}")
     ctype = t["type"]
+    if ctype not in types:
+        raise StudyError(f"{key}.type", f"must be one of {', '.join(types)}; got {ctype!r}")
     if ctype not in CONTROLLER_NAMES:
-        raise StudyError(f"{key}.type", f"must be one of {', '.join(CONTROLLER_NAMES)}; got {ctype!r}")
+        return _parse_user(name, t, ctype, base, dt=dt)
     allowed = OPTIONS[ctype]
     options = {}
     for k, v in t.items():
@@ -152,7 +287,20 @@ def parse_controller(name: str, t: dict) -> ControllerSpec:
 
 
 def check_sampled_option(key: str, spec: ControllerSpec, option: str) -> None:
-    """A sampled option that its controller's fixed options would override is refused."""
+    """A sampled option that its controller's fixed options would override is refused; a user
+    controller's must be one of its float fields (or ``FIELD_scale``)."""
+    if spec.user:
+        with jax.enable_x64(True):
+            leaves = float_leaves(build_controller(spec, dtype=np.float64))
+        leaves.pop("dt", None)  # the scenario's sample time, not a parameter of the controller
+        field, _ = user_field(option, leaves)
+        if field not in leaves:
+            raise StudyError(
+                key,
+                f"controllers.{spec.name} has no float field {field!r}; it may sample "
+                f"{', '.join(f'{f}, {f}_scale' for f in leaves) or 'none'}",
+            )
+        return
     entry = CONTROLLER_OPTIONS[family(spec.type)][option]
     clash = [k for k in entry.conflicts if k in spec.option_dict]
     if clash:

@@ -37,6 +37,7 @@ import numpy as np
 from jaxquad._pytree import pytree_dataclass, replace
 from jaxquad.controllers import MPC, PID
 from jaxquad.controllers.pid import DEFAULT_WN, DEFAULT_ZETA, pole_placement
+from jaxquad.controllers.user import float_leaves, with_leaves
 from jaxquad.dynamics import AXES
 from jaxquad.params import NOMINAL_INERTIA
 from jaxquad.scenario import Scenario
@@ -180,6 +181,19 @@ def _state(
     )
 
 
+def _signal(
+    which: str, field: str, name: str, unit: str, doc: str, bounds: Bounds, nominal: float
+) -> Parameter:
+    """A leaf of a user signal (:mod:`jaxquad.signals`), one value per sample."""
+
+    def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
+        sig = getattr(inputs.scenario, which)
+        leaf = jnp.asarray(values, getattr(sig, field).dtype).reshape(getattr(sig, field).shape)
+        return replace(inputs, scenario=replace(inputs.scenario, **{which: replace(sig, **{field: leaf})}))
+
+    return Parameter(name, "scenario", unit, doc, bounds, apply, _constant(nominal))
+
+
 _ANY = Bounds()
 _NON_NEGATIVE = Bounds(low=0.0)
 _POSITIVE = Bounds(low=0.0, strict_low=True)
@@ -223,6 +237,10 @@ PLANT_AND_SCENARIO: dict[str, Parameter] = {
             _NON_NEGATIVE,
             False,
         ),
+        _signal("reference", "scale", "reference_scale", "", "factor on a user reference", _ANY, 1.0),
+        _signal("reference", "shift", "reference_shift_s", "s", "delay of a user reference", _ANY, 0.0),
+        _signal("disturbance", "scale", "disturbance_scale", "", "factor on a user disturbance", _ANY, 1.0),
+        _signal("disturbance", "shift", "disturbance_shift_s", "s", "delay of a user disturbance", _ANY, 0.0),
     )
 }
 
@@ -396,9 +414,49 @@ CONTROLLER_OPTIONS: dict[str, dict[str, Parameter]] = {
 }
 
 
+# A user controller's options are its pytree's floating-point fields (jaxquad.controllers.user).
+
+
+def user_field(name: str, leaves) -> tuple[str, bool]:
+    """(field, scaled) of a user controller's option ``name`` given its float ``leaves``: a field of
+    that name, else ``FIELD_scale``, a factor on the field."""
+    if name in leaves or not name.endswith("_scale"):
+        return name, False
+    return name[: -len("_scale")], True
+
+
+def user_option(name: str) -> Parameter:
+    """The entry of a user controller's option ``name``: one of its float fields (every element set
+    to the value) or ``FIELD_scale`` (a factor on the field)."""
+
+    def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
+        leaves = float_leaves(inputs.controller)
+        field, scaled = user_field(name, leaves)
+        leaf = leaves[field]
+        v = jnp.asarray(values, leaf.dtype).reshape((-1,) + (1,) * (leaf.ndim - 1))
+        new = leaf * v if scaled else jnp.broadcast_to(v, leaf.shape)
+        return replace(inputs, controller=with_leaves(inputs.controller, **{field: new}))
+
+    def nominal(scenario, spec, controller) -> float | None:
+        if controller is None:
+            return 1.0 if name.endswith("_scale") else None
+        leaves = float_leaves(controller)
+        field, scaled = user_field(name, leaves)
+        if scaled:
+            return 1.0
+        v = np.unique(np.asarray(leaves[field], float))
+        return float(v[0]) if v.size == 1 else None
+
+    return _option(
+        name, "", "a user controller's field, or a factor on it (FIELD_scale)", _ANY, apply, nominal
+    )
+
+
 def family(controller_type: str) -> str:
-    """The option family of a registered controller type."""
-    return "pid" if controller_type == "pid" else "mpc"
+    """The option family of a controller type: ``pid``, ``mpc`` (the MPC family), else ``user``."""
+    if controller_type == "pid":
+        return "pid"
+    return "mpc" if controller_type in ("mpc", "afmpc", "do-afmpc") else "user"
 
 
 def link_model(inputs: LoopInputs, nominal_inertia) -> LoopInputs:
@@ -428,6 +486,8 @@ def lookup(key: str, name: str, controllers: dict[str, ControllerSpec]) -> Param
             raise StudyError(
                 key, f"no controller named {cname!r}; the study has {', '.join(controllers) or 'none'}"
             )
+        if controllers[cname].user:
+            return user_option(option)
         options = CONTROLLER_OPTIONS[family(controllers[cname].type)]
         if option not in options:
             raise StudyError(

@@ -32,6 +32,7 @@ from jaxquad.study.nominal import nominal_value
 from jaxquad.study.paper import parse_paper
 from jaxquad.study.parameters import Parameter, lookup
 from jaxquad.study.readings import parse_readings
+from jaxquad.study.signals import check_signals, parse_signal
 from jaxquad.study.spec import (
     DISTRIBUTIONS,
     MAX_SAMPLES,
@@ -65,7 +66,7 @@ def _parse_sampler(t: dict) -> SamplerSpec:
     )
 
 
-def _parse_scenario(t: dict) -> ScenarioSpec:
+def _parse_scenario(t: dict, base: Path | None = None) -> ScenarioSpec:
     allowed = (
         "reference",
         "steps",
@@ -80,8 +81,25 @@ def _parse_scenario(t: dict) -> ScenarioSpec:
     )
     check_keys("scenario", t, allowed)
     d = ScenarioSpec()
+    reference, reference_signal = t.get("reference", d.reference), None
+    if isinstance(reference, dict):  # a user reference: a CSV file or a function of time
+        reference_signal = parse_signal("scenario.reference", reference, base, "rad")
+        reference = "user"
+    else:
+        reference = choice("scenario.reference", reference, REFERENCES)
     dist = table("scenario.disturbance", t.get("disturbance", {}))
-    check_keys("scenario.disturbance", dist, ("amplitude", "frequency_hz", "phase"))
+    disturbance_signal = None
+    if "csv" in dist or "function" in dist:
+        sine = [k for k in ("amplitude", "frequency_hz", "phase") if k in dist]
+        if sine:
+            raise StudyError(
+                f"scenario.disturbance.{sine[0]}",
+                "belongs to the built-in sine disturbance; a csv or function disturbance is scaled by "
+                "[uncertain.disturbance_scale]",
+            )
+        disturbance_signal = parse_signal("scenario.disturbance", dist, base, "N m")
+        dist = {"amplitude": 0.0}
+    check_keys("scenario.disturbance", dist, ("amplitude", "frequency_hz", "phase", "csv", "function"))
     freq = number("scenario.disturbance.frequency_hz", dist.get("frequency_hz", d.disturbance_frequency_hz))
     if freq < 0:
         raise StudyError("scenario.disturbance.frequency_hz", f"must be >= 0, got {freq}")
@@ -95,7 +113,7 @@ def _parse_scenario(t: dict) -> ScenarioSpec:
     if any(v < 0 for v in noise):
         raise StudyError("scenario.noise_std", f"must be >= 0, got {list(noise)}")
     return ScenarioSpec(
-        reference=choice("scenario.reference", t.get("reference", d.reference), REFERENCES),
+        reference=reference,
         steps=integer("scenario.steps", t.get("steps", d.steps), 1, 100_000),
         dt=dt,
         limits=choice("scenario.limits", t.get("limits", d.limits), LIMITS),
@@ -111,6 +129,8 @@ def _parse_scenario(t: dict) -> ScenarioSpec:
         disturbance_step=choice(
             "scenario.disturbance_step", t.get("disturbance_step", d.disturbance_step), DISTURBANCE_STEPS
         ),
+        reference_signal=reference_signal,
+        disturbance_signal=disturbance_signal,
     )
 
 
@@ -206,8 +226,21 @@ def _parse_uncertain(t: dict, scenario: ScenarioSpec, controllers: dict[str, Con
     return tuple(sorted(uncertain))
 
 
-def parse_study(data: dict, *, name: str = "study") -> Study:
-    """Validate a study given as a parsed TOML table."""
+def study_folder(data: dict, base: Path | None) -> Path | None:
+    """The folder a study's relative file names and modules are found in: its ``root`` key (relative
+    to the study file's folder ``base``), else ``base``."""
+    if "root" not in data:
+        return base
+    root = Path(text("root", data["root"]))
+    root = root if root.is_absolute() or base is None else base / root
+    if not root.is_dir():
+        raise StudyError("root", f"{str(root)!r} is not a folder")
+    return root.resolve()
+
+
+def parse_study(data: dict, *, name: str = "study", base: Path | None = None) -> Study:
+    """Validate a study given as a parsed TOML table; ``base`` is the study file's folder (where its
+    CSV files and Python modules are looked for first; None: the current folder)."""
     top = (
         "name",
         "description",
@@ -219,13 +252,16 @@ def parse_study(data: dict, *, name: str = "study") -> Study:
         "timing",
         "paper",
         "readings",
+        "root",
     )
     check_keys("", data, top)
+    given = Path(base) if base is not None else None
+    base = study_folder(data, given)
     sname = check_name("name", data.get("name", name))
     desc = text("description", data.get("description", ""), empty=True)
     precision = choice("precision", data.get("precision", "float32"), PRECISIONS)
     sampler = _parse_sampler(table("sampler", data.get("sampler", {})))
-    scenario = _parse_scenario(table("scenario", data.get("scenario", {})))
+    scenario = _parse_scenario(table("scenario", data.get("scenario", {})), base)
     ctrl_table = table("controllers", data.get("controllers", {}))
     if not ctrl_table:
         raise StudyError(
@@ -235,8 +271,9 @@ def parse_study(data: dict, *, name: str = "study") -> Study:
     for cname, t in ctrl_table.items():
         if any(c in cname for c in "./\\ "):
             raise StudyError(f"controllers.{cname}", "a controller name cannot contain '.', '/' or spaces")
-        controllers[cname] = parse_controller(cname, table(f"controllers.{cname}", t))
+        controllers[cname] = parse_controller(cname, table(f"controllers.{cname}", t), base, scenario.dt)
     uncertain = _parse_uncertain(table("uncertain", data.get("uncertain", {})), scenario, controllers)
+    check_signals(scenario, dict(uncertain))
     check_saltelli(sampler, uncertain)
     timing_t = table("timing", data.get("timing", {}))
     check_keys("timing", timing_t, ("enabled", "repeats"))
@@ -258,6 +295,7 @@ def parse_study(data: dict, *, name: str = "study") -> Study:
         timing=timing,
         paper=paper,
         readings=readings,
+        folder=str(given) if given is not None else "",
     )
 
 
@@ -286,16 +324,18 @@ def read_study_text(path: str | Path, key: str = "study") -> str:
         ) from None
 
 
-def study_from_text(source: str, *, name: str, key: str = "study") -> Study:
-    """Parse and validate a study file's text; ``name`` is the default study name (the file stem).
-    Invalid TOML is an OptionError naming ``key``; an invalid study, a StudyError naming its key."""
+def study_from_text(source: str, *, name: str, key: str = "study", base: Path | None = None) -> Study:
+    """Parse and validate a study file's text; ``name`` is the default study name (the file stem),
+    ``base`` its folder. Invalid TOML is an OptionError naming ``key``; an invalid study, a
+    StudyError naming its key."""
     try:
         data = tomllib.loads(source)
     except tomllib.TOMLDecodeError as e:
         raise OptionError(key, f"not valid TOML: {e}") from None
-    return parse_study(data, name=name)
+    return parse_study(data, name=name, base=base)
 
 
 def load_study(path: str | Path, key: str = "study") -> Study:
     """Read and validate a study file; raises :class:`StudyError` naming the key at fault."""
-    return study_from_text(read_study_text(path, key), name=Path(path).stem, key=key)
+    path = Path(path)
+    return study_from_text(read_study_text(path, key), name=path.stem, key=key, base=path.resolve().parent)

@@ -33,10 +33,6 @@ class Reading:
     changes: Callable[[ControllerSpec, Study], bool]
 
 
-def _mpc(spec: ControllerSpec, study: Study) -> bool:
-    return spec.type != "pid"
-
-
 def _adaptive(spec: ControllerSpec, study: Study) -> bool:
     return spec.type in ("afmpc", "do-afmpc") and spec.option_dict.get("adaptive", True)
 
@@ -46,11 +42,16 @@ def _observer(spec: ControllerSpec, study: Study) -> bool:
 
 
 def _any(spec: ControllerSpec, study: Study) -> bool:
-    return True
+    return not spec.user  # a user controller's options are its factory's own
 
 
 def _disturbed(spec: ControllerSpec, study: Study) -> bool:
-    return study.scenario.disturbance_amplitude != 0 or "disturbance_amplitude" in study.uncertain_dict
+    sc = study.scenario
+    return (
+        sc.disturbance_amplitude != 0
+        or "disturbance_amplitude" in study.uncertain_dict
+        or bool(sc.disturbance_signal)
+    )
 
 
 def _paper_limits(spec: ControllerSpec, study: Study) -> bool:

@@ -17,14 +17,20 @@ from jaxquad.study.errors import StudyError, integer, options
 PRECISIONS = ("float32", "float64")
 SAMPLERS = ("random", "sobol", "lhs", "saltelli")
 DISTRIBUTIONS = ("uniform", "normal", "truncnormal", "loguniform", "choice", "grid")
-REFERENCES = ("tracking", "hover")
+REFERENCES = ("tracking", "hover")  # or a [scenario.reference] table: "user"
 MODELS = ("nominal", "sampled")
 #: Bounds of ``sampler.samples`` (and of a ``samples`` override): the design is drawn up front in
 #: float64, samples x parameters, so a larger count needs more memory than a sweep's chunks do.
 MAX_SAMPLES = 10_000_000
 MAX_SEED = 2**32 - 1
 #: (table, key, default) of spec fields added since the study hash was first recorded.
-LATER_KEYS = (("scenario", "disturbance_step", "continuous"),)
+LATER_KEYS = (
+    ("scenario", "disturbance_step", "continuous"),
+    ("scenario", "reference_signal", None),
+    ("scenario", "disturbance_signal", None),
+)
+#: The same for every ``controllers`` entry.
+LATER_CONTROLLER_KEYS = (("factory", ""), ("path", ""), ("sha256", ""), ("leaves", ()))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +56,22 @@ class SamplerSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class SignalSpec:
+    """A user's reference or disturbance (:mod:`jaxquad.signals`): ``kind`` ``csv`` (its rows,
+    ``times`` and ``values``, read when the study was validated, and how they are ``interpolation``)
+    or ``function`` (``source`` is its ``module:function``, found in ``path``, source digest
+    ``sha256``). ``source`` of a CSV is the file as the study names it."""
+
+    kind: str
+    source: str
+    interpolation: str = "linear"
+    times: tuple[float, ...] = ()
+    values: tuple[tuple[float, float, float], ...] = ()
+    path: str = ""
+    sha256: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
 class ScenarioSpec:
     reference: str = "tracking"
     steps: int = 150
@@ -63,17 +85,34 @@ class ScenarioSpec:
     substeps: int = 10
     attitude_bound: float = 1.5
     disturbance_step: str = "continuous"
+    reference_signal: SignalSpec | None = None
+    disturbance_signal: SignalSpec | None = None
 
 
 @dataclasses.dataclass(frozen=True)
 class ControllerSpec:
-    """A named controller: ``type`` (a registered controller), ``model`` (nominal or sampled model
-    inertia) and its fixed options, sorted by name."""
+    """A named controller: ``type`` (a built-in controller, ``python`` or an installed entry point),
+    ``model`` (nominal or sampled model inertia) and its fixed options, sorted by name (a user
+    controller's: its factory's keywords). A user controller's ``factory`` is its ``module:function``,
+    found in ``path`` ("" for ``sys.path``) with source digest ``sha256``; ``leaves`` are values set on
+    its pytree's fields after the factory (tuned gains), sorted by name."""
 
     name: str
     type: str
     model: str = "nominal"
     options: tuple[tuple[str, Any], ...] = ()
+    factory: str = ""
+    path: str = ""
+    sha256: str = ""
+    leaves: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def user(self) -> bool:
+        return bool(self.factory)
+
+    @property
+    def leaves_dict(self) -> dict[str, Any]:
+        return dict(self.leaves)
 
     @property
     def option_dict(self) -> dict[str, Any]:
@@ -109,6 +148,9 @@ class Study:
     timing: TimingSpec
     paper: dict = dataclasses.field(default_factory=dict, compare=False)
     readings: ReadingsSpec = dataclasses.field(default_factory=ReadingsSpec, compare=False)
+    #: The study file's folder ("" for none), where its relative file names, modules and ``root``
+    #: are found: a run records it, to read the study again.
+    folder: str = dataclasses.field(default="", compare=False)
 
     @property
     def controller_names(self) -> tuple[str, ...]:
@@ -130,11 +172,23 @@ class Study:
         d.pop("paper", None)
         d.pop("description", None)
         d.pop("readings", None)  # the readings' own runs are separate sweeps
+        d.pop("folder", None)
         # Keys added after run folders began to record this hash count only when set, so that the
         # folders of studies that do not set them keep their hash (and resume).
         for table, key, default in LATER_KEYS:
             if d[table].get(key) == default:
                 del d[table][key]
+        # Where a user's code or table was found is not what it computes: its digest and rows are.
+        for c in d["controllers"]:
+            c.pop("path")
+            for key, default in LATER_CONTROLLER_KEYS:
+                if c.get(key) == default:
+                    del c[key]
+        for key in ("reference_signal", "disturbance_signal"):
+            if d["scenario"].get(key):
+                d["scenario"][key].pop("path")
+                if d["scenario"][key]["kind"] == "csv":
+                    d["scenario"][key].pop("source")
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
     def with_overrides(

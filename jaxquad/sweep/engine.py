@@ -215,7 +215,11 @@ def _run(plan: Plan, *, devices: int | None, scheduler: str | None, progress: bo
     run = RunDir(plan.out, plan.settings, plan.key)
     status = "interrupted"
     try:
-        info = {"study_name": plan.study.name, "options": {"save_traces": plan.save_traces}}
+        info = {
+            "study_name": plan.study.name,
+            "study_folder": plan.study.folder,
+            "options": {"save_traces": plan.save_traces},
+        }
         run.open(plan.study_text, session=executor.describe(), info=info)
         results = _execute(plan, run, executor, progress)
         status = "complete"

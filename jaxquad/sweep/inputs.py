@@ -17,6 +17,7 @@ from jaxquad.scenario import Scenario, Sinusoid, constant, paper_reference
 from jaxquad.simulate import DEFAULT_YAW_ERROR_BOUND, Plant
 from jaxquad.study.controllers import build_controller
 from jaxquad.study.parameters import LoopInputs, apply_values
+from jaxquad.study.signals import build_signal
 from jaxquad.study.spec import Study
 
 
@@ -35,7 +36,8 @@ def nominal_controller(study: Study, controller: str):
     """The study's controller ``controller`` with its fixed options, unbatched, in the study's precision."""
     dtype = dtype_of(study)
     limits = make_limits(study.scenario.limits, dtype)
-    return build_controller(study.controller(controller), dtype=dtype, limits=limits, dt=study.scenario.dt)
+    spec = study.controller(controller)
+    return build_controller(spec, dtype=dtype, limits=limits, dt=study.scenario.dt, check=False)
 
 
 def noise_keys(seed: int, samples: np.ndarray):
@@ -51,15 +53,23 @@ def nominal_inputs(study: Study, controller: str, samples: np.ndarray) -> LoopIn
     n = len(samples)
     f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
     rows = lambda v: np.tile(np.asarray(v, float), (n, 1))  # noqa: E731
-    ref = paper_reference(sc.dt, dtype) if sc.reference == "tracking" else constant(0.0, dtype)
-    scenario = Scenario(
-        reference=jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n, *v.shape)), ref),
-        disturbance=Sinusoid(
+    batch = lambda tree: jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n, *v.shape)), tree)  # noqa: E731
+    if sc.reference_signal is not None:
+        ref = build_signal(sc.reference_signal, dtype)
+    else:
+        ref = paper_reference(sc.dt, dtype) if sc.reference == "tracking" else constant(0.0, dtype)
+    if sc.disturbance_signal is not None:
+        disturbance = batch(build_signal(sc.disturbance_signal, dtype))
+    else:
+        disturbance = Sinusoid(
             offset=f(np.zeros((n, 3))),
             amplitude=f(rows([sc.disturbance_amplitude] * 3)),
             omega=f(rows([2 * np.pi * sc.disturbance_frequency_hz] * 3)),
             phase=f(rows([sc.disturbance_phase] * 3)),
-        ),
+        )
+    scenario = Scenario(
+        reference=batch(ref),
+        disturbance=disturbance,
         x0=f(rows(sc.x0)),
         dt=f(np.full(n, sc.dt)),
         noise_std=f(rows(sc.noise_std)),

@@ -8,16 +8,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 
-from jaxquad.controllers import make_controller
+from jaxquad.controllers import CONTROLLER_NAMES, make_controller
 from jaxquad.params import InputLimits, make_limits, nominal_params, scale_inertia
-from jaxquad.scenario import paper_scenario
+from jaxquad.scenario import PAPER_DT, paper_scenario
 from jaxquad.simulate import plant, simulate
-from jaxquad.study.errors import OptionError
+from jaxquad.study.controllers import build_controller, named_controller
+from jaxquad.study.errors import OptionError, options
 from jaxquad.sweep.runtime import precision as precision_of
 from jaxquad.trajectory import Trajectory
 
@@ -79,6 +81,9 @@ def run_single(
     """Simulate one closed loop; the plant's inertias are scaled, the controller's model is nominal.
 
     Args:
+        controller: a built-in controller, an installed entry point of ``jaxquad.controllers``, or
+            a user factory ``module:function`` (imported from the current folder first, then from
+            ``sys.path``; its keywords' defaults).
         readings: the controller's readings of the paper that differ from the defaults (keyword ->
             value: ``horizon_update``, ``input_weight``, ``constraints`` for the MPC family,
             ``previous_input`` for every controller; docs/paper-notes.md).
@@ -91,10 +96,21 @@ def run_single(
     mpc_only = sorted(set(readings) & set(MPC_READINGS))
     if controller == "pid" and mpc_only:
         raise OptionError(mpc_only[0], "is a reading of the MPC family (mpc, afmpc, do-afmpc), not of pid")
+    user = None
+    if controller not in CONTROLLER_NAMES:
+        with options():
+            user = named_controller("controller", controller, Path.cwd())
+        if readings:
+            raise OptionError(
+                sorted(readings)[0], "is a reading of the built-in controllers, not of a user's"
+            )
     dtype = np.float64 if precision == "float64" else np.float32
     with precision_of(precision):
         lim = make_limits(limits, dtype)
-        ctrl = make_controller(controller, limits=lim, dtype=dtype, **readings)
+        if user is not None:
+            ctrl = build_controller(user, dtype=dtype, limits=lim, dt=PAPER_DT)
+        else:
+            ctrl = make_controller(controller, limits=lim, dtype=dtype, **readings)
         scen = paper_scenario(scenario, disturbance_amplitude=disturbance, steps=steps, dtype=dtype)
         true = scale_inertia(nominal_params(dtype), inertia_scale)
         result = _simulate(ctrl, scen, plant(true.inertia, disturbance_step=disturbance_step, dtype=dtype))

@@ -532,6 +532,12 @@ def study_bytes(study, path: Path | None) -> bytes:
     ).encode()
 
 
+def study_folder(manifest: dict) -> Path | None:
+    """The folder the run's study found its files and modules in (None: folders from before)."""
+    folder = manifest.get("study_folder")
+    return Path(folder) if folder else None
+
+
 def read_stored_study(out: Path) -> str:
     """The text of a run folder's ``study.toml`` (UTF-8, a byte-order mark allowed, as the sweep read
     it), or "" if it is missing or unreadable."""
@@ -562,7 +568,7 @@ def stored_study(out: Path, key: str = "run_dir") -> tuple[bytes, Study]:
     # The name the study had (a file's stem when it sets none); folders from before recorded it elsewhere.
     name = manifest.get("study_name") or manifest.get("settings_info", {}).get("study_name") or out.name
     try:
-        study = study_from_text(text, name=name)
+        study = study_from_text(text, name=name, base=study_folder(manifest))
     except StudyError as e:
         raise ResumeError(key, f"its study.toml no longer validates ({e})") from None
     return (out / "study.toml").read_bytes(), study
