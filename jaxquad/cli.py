@@ -62,8 +62,21 @@ class Objective(StrEnum):
 PLOT_FORMATS = ("png", "pdf", "svg")
 
 
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        typer.echo(f"jaxquad {version('jaxquad')}")
+        raise typer.Exit()
+
+
 @app.callback()
-def _root() -> None:
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True, help="Print jaxquad's version and exit."),
+    ] = False,
+) -> None:
     """Run `jaxquad COMMAND --help` for each command's options.
 
     Compiled programs are kept in ~/.cache/jaxquad/xla (JAX_COMPILATION_CACHE_DIR to move it,
@@ -112,6 +125,14 @@ def _run(ctx: typer.Context, fn, *args, **kwargs):
     except StudyError as e:  # an OptionError names a keyword, any other a key of the study file
         key = _flag(ctx, e.key) if isinstance(e, OptionError) else e.key
         _fail(f"{key}: {e.message}" if key else e.message)
+
+
+def _names(values: list[str] | None) -> list[str] | None:
+    """A list option's names: each given value split at commas (``--controllers afmpc,do-afmpc`` is
+    ``--controllers afmpc --controllers do-afmpc``)."""
+    if not values:
+        return values
+    return [n.strip() for v in values for n in v.split(",") if n.strip()]
 
 
 def _bad(param: str, message: str) -> typer.BadParameter:
@@ -274,7 +295,10 @@ def sweep(
     ] = False,
     controllers: Annotated[
         list[str] | None,
-        typer.Option("--controllers", help="Run only these of the study's controllers (repeat the option)."),
+        typer.Option(
+            "--controllers",
+            help="Run only these of the study's controllers: repeat the option, or separate names by commas.",
+        ),
     ] = None,
     save_traces: Annotated[
         int | None,
@@ -335,7 +359,7 @@ def sweep(
         out=out,
         chunk_size=chunk_size,
         resume=resume,
-        controllers=controllers,
+        controllers=_names(controllers),
         save_traces=save_traces,
         devices=devices,
         scheduler=scheduler,
@@ -448,7 +472,7 @@ def readings_command(
         list[str] | None,
         typer.Option(
             "--reading",
-            help="Only this reading (repeat the option). Default: every reading.",
+            help="Only these readings: repeat the option, or separate names by commas. Default: all.",
             show_default=False,
         ),
     ] = None,
@@ -472,7 +496,7 @@ def readings_command(
     from jaxquad.sweep.runtime import use_cpu_devices
 
     use_cpu_devices()
-    given = tuple(names) if names else None
+    given = tuple(_names(names)) if names else None
     runs = _sweep_or_exit(
         ctx, run_readings, run_dir, samples=samples, names=given, devices=devices, progress=progress
     )
@@ -511,8 +535,9 @@ def tune(
         list[str] | None,
         typer.Option(
             "--params",
-            help="Parameters to tune (repeat the option): MPC family q, w, observer_lambda, sigma_deg "
-            "(default q and w); pid kp, ki, kd (default all three).",
+            help="Parameters to tune (repeat the option, or separate names by commas): MPC family q, w, "
+            "observer_lambda, sigma_deg (default q and w); pid kp, ki, kd (default all three); a user "
+            "controller its float fields (default all but dt).",
         ),
     ] = None,
     objective: Annotated[
@@ -561,7 +586,7 @@ def tune(
         run_tune,
         study,
         controller=controller,
-        params=params,
+        params=_names(params),
         objective=Objective(objective).value,
         train_samples=train_samples,
         test_samples=test_samples,

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
@@ -69,11 +70,6 @@ def test_inertia_scale_and_disturbance_change_the_result():
     assert other["rmse_rad"][0] > 1.5 * base["rmse_rad"][0]  # twice the disturbance, no observer
 
 
-def test_human_readable_table():
-    res = runner.invoke(app, ["simulate", "--controller", "pid", "--steps", "20"])
-    assert res.exit_code == 0 and "rmse_rad" in res.stdout and "roll" in res.stdout
-
-
 @pytest.mark.parametrize(
     "args, needle",
     [
@@ -133,3 +129,91 @@ def test_the_horizon_update_order_is_a_reading_of_simulate():
         assert out["readings"].get("horizon_update") == order
     res = runner.invoke(app, ["simulate", "--controller", "pid", "--horizon-update", "after-solve"])
     assert res.exit_code == 2 and "--horizon-update: is a reading of the MPC family" in res.output
+
+
+def test_version_prints_the_installed_version():
+    from importlib.metadata import version
+
+    res = runner.invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.stdout.strip() == f"jaxquad {version('jaxquad')}"
+
+
+def test_list_options_take_commas_as_the_repeated_option(tmp_path):
+    study = tmp_path / "s.toml"
+    study.write_text('[controllers.pid]\ntype = "pid"\n[controllers.mpc]\ntype = "mpc"\n')
+    # Split at the comma: the unknown name is named alone (unsplit, 'pid,nosuch' would be).
+    res = runner.invoke(
+        app, ["sweep", str(study), "--controllers", "pid,nosuch", "--out", str(tmp_path / "r")]
+    )
+    assert res.exit_code == 2 and "Error: --controllers: unknown nosuch; the study has pid, mpc" in res.stderr
+    assert not (tmp_path / "r").exists()
+
+
+def test_simulate_table_has_units_and_four_significant_digits():
+    res = runner.invoke(
+        app, ["simulate", "--controller", "pid", "--scenario", "hover-disturbance", "--steps", "20"]
+    )
+    assert res.exit_code == 0, res.output
+    lines = res.stdout.splitlines()
+    rmse = next(line for line in lines if line.startswith("RMSE  "))
+    assert rmse.split()[1] == "rad" and all(
+        len(v.replace(".", "").lstrip("0")) <= 4 for v in rmse.split()[2:]
+    )
+    assert any(line.startswith("control effort") and "N^2 m^2 s" in line for line in lines)
+    assert lines[-1].split() == ["diverged", "no"]
+
+
+def test_the_summary_table_says_how_many_samples_settle():
+    from jaxquad.analysis.summary import table
+
+    rows = []
+    for controller, used in (("a", 0), ("b", 3)):
+        for metric in ("rmse_roll_rad", "rmse_pitch_rad", "rmse_yaw_rad", "settling_time_s"):
+            rows.append({"controller": controller, "metric": metric, "n_samples": 4, "n_failed": 0,
+                         "n_used": used if metric == "settling_time_s" else 4, "mean": 0.01, "p95": 0.02,
+                         "median": 2.5 if used else np.nan})  # fmt: skip
+    lines = table(pd.DataFrame(rows)).splitlines()
+    assert lines[2].split()[-3:] == ["0%", "not", "settled"]
+    assert lines[3].split()[-2:] == ["75%", "2.50"]
+
+
+def test_a_piped_sweep_prints_the_table_on_stdout_and_plain_progress_lines_on_stderr(tmp_path):
+    study = tmp_path / "tiny.toml"
+    study.write_text(
+        'name = "tiny"\n[sampler]\nsamples = 4\n[scenario]\nsteps = 10\n'
+        '[controllers.pid]\ntype = "pid"\n[controllers.slow]\ntype = "pid"\nwn = 2.0\n'
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "jaxquad.cli",
+        "sweep",
+        str(study),
+        "--out",
+        str(tmp_path / "r"),
+        "--no-report",
+    ]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    out = r.stdout.splitlines()
+    assert out[0].startswith("controller") and [line.split()[0] for line in out[2:4]] == ["pid", "slow"]
+    assert out[4:] == [f"results: {tmp_path / 'r'}"]  # nothing else on stdout
+    # Standard error is not a terminal: plain lines, the last one with each controller's samples.
+    last = [line for line in r.stderr.splitlines() if line.startswith("tiny: ")][-1]
+    assert last.startswith("tiny: 8/8 samples (100%)") and "[pid 4/4; slow 4/4]" in last
+
+
+def test_plain_progress_lines_come_while_nothing_advances(monkeypatch, capsys):
+    import time
+
+    from jaxquad.sweep import progress
+
+    monkeypatch.setattr(progress, "PLAIN_INTERVAL_S", 0.05)
+    with progress.ProgressBar(True, label="job", unit="samples", parts={"a": (4, 0)}, terminal=False) as bar:
+        bar.status("first chunk (compiles)", part="a")
+        time.sleep(0.3)  # a compilation: no advance, lines still come
+        bar.advance(4, part="a")
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("job: ")]
+    assert len(lines) >= 3
+    assert any("[a 0/4 (first chunk (compiles))]" in line for line in lines)
+    assert lines[-1].startswith("job: 4/4 samples (100%)") and "ETA 0:00:00" in lines[-1]

@@ -94,7 +94,7 @@ def check_tune(folder: Path, stdout: str) -> None:
 
 def check_simulate(folder: Path, stdout: str) -> None:
     assert stdout.startswith("lqr_integral:make_controller on tracking")
-    assert re.search(r"^diverged\s+False$", stdout, re.M)
+    assert re.search(r"^diverged\s+no$", stdout, re.M)
 
 
 @pytest.mark.parametrize("index", range(3), ids=["sweep", "tune", "simulate"])

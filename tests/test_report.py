@@ -44,6 +44,7 @@ relative = true
 [readings]
 enabled = true
 samples = 8
+names = ["horizon_update", "previous_input"]  # (tests/test_readings.py runs every reading)
 [paper]
 source = "Table 4"
 [paper.tables.t4]

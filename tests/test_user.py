@@ -298,7 +298,6 @@ def test_a_shifted_table_reference_equals_single_runs_and_a_shift_past_its_rows_
 
 def test_tune_and_worst_case_take_a_factory_on_the_command_line(tmp_path, monkeypatch):
     from jaxquad.search.tune import run_tune
-    from jaxquad.search.worstcase import run_worst_case
 
     study_dir = tmp_path / "s"
     study_dir.mkdir()
@@ -310,9 +309,10 @@ def test_tune_and_worst_case_take_a_factory_on_the_command_line(tmp_path, monkey
     assert tuned.controller == "pd" and set(tuned.after) == {"gain", "nan_above"}
     again = load_study(tmp_path / "tuning" / "tuned-study.toml")
     assert {"mine", "pd", "pd-tuned"} <= set(again.controller_names)
-    worst = run_worst_case(path, controller="pd:make", samples=8, starts=1, steps=1, out=tmp_path / "wc",
-                           progress=False)  # fmt: skip
-    assert worst.controller == "pd" and (tmp_path / "wc" / "summary.json").is_file()
+    # worst-case adds it the same way (tune's helper): a factory that does not import is its option's error.
+    r = jaxquad("worst-case", path, "--controller", "pd:nosuch", "--out", tmp_path / "wc")
+    assert r.exit_code == 2 and r.stderr.startswith("Error: --controller: module 'pd'"), r.stderr
+    assert not (tmp_path / "wc").exists()
 
 
 # -- entry points and the command line ----------------------------------------------------------

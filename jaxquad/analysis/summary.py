@@ -40,13 +40,14 @@ def summarise(results: pd.DataFrame) -> pd.DataFrame:
 
 
 def table(summary: pd.DataFrame) -> str:
-    """A short text table: per controller, failures and RMSE per axis (mean and p95, deg)."""
+    """A short text table: per controller, failures, RMSE per axis (mean and p95, deg), and the
+    fraction of samples that settle (||e|| < 0.05 rad for good) with their median settling time."""
     head = (
         f"{'controller':<14}{'samples':>8}{'failed':>7}  "
         + "".join(f"{'rmse ' + a + ' deg':>20}" for a in AXES)
-        + f"{'settle s':>10}"
+        + f"{'settled':>9}{'settle s':>12}"
     )
-    lines = [head, " " * 29 + "".join(f"{'mean / p95':>20}" for _ in AXES) + f"{'median':>10}"]
+    lines = [head, " " * 29 + "".join(f"{'mean / p95':>20}" for _ in AXES) + f"{'':>9}{'median':>12}"]
     for controller, g in summary.groupby("controller", sort=False):
         m = g.set_index("metric")
         first = m.iloc[0]
@@ -54,10 +55,14 @@ def table(summary: pd.DataFrame) -> str:
         for a in AXES:
             r = m.loc[f"rmse_{a}_rad"]
             cells.append(f"{np.degrees(r['mean']):9.3f} / {np.degrees(r['p95']):7.3f}")
-        settle = m.loc["settling_time_s", "median"] if "settling_time_s" in m.index else np.nan
+        settled, median = "-", "-"
+        if "settling_time_s" in m.index:  # n_used: the samples that settled (a finite time)
+            s = m.loc["settling_time_s"]
+            settled = f"{100 * s['n_used'] / max(int(s['n_samples']), 1):.0f}%"
+            median = "not settled" if s["n_used"] == 0 else f"{s['median']:.2f}"
         lines.append(
             f"{controller:<14}{int(first['n_samples']):>8}{int(first['n_failed']):>7}  "
             + "".join(f"{c:>20}" for c in cells)
-            + f"{settle:>10.2f}"
+            + f"{settled:>9}{median:>12}"
         )
     return "\n".join(lines)

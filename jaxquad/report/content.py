@@ -245,6 +245,17 @@ def _summary_section(res, controllers) -> Section:
     def scaled(c, m, k):
         return desc.loc[(c, m), k] * F.display(m)[1]
 
+    def cell(c, m):
+        value = fmt_ci(scaled(c, m, "mean"), scaled(c, m, "mean_ci_low"), scaled(c, m, "mean_ci_high"))
+        if m != "settling_time_s":
+            return value
+        # Only the runs that settle have a settling time: say how many do.
+        d = desc.loc[(c, m)]
+        share = d["n_used"] / max(d["n_samples"] - d["n_failed"], 1)
+        return (
+            "not settled" if d["n_used"] == 0 else value if share == 1 else f"{value} ({share:.0%} settled)"
+        )
+
     means = Table(
         "Mean [95% CI] per controller",
         ("controller", "failed", *(F.axis_label(m) for m in metrics)),
@@ -252,16 +263,13 @@ def _summary_section(res, controllers) -> Section:
             (
                 c,
                 str(int(desc.loc[(c, metrics[0]), "n_failed"])),
-                *(
-                    fmt_ci(scaled(c, m, "mean"), scaled(c, m, "mean_ci_low"), scaled(c, m, "mean_ci_high"))
-                    for m in metrics
-                ),
+                *(cell(c, m) for m in metrics),
             )
             for c in controllers
         ),
-        note="Means over the samples that did not diverge and whose value is finite (an unsettled run's "
-        "settling "
-        "time is NaN, shown as '-' when no run settled); the CI is a bootstrap percentile interval.",
+        note="Means over the samples that did not diverge and whose value is finite; the settling time "
+        "(||e|| < 0.05 rad for good) is over the runs that settle, with their share when not all do. The CI "
+        "is a bootstrap percentile interval.",
     )
     rows = []
     for m in metrics:

@@ -173,15 +173,21 @@ def _single_cost(inputs: LoopInputs):
     return tracking_cost(simulate(inputs.controller, inputs.scenario, inputs.plant).metrics)
 
 
-def monte_carlo(study: Study, controller: str, design: dict, indices: np.ndarray) -> np.ndarray:
+def monte_carlo(
+    study: Study, controller: str, design: dict, indices: np.ndarray, progress: bool = False
+) -> np.ndarray:
     """Cost J of each sample in ``indices``, in fixed-size jitted batches (one compilation)."""
     out = []
-    for start in range(0, len(indices), MC_BATCH):
-        idx = indices[start : start + MC_BATCH]
-        if len(indices) > MC_BATCH:
-            idx = np.concatenate([idx, np.full(MC_BATCH - len(idx), idx[-1])])
-        costs = _batch_costs(loop_inputs(study, controller, design_rows(design, idx), idx))
-        out.append(np.asarray(costs)[: min(MC_BATCH, len(indices) - start)])
+    label = f"worst-case {controller}: Monte Carlo"
+    with ProgressBar(progress, total=len(indices), label=label, unit="samples") as bar:
+        bar.status("first batch (compiles)")
+        for start in range(0, len(indices), MC_BATCH):
+            idx = indices[start : start + MC_BATCH]
+            if len(indices) > MC_BATCH:
+                idx = np.concatenate([idx, np.full(MC_BATCH - len(idx), idx[-1])])
+            costs = _batch_costs(loop_inputs(study, controller, design_rows(design, idx), idx))
+            out.append(np.asarray(costs)[: min(MC_BATCH, len(indices) - start)])
+            bar.advance(len(out[-1]))
     return np.concatenate(out)
 
 
@@ -222,7 +228,8 @@ def _ascend(spec: SearchSpec, values_at, u0) -> tuple[np.ndarray, np.ndarray, li
     u, state = u0, optimiser.init(u0)
     best_u, best_j = np.asarray(u0), np.full(u0.shape[0], -np.inf)
     rows = []
-    with ProgressBar(spec.progress, total=spec.steps, label=f"worst-case {spec.controller}") as bar:
+    with ProgressBar(spec.progress, total=spec.steps, label=f"worst-case {spec.controller}: search") as bar:
+        bar.status("first step (compiles)")
         for k in range(spec.steps + 1):
             j = np.asarray(forward(u))
             rows += [{"step": k, "start": s, "cost": float(v)} for s, v in enumerate(j)]
@@ -242,7 +249,7 @@ def _search(spec: SearchSpec) -> WorstCaseResult:
     t0 = time.perf_counter()
     n = study.sampler.samples
     design = draw_design(study)
-    mc = monte_carlo(study, spec.controller, design, np.arange(n))
+    mc = monte_carlo(study, spec.controller, design, np.arange(n), spec.progress)
     mc_s = time.perf_counter() - t0
     order, start_idx = _starts(spec, mc)
     low = np.array([spec.box[k][0] for k in names])

@@ -242,12 +242,15 @@ def _execute(plan: Plan, run: RunDir, executor: Executor, progress: bool) -> pd.
         ChunkTask(study, c, i, chunks[i], design_rows(design, chunks[i]), plan.chunk_size, plan.lanes)
         for c, i in todo
     ]
-    total = len(names) * study.sampler.samples
-    done = total - sum(len(t.samples) for t in tasks)
-    with ProgressBar(progress, total=total, done=done, label=study.name, unit="samples") as bar:
+    n = study.sampler.samples
+    # One bar per controller, counting its samples; a controller's first chunk compiles its programs.
+    parts = {c: (n, n - sum(len(t.samples) for t in tasks if t.controller == c)) for c in names}
+    with ProgressBar(progress, label=study.name, unit="samples", parts=parts) as bar:
+        for c in dict.fromkeys(t.controller for t in tasks):
+            bar.status("first chunk (compiles)", part=c)
         for task, rows in executor.run(tasks):
             run.write_chunk(task.controller, task.index, rows)
-            bar.advance(len(task.samples))
+            bar.advance(len(task.samples), part=task.controller)
     results = run.read_chunks(names, chunks)
     run.write_output("results.parquet", results)
     run.write_output("summary.csv", summarise(results))

@@ -41,6 +41,15 @@ def _py(v: Any) -> Any:
     return None if not math.isfinite(out) else out
 
 
+#: The per-axis rows of :meth:`SingleRun.table`: (summary key, name, unit).
+PER_AXIS_ROWS = (
+    ("rmse_rad", "RMSE", "rad"),
+    ("rmse_steady_rad", "RMSE, steady state (k > 25)", "rad"),
+    ("max_abs_error_rad", "max |error|", "rad"),
+    ("time_at_limit_fraction", "time at an input limit", "fraction"),
+)
+
+
 @dataclasses.dataclass(frozen=True)
 class SingleRun:
     trajectory: Trajectory
@@ -49,20 +58,22 @@ class SingleRun:
     title: str
 
     def table(self) -> str:
+        """The metrics with their units, four significant digits (``--json`` has every digit)."""
         s = self.summary
-        lines = [self.title, f"{'metric':<28}{'roll':>12}{'pitch':>12}{'yaw':>12}"]
-        for key in ("rmse_rad", "rmse_steady_rad", "max_abs_error_rad", "time_at_limit_fraction"):
-            vals = ["-" if v is None else f"{v:.5f}" for v in s[key]]
-            lines.append(f"{key:<28}" + "".join(f"{v:>12}" for v in vals))
-        for key in (
-            "settling_time_s",
-            "control_effort",
-            "qp_max_primal_residual",
-            "qp_nonconverged_fraction",
-            "mean_horizon",
-            "diverged",
-        ):
-            lines.append(f"{key:<28}{s[key]!s:>12}")
+        num = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
+        lines = [self.title, f"{'metric':<34}{'unit':<12}{'roll':>10}{'pitch':>10}{'yaw':>10}"]
+        for key, name, unit in PER_AXIS_ROWS:
+            lines.append(f"{name:<34}{unit:<12}" + "".join(f"{num(v):>10}" for v in s[key]))
+        settled = "not settled" if s["settling_time_s"] is None else num(s["settling_time_s"])
+        rows = (
+            ("settling time (||e|| < 0.05 rad)", "s", settled),
+            ("control effort", "N^2 m^2 s", num(s["control_effort"])),
+            ("QP max primal residual", "N m", num(s["qp_max_primal_residual"])),
+            ("QP not converged", "fraction", num(s["qp_nonconverged_fraction"])),
+            ("mean horizon Np", "samples", num(s["mean_horizon"])),
+            ("diverged", "", "yes" if s["diverged"] else "no"),
+        )
+        lines += [f"{name:<34}{unit:<12}{value:>10}" for name, unit, value in rows]
         return "\n".join(lines)
 
 
