@@ -251,15 +251,16 @@ def test_resume_after_kill_9_equals_an_uninterrupted_run(tmp_path):
 @pytest.mark.slow
 def test_two_cpu_devices_give_the_results_of_one_bit_for_bit(tmp_path):
     # A fresh process: the CPU device count is fixed at JAX's first operation.
-    path = write_study(tmp_path, samples=130)
+    # 70 samples in one chunk: two blocks of 64 lanes, one per device when there are two.
+    path = write_study(tmp_path, samples=70)
     # This process's single-device sweep first: the subprocess's takes the program from the cache.
-    here = sweep(path, tmp_path / "here", chunk_size=130)
+    here = sweep(path, tmp_path / "here", chunk_size=70)
     code = textwrap.dedent(f"""
         import jax
         from jaxquad.sweep import run_sweep, use_cpu_devices
         assert use_cpu_devices() == 2
         for devices, out in ((2, "two"), (1, "one")):
-            run_sweep({str(path)!r}, out={str(tmp_path)!r} + "/" + out, chunk_size=130,
+            run_sweep({str(path)!r}, out={str(tmp_path)!r} + "/" + out, chunk_size=70,
                       devices=devices, progress=False)
     """)
     env = {**os.environ, "JAX_NUM_CPU_DEVICES": "2"}  # two devices whatever the machine's cores
