@@ -30,7 +30,7 @@ LATER_KEYS = (
     ("scenario", "disturbance_signal", None),
 )
 #: The same for every ``controllers`` entry.
-LATER_CONTROLLER_KEYS = (("factory", ""), ("path", ""), ("sha256", ""), ("leaves", ()))
+LATER_CONTROLLER_KEYS = (("factory", ""), ("sha256", ""), ("leaves", ()))
 
 
 @dataclasses.dataclass(frozen=True)
