@@ -1,6 +1,7 @@
 """Statistics against closed forms, hand counts, scipy, and the Ishigami function's Sobol' indices."""
 
 import copy
+import warnings
 
 import numpy as np
 import pandas as pd
@@ -108,6 +109,137 @@ def test_paired_ties_count_half():
     df = _frame({"a": np.array([1.0, 2.0, 3.0, 4.0]), "b": np.array([1.0, 2.0, 5.0, 0.0])})
     row = stats.paired(df, "m", baseline="b").iloc[0]
     assert row.win_rate == (0.5 + 0.5 + 1 + 0) / 4
+
+
+# ---------------------------------------------------------------------------
+# describe and paired against the hand-written bootstrap they replaced
+
+
+def _old_resampled_sums(columns, n_boot, seed):
+    """stats.py's bootstrap before scipy drew it: sums of columns (n, k) over resamples, (n_boot, k)."""
+    n, k = columns.shape
+    rng = np.random.default_rng(seed)
+    rows = max(1, 2**21 // max(n, 1))
+    out = np.empty((n_boot, k))
+    for start in range(0, n_boot, rows):
+        b = min(rows, n_boot - start)
+        idx = rng.integers(0, n, (b, n)) + (np.arange(b) * n)[:, None]
+        counts = np.bincount(idx.ravel(), minlength=b * n).reshape(b, n)
+        out[start : start + b] = counts @ columns
+    return out
+
+
+def _old_percentile_ci(boot, confidence=0.95):
+    """Its percentile interval, NaN replicates (resamples without a valid value) left out."""
+    tail = 100 * (1 - confidence) / 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanpercentile(boot, [tail, 100 - tail], axis=0)
+
+
+def _old_mean_ci(g, metrics, n_boot, seed):
+    """The old describe's CI of the mean of each metric over one controller's rows g."""
+    v = g[metrics].to_numpy(np.float64)
+    ok = np.isfinite(v) & ~g["diverged"].to_numpy(bool)[:, None]
+    boot = _old_resampled_sums(np.column_stack([np.where(ok, v, 0.0), ok]), n_boot, seed)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return _old_percentile_ci(boot[:, : len(metrics)] / boot[:, len(metrics) :])
+
+
+def _old_paired_ci(x, y, ok, n_boot, seed):
+    """The old paired's CIs (2, 3): mean_diff, rel_diff, win_rate of x against y over ok pairs."""
+    x, y = np.where(ok, x, 0.0), np.where(ok, y, 0.0)
+    win = np.where(ok, (x < y) + 0.5 * (x == y), 0.0)
+    c, sx, sy, sw = _old_resampled_sums(np.column_stack([ok, x, y, win]).astype(float), n_boot, seed).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return _old_percentile_ci(np.column_stack([(sx - sy) / c, sx / sy - 1, sw / c]))
+
+
+def _endpoint_tolerance(lo, hi, n_boot, confidence=0.95, n_se=5):
+    """n_se standard errors of the difference of two independent bootstrap percentile endpoints.
+
+    The p-quantile of B replicates with density f has SE sqrt(p (1 - p) / B) / f(q_p); for a
+    near-normal bootstrap distribution of SD s (estimated from the CI: its width / 2 z) that is
+    sqrt(p (1 - p) / B) / phi(z_p) * s, 0.019 s at p = 0.025 and B = 20000; the difference of two
+    independent ones has sqrt(2) times that. 5 SE: 0.13 s, 3% of the interval's width (4 s), tight
+    enough to tell a 90% interval (endpoints 0.32 s inside) from a 95% one.
+    """
+    p, z = (1 - confidence) / 2, sps.norm.ppf((1 + confidence) / 2)
+    s = (np.asarray(hi) - np.asarray(lo)) / (2 * z)
+    return n_se * np.sqrt(2 * p * (1 - p) / n_boot) / sps.norm.pdf(sps.norm.ppf(p)) * s + 1e-12
+
+
+def _mixed_frame(rng):
+    """Three controllers (one with another sample count), NaN and diverged rows, a sparse metric."""
+    parts = []
+    for c, n, scale in (("a", 300, 1.0), ("b", 300, 0.8), ("c", 257, 1.3)):
+        base = rng.lognormal(0.0, 0.4, n)
+        m1 = scale * base * rng.lognormal(0.0, 0.2, n)
+        m2 = scale * base**2 + rng.exponential(0.3, n)
+        m2[rng.random(n) < 0.2] = np.nan  # unsettled: no failure, no value
+        sparse = np.full(n, np.nan)
+        sparse[[3, 50, 200]] = [1.0, 2.0, 4.0]  # 3 valid values: some resamples have none
+        diverged = rng.random(n) < 0.02
+        diverged[[3, 50, 200]] = False
+        parts.append(
+            pd.DataFrame(
+                {
+                    "controller": c,
+                    "sample": np.arange(n),
+                    "m1": m1,
+                    "m2": m2,
+                    "sparse": sparse,
+                    "diverged": diverged,
+                }
+            )
+        )
+    return pd.concat(parts, ignore_index=True)
+
+
+def test_describe_matches_the_hand_written_bootstrap(rng):
+    df = _mixed_frame(rng)
+    metrics = ["m1", "m2", "sparse"]
+    n_boot = 20000  # the Monte Carlo error of an endpoint falls as 1 / sqrt(n_boot)
+    new = stats.describe(df, metrics, n_boot=n_boot).set_index(["controller", "metric"])
+    for c, g in df.groupby("controller", sort=False):
+        row = new.loc[c]
+        v = g[metrics].to_numpy(np.float64, copy=True)
+        v[g["diverged"].to_numpy(bool)] = np.nan
+        np.testing.assert_allclose(row["mean"], np.nanmean(v, axis=0), rtol=1e-12)  # the same numbers
+        # Same seed: the same index draws (rng.integers(0, n, (b, n)) from default_rng(seed)
+        # both), so the endpoints agree far inside the tolerance; another seed: independent
+        # resamples, which must agree within bootstrap Monte Carlo error.
+        for old_seed, cols in ((0, metrics), (1, ["m1", "m2"])):
+            old_lo, old_hi = _old_mean_ci(g, metrics, n_boot, old_seed)
+            tol = _endpoint_tolerance(old_lo, old_hi, n_boot)
+            for j, m in enumerate(metrics):
+                if m in cols:
+                    assert abs(row.loc[m, "mean_ci_low"] - old_lo[j]) <= tol[j], (c, m, old_seed)
+                    assert abs(row.loc[m, "mean_ci_high"] - old_hi[j]) <= tol[j], (c, m, old_seed)
+        # The sparse metric's resamples without a valid value are left out, not a NaN CI.
+        assert 1.0 <= row.loc["sparse", "mean_ci_low"] < row.loc["sparse", "mean_ci_high"] <= 4.0
+
+
+def test_paired_matches_the_hand_written_bootstrap(rng):
+    df = _mixed_frame(rng)
+    df = df[df["sample"] < 257]  # paired on sample: the samples every controller has
+    n_boot = 20000
+    new = stats.paired(df, "m2", baseline="b", n_boot=n_boot).set_index("controller")
+    wide = df.pivot(index="sample", columns="controller", values="m2")
+    bad = df.pivot(index="sample", columns="controller", values="diverged").astype(bool)
+    for c in ("a", "c"):
+        x, y = wide[c].to_numpy(), wide["b"].to_numpy()
+        ok = np.isfinite(x) & np.isfinite(y) & ~bad[c].to_numpy() & ~bad["b"].to_numpy()
+        row = new.loc[c]
+        assert row.n_pairs == ok.sum()
+        assert row.mean_diff == pytest.approx((x - y)[ok].mean(), rel=1e-12)
+        assert row.rel_diff == pytest.approx(x[ok].mean() / y[ok].mean() - 1, rel=1e-12)
+        assert row.win_rate == pytest.approx(((x < y) + 0.5 * (x == y))[ok].mean(), rel=1e-12)
+        got = row[["diff_ci_low", "rel_ci_low", "win_ci_low", "diff_ci_high", "rel_ci_high", "win_ci_high"]]
+        for old_seed in (0, 1):
+            old = _old_paired_ci(x, y, ok, n_boot, old_seed)  # (2, 3)
+            tol = _endpoint_tolerance(old[0], old[1], n_boot)
+            assert (np.abs(got.to_numpy(float).reshape(2, 3) - old) <= tol).all(), (c, old_seed)
 
 
 # ---------------------------------------------------------------------------
@@ -250,10 +382,47 @@ def test_sobol_matches_scipy_and_its_bootstrap_statistic():
         idx = np.random.randint(0, 64, (200, 64))  # noqa: NPY002
     finally:
         np.random.set_state(state)  # noqa: NPY002
-    f = y - y[:2].mean()
-    mine = stats._saltelli_2010(f[0][idx], f[1][idx], f[2:][:, idx])  # (2, d, resamples)
+    mine = stats._sobol_statistic(res)(idx)  # (2, d, resamples), one call for all of them
     np.testing.assert_allclose(mine[0], boot.first_order.bootstrap_distribution, rtol=1e-10)
     np.testing.assert_allclose(mine[1], boot.total_order.bootstrap_distribution, rtol=1e-10)
+    # The point estimate too (scipy's bootstrap also calls it on the whole data, for BCa).
+    np.testing.assert_allclose(stats._sobol_statistic(res)(np.arange(64)), [res.first_order, res.total_order])
+
+
+def test_sobol_ishigami_against_salib_and_the_analytic_indices():
+    from SALib.analyze import sobol as salib_sobol
+
+    df = _ishigami_frame()  # N = 2048 base points of the design a saltelli sweep runs
+    ours = stats.sobol(df, "ish", ISHIGAMI_PARAMS, n_boot=300).set_index("parameter").loc[ISHIGAMI_PARAMS]
+    # The same outputs in SALib's layout: base point j holds A_j, AB_1j .. AB_dj, B_j in a row.
+    y = df["ish"].to_numpy().reshape(5, 2048)
+    problem = {"num_vars": 3, "names": ISHIGAMI_PARAMS, "bounds": [[-np.pi, np.pi]] * 3}
+    ref = salib_sobol.analyze(
+        problem,
+        np.column_stack([y[0], *y[2:], y[1]]).ravel(),
+        calc_second_order=False,
+        num_resamples=1000,
+        conf_level=0.95,
+        seed=1,  # SALib only seeds a truthy seed
+    )
+    first, total = _ishigami_indices()
+    # Each package's stated 95% interval covers the analytic indices: ours (BCa) and SALib's
+    # (estimate +- z SE of its bootstrap).
+    for est, lo, hi, sal, sal_half, truth in (
+        (ours.first_order, ours.first_ci_low, ours.first_ci_high, ref["S1"], ref["S1_conf"], first),
+        (ours.total_order, ours.total_ci_low, ours.total_ci_high, ref["ST"], ref["ST_conf"], total),
+    ):
+        assert ((lo <= truth) & (truth <= hi)).all()
+        assert (np.abs(sal - truth) <= sal_half).all()
+        # The two estimates agree within the sum of their CI half-widths.
+        assert (np.abs(est - sal) <= (hi - lo) / 2 + sal_half).all()
+    # On the same points the two are one estimator (Saltelli 2010 first order, Jansen total,
+    # over Var(A u B)) but for the constant they centre the outputs on: SALib the mean of all
+    # outputs, scipy that of A and B. Total indices do not depend on it; first-order ones move by
+    # exactly (mean_all - mean_AB) * mean(f_AB_i - f_A) / Var(A u B), ours minus SALib's.
+    np.testing.assert_allclose(ours.total_order, ref["ST"], rtol=1e-10)
+    shift = (y.mean() - y[:2].mean()) * (y[2:] - y[0]).mean(axis=1) / y[:2].var()
+    np.testing.assert_allclose(ours.first_order - ref["S1"], shift, rtol=1e-6, atol=1e-14)
 
 
 def test_sobol_failures_and_non_saltelli_results():

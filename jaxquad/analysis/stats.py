@@ -10,19 +10,21 @@ Conventions shared by every function:
   unsettled ``settling_time_s`` is NaN). Statistics are over valid values;
   diverged samples are counted (``n_failed``), never averaged in.
 - Metrics are lower-is-better; "worst" is the largest value.
-- Bootstrap CIs are percentile intervals from ``n_boot`` resamples of the
-  *samples* (all of a controller's rows, valid or not), drawn from
-  ``numpy.random.default_rng(seed)``; the statistic of a resample is taken
-  over its valid values. The resamples depend only on ``seed``, ``n_boot``
-  and the number of samples, so every metric and every controller of a sweep
-  sees the same resamples (common random numbers again, which keeps the CIs
-  of paired quantities consistent). Means are linear in the resample counts,
-  so a whole bootstrap is one matrix product (no Python loop per resample).
+- Bootstrap CIs are ``scipy.stats.bootstrap`` percentile intervals from ``n_boot`` resamples of
+  the *samples* (all of a controller's rows, valid or not), drawn from
+  ``numpy.random.default_rng(seed)``; the statistic of a resample is taken over its valid values.
+  What is resampled is the sample index, as ``paired=True`` does inside scipy, so every column of a
+  resample takes the same samples: the resamples depend only on ``seed``, ``n_boot`` and the
+  number of samples, and every metric and every controller of a sweep sees the same resamples
+  (common random numbers again, which keeps the CIs of paired quantities consistent). Means are
+  linear in the resample counts, so the statistic turns a batch of resampled indices into counts
+  and all its sums into one matrix product.
 - Comparisons are paired on ``sample``: every controller saw the same plants.
 """
 
 from __future__ import annotations
 
+import inspect
 import re
 import warnings
 
@@ -33,8 +35,12 @@ from scipy import stats as sps
 from jaxquad.study.columns import SUMMARY_METRICS
 from jaxquad.study.spec import saltelli_base_points
 
-#: Each chunk of resamples holds about this many counts (bounds memory at 8 bytes each).
-_CHUNK_COUNTS = 2**21
+#: A batch of bootstrap resamples holds about this many resampled indices (bounds memory: a few
+#: arrays of 8 bytes per index).
+_BATCH_COUNTS = 2**21
+#: scipy >= 1.15 names the generator argument ``rng``; 1.11 .. 1.14 call it ``random_state``. Both
+#: take a ``numpy.random.Generator`` and draw the same resamples from it.
+_RNG_KEYWORD = "rng" if "rng" in inspect.signature(sps.bootstrap).parameters else "random_state"
 _SATURATION = re.compile(r"^time_at_limit(_\w+)?_fraction$")
 
 
@@ -58,31 +64,72 @@ def _valid(g: pd.DataFrame, metric: str) -> tuple[np.ndarray, np.ndarray]:
     return np.where(ok, v, 0.0), ok
 
 
-def _resampled_sums(columns: np.ndarray, n_boot: int, seed: int) -> np.ndarray:
-    """Sums of ``columns`` (n, k) over ``n_boot`` bootstrap resamples of its n rows: (n_boot, k).
+def _resample_sums(columns: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Sums of ``columns`` (n, c) over resamples of its rows, given as indices idx (b, n): (c, b).
 
-    A resample is n row indices drawn with replacement; its sum is counts @ columns, with counts
-    the (n,) number of times each row was drawn. Rows are drawn in chunks of fixed size (a
-    function of n only), so the result depends on seed, n_boot and n alone.
+    A resample's sum is counts @ columns, with counts the (n,) number of times each row was drawn.
     """
-    n, k = columns.shape
-    rng = np.random.default_rng(seed)
-    rows = max(1, _CHUNK_COUNTS // max(n, 1))
-    out = np.empty((n_boot, k))
-    for start in range(0, n_boot, rows):
-        b = min(rows, n_boot - start)
-        idx = rng.integers(0, n, (b, n)) + (np.arange(b) * n)[:, None]
-        counts = np.bincount(idx.ravel(), minlength=b * n).reshape(b, n)
-        out[start : start + b] = counts @ columns
-    return out
+    n = columns.shape[0]
+    b = idx.shape[0]
+    counts = np.bincount((idx + (np.arange(b) * n)[:, None]).ravel(), minlength=b * n).reshape(b, n)
+    return (counts @ columns).T
 
 
-def _percentile_ci(boot: np.ndarray, confidence: float) -> tuple[np.ndarray, np.ndarray]:
-    """Percentile interval of bootstrap replicates (n_boot, k), ignoring NaN replicates."""
-    tail = 100 * (1 - confidence) / 2
-    with warnings.catch_warnings():  # an all-NaN column (no valid value) gives NaN
+def _bootstrap_ci(
+    columns: np.ndarray, estimate, *, n_boot: int, seed: int, confidence: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Percentile CIs (each ``estimate``'s shape) of ``estimate(sums)`` over resamples of the rows.
+
+    ``scipy.stats.bootstrap`` resamples the row index (n >= 2 rows); the statistic maps a batch of
+    resampled indices to the sums (c, b) of ``columns`` (n, c) (:func:`_resample_sums`) and those
+    to the estimates (..., b) by ``estimate``.
+
+    Percentile, not BCa: (1) BCa's acceleration is a jackknife, n more evaluations of the statistic
+    over n - 1 rows each, which at 10^4 samples costs several times the 2000 resamples; (2) for a
+    mean over hundreds of samples its bias and skewness corrections are small next to the
+    interval; (3) its acceleration is 0 / 0 (NaN) when every jackknife estimate is the same, as
+    for a win rate of 1, where the percentile interval is the right degenerate one ([1, 1]); and
+    (4) it is the method these CIs had before scipy drew them, so the report's numbers stay.
+    """
+
+    def statistic(idx, axis=-1):
+        idx = np.moveaxis(np.asarray(idx, np.intp), axis, -1)
+        flat = idx.reshape(-1, idx.shape[-1])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            est = np.asarray(estimate(_resample_sums(columns, flat)))
+        return est.reshape(*est.shape[:-1], *idx.shape[:-1])
+
+    with warnings.catch_warnings():
+        # NaN endpoints are handled below (scipy's warning about them speaks of BCa), and an
+        # infinite replicate (a ratio over a resample whose baseline mean is 0) makes the
+        # standard error, which nothing here uses, warn.
+        warnings.simplefilter("ignore", sps.DegenerateDataWarning)
         warnings.simplefilter("ignore", RuntimeWarning)
-        lo, hi = np.nanpercentile(boot, [tail, 100 - tail], axis=0)
+        res = sps.bootstrap(
+            (np.arange(columns.shape[0]),),
+            statistic,
+            vectorized=True,
+            method="percentile",
+            n_resamples=n_boot,
+            # A function of n only: the batches never change which resamples are drawn.
+            batch=max(1, _BATCH_COUNTS // columns.shape[0]),
+            confidence_level=confidence,
+            **{_RNG_KEYWORD: np.random.default_rng(seed)},
+        )
+    lo = np.array(res.confidence_interval.low, np.float64, ndmin=1)
+    hi = np.array(res.confidence_interval.high, np.float64, ndmin=1)
+    nan = np.isnan(lo) | np.isnan(hi)
+    if nan.any():
+        # A resample with no valid value has no mean (0 / 0) and scipy's percentile interval then
+        # propagates NaN. Such resamples are left out (the bootstrap conditional on one valid
+        # value, as these CIs always were), by the quantile scipy takes (linear) ignoring NaN; a
+        # column whose every resample is NaN stays NaN.
+        alpha = (1 - confidence) / 2
+        dist = np.asarray(res.bootstrap_distribution).reshape(*lo.shape, -1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            q = np.nanquantile(dist[nan], [alpha, 1 - alpha], axis=-1)
+        lo[nan], hi[nan] = q[0], q[1]
     return lo, hi
 
 
@@ -164,24 +211,33 @@ def describe(
     if metrics is None:
         metrics = [m for m in SUMMARY_METRICS if m in results]
     groups = list(_groups(results))
-    # Controllers with the same number of samples share one bootstrap: one matrix product.
+    # Controllers with the same number of samples share one bootstrap: one call for all their metrics.
     by_n: dict[int, list[int]] = {}
     for i, (_, g) in enumerate(groups):
         by_n.setdefault(len(g), []).append(i)
     cols = [[_valid(g, m) for m in metrics] for _, g in groups]
-    boot_means: dict[int, np.ndarray] = {}
+    cis: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for n, members in by_n.items():
-        if n == 0 or not metrics or n_boot == 0:
+        if n < 2 or not metrics or n_boot == 0:
             continue
-        sums = np.column_stack([np.column_stack([v, ok]) for i in members for v, ok in cols[i]])
-        boot = _resampled_sums(sums, n_boot, seed).reshape(n_boot, len(members), len(metrics), 2)
-        means = _ratio(boot[..., 0], boot[..., 1])
+        # Columns: the valid values of every (member, metric), then their valid counts.
+        values = [v for i in members for v, _ in cols[i]]
+        counts = [ok for i in members for _, ok in cols[i]]
+        k = len(values)
+        lo, hi = _bootstrap_ci(
+            np.column_stack(values + counts).astype(np.float64),
+            lambda s, k=k: _ratio(s[:k], s[k:]),
+            n_boot=n_boot,
+            seed=seed,
+            confidence=confidence,
+        )
         for j, i in enumerate(members):
-            boot_means[i] = means[:, j]
+            part = slice(j * len(metrics), (j + 1) * len(metrics))
+            cis[i] = lo[part], hi[part]
     rows = []
     for i, (controller, g) in enumerate(groups):
         n_failed = int(g["diverged"].to_numpy(bool).sum())
-        lo, hi = _percentile_ci(boot_means[i], confidence) if i in boot_means else (None, None)
+        lo, hi = cis.get(i, (None, None))
         for j, metric in enumerate(metrics):
             v, ok = cols[i][j]
             v = v[ok]
@@ -269,25 +325,30 @@ def paired(
     win = np.where(ok, (x < y) + 0.5 * (x == y), 0.0)
     # Columns: pairs, then sums of controller, baseline and wins, all over the valid pairs.
     terms = np.stack([ok.astype(np.float64), x, y, win])  # (4, n, P)
-    full = terms.sum(axis=1)
-    boot = _resampled_sums(np.concatenate(terms, axis=1), n_boot, seed).reshape(n_boot, 4, len(pairs))
+    n, n_p = terms.shape[1], len(pairs)
 
-    def estimates(s):
-        count, sx, sy, sw = s[..., 0, :], s[..., 1, :], s[..., 2, :], s[..., 3, :]
-        return _ratio(sx - sy, count), _ratio(sx, sy) - 1, _ratio(sw, count)
+    def estimates(s):  # sums (4 P, ...) -> mean_diff, rel_diff, win_rate (3, P, ...)
+        count, sx, sy, sw = s.reshape(4, n_p, *s.shape[1:])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.stack([(sx - sy) / count, sx / sy - 1, sw / count])
 
-    point = estimates(full)
-    cis = [_percentile_ci(e, confidence) for e in estimates(boot)]
+    point = estimates(terms.sum(axis=1).reshape(-1))
+    lo = hi = np.full((3, n_p), np.nan)
+    if n >= 2 and n_boot > 0:
+        # Every pair and statistic takes the same resampled samples: the pairing of the design.
+        columns = np.concatenate(terms, axis=1)  # (n, 4 P)
+        lo, hi = _bootstrap_ci(columns, estimates, n_boot=n_boot, seed=seed, confidence=confidence)
+    n_pairs_all = terms[0].sum(axis=0)
     rows = []
     for p, (c, b) in enumerate(pairs):
-        n_pairs = int(full[0, p])
+        n_pairs = int(n_pairs_all[p])
         row = {"controller": c, "baseline": b, "metric": metric, "n_pairs": n_pairs}
-        for name, est, (lo, hi) in zip(("diff", "rel", "win"), point, cis, strict=True):
+        for s, name in enumerate(("diff", "rel", "win")):
             key = {"diff": "mean_diff", "rel": "rel_diff", "win": "win_rate"}[name]
             ci_ok = n_pairs > 1
-            row[key] = est[p] if n_pairs else np.nan
-            row[f"{name}_ci_low"] = lo[p] if ci_ok else np.nan
-            row[f"{name}_ci_high"] = hi[p] if ci_ok else np.nan
+            row[key] = point[s, p] if n_pairs else np.nan
+            row[f"{name}_ci_low"] = lo[s, p] if ci_ok else np.nan
+            row[f"{name}_ci_high"] = hi[s, p] if ci_ok else np.nan
         rows.append(row)
     return pd.DataFrame(rows, columns=PAIRED_COLUMNS)
 
@@ -479,18 +540,6 @@ SOBOL_COLUMNS = (
 )
 
 
-def _saltelli_2010(f_a: np.ndarray, f_b: np.ndarray, f_ab: np.ndarray) -> np.ndarray:
-    """First-order and total indices (2, d, ...) from f_A, f_B (..., N) and f_AB (d, ..., N).
-
-    Saltelli et al. (2010) Table 2 (b) and (f), the estimator of ``scipy.stats.sobol_indices``.
-    """
-    var = np.var(np.stack([f_a, f_b]), axis=(0, -1))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        first = np.mean(f_b * (f_ab - f_a), axis=-1) / var
-        total = 0.5 * np.mean((f_a - f_ab) ** 2, axis=-1) / var
-    return np.stack([first, total])
-
-
 def sobol(
     results: pd.DataFrame,
     metric: str,
@@ -506,8 +555,9 @@ def sobol(
     The blocks A, B, AB_i are read back from ``sample`` (layout in :mod:`jaxquad.study.design`);
     the indices are ``scipy.stats.sobol_indices(func={"f_A", "f_B", "f_AB"})`` (Saltelli 2010
     estimators). CIs are BCa bootstrap intervals over the N base points: the statistic and
-    method of ``SobolResult.bootstrap`` (tests/test_stats.py checks the statistic against it),
-    run through ``scipy.stats.bootstrap`` with ``rng=numpy.random.default_rng(seed)``, because
+    method of ``SobolResult.bootstrap`` (the result's own estimator on its centred outputs;
+    tests/test_stats.py checks it against that method, and the indices against SALib), run
+    through ``scipy.stats.bootstrap`` with ``numpy.random.default_rng(seed)``, because
     ``SobolResult.bootstrap`` draws from numpy's global state and so cannot be seeded without
     changing other code's random numbers.
 
@@ -552,7 +602,7 @@ def sobol(
             f = v.reshape(d + 2, base)
             res = sps.sobol_indices(func={"f_A": f[:1], "f_B": f[1:2], "f_AB": f[2:, None]}, n=base)
             est = np.stack([res.first_order, res.total_order]).reshape(2, d)
-            lo, hi = _sobol_ci(f, confidence, n_boot, seed)
+            lo, hi = _sobol_ci(res, confidence, n_boot, seed)
         for i, p in enumerate(names):
             rows.append(
                 {
@@ -572,27 +622,47 @@ def sobol(
     return pd.DataFrame(rows, columns=SOBOL_COLUMNS)
 
 
-def _sobol_ci(f: np.ndarray, confidence: float, n_boot: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """BCa CIs (2, d) of the indices from the blocks f (d + 2, N), resampling base points."""
-    # Centred on the mean of A and B once, as scipy.stats.sobol_indices does (Sobol' and Levitan 1999).
-    f = f - f[:2].mean()
-    f_a, f_b, f_ab = f[0], f[1], f[2:]
+def _sobol_statistic(res):
+    """The statistic of ``SobolResult.bootstrap``, vectorised: indices (2, d, ...) of resamples idx (..., N).
+
+    ``SobolResult.bootstrap`` applies the result's estimator (``_indices_method``, Saltelli 2010
+    unless ``sobol_indices`` was given another) to the base points idx of its outputs as
+    ``sobol_indices`` left them (centred once on the mean of A and B, Sobol' and Levitan 1999).
+    It is not vectorised (scipy loops over the resamples); here each resample is one output of
+    the estimator's ``(s, n)`` layout, so a batch of resamples is one call. ``_indices_method``
+    and ``_f_*`` are private attributes of ``SobolResult``, the ones its bootstrap reads;
+    tests/test_stats.py checks this statistic against that method, so it fails if they change.
+    """
+    f_a, f_b, f_ab = res._f_A[0], res._f_B[0], res._f_AB[:, 0]  # (N,), (N,), (d, N)
+    d = f_ab.shape[0]
 
     def statistic(idx, axis=-1):
         idx = np.moveaxis(np.asarray(idx, np.intp), axis, -1)
-        return _saltelli_2010(f_a[idx], f_b[idx], f_ab[:, idx])
+        flat = idx.reshape(-1, idx.shape[-1])  # (b, m): resample j is output j
+        with np.errstate(divide="ignore", invalid="ignore"):
+            est = np.asarray(res._indices_method(f_a[flat], f_b[flat], f_ab[:, flat]))
+        est = est.reshape(2, len(flat), d)  # undo the estimator's squeeze of b == 1 or d == 1
+        return np.moveaxis(est, 1, -1).reshape(2, d, *idx.shape[:-1])
 
+    return statistic
+
+
+def _sobol_ci(res, confidence: float, n_boot: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """BCa CIs (2, d) of the indices of a ``SobolResult``, resampling its N base points."""
+    n, d = res._f_A.shape[-1], res._f_AB.shape[0]
     with warnings.catch_warnings():  # a constant metric: degenerate bootstrap, NaN CIs
         warnings.simplefilter("ignore", RuntimeWarning)
         warnings.simplefilter("ignore", sps.DegenerateDataWarning)
         boot = sps.bootstrap(
-            (np.arange(f.shape[1]),),
-            statistic,
+            (np.arange(n),),
+            _sobol_statistic(res),
             vectorized=True,
             method="BCa",
             n_resamples=n_boot,
+            # A batch gathers (d + 2) outputs per index, for the resamples and for BCa's jackknife.
+            batch=max(1, _BATCH_COUNTS // ((d + 2) * n)),
             confidence_level=confidence,
-            rng=np.random.default_rng(seed),
+            **{_RNG_KEYWORD: np.random.default_rng(seed)},
         )
     return np.asarray(boot.confidence_interval.low), np.asarray(boot.confidence_interval.high)
 
