@@ -449,7 +449,7 @@ def _write_report(ctx: typer.Context, run_dir: Path, *, after_sweep: bool = Fals
             f"rerun `jaxquad report {run_dir}`",
             1,
         )
-    typer.echo(f"report: {paths['html']} and {paths['pdf']}")
+    typer.echo(f"report: {paths['html']}" + (f" and {paths['pdf']}" if "pdf" in paths else " (no PDF)"))
 
 
 @app.command("readings")

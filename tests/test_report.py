@@ -188,22 +188,155 @@ def test_provenance_says_where_the_chunks_ran(run, tmp_path):
     assert dict(collect(copy).provenance)["computed on"].startswith("dask cluster at tcp://10.0.0.1:8786")
 
 
-def test_pdf_pages_and_text(run):
+def _pdf_runs(reader):
+    """(text, fill colour) of every text run the PDF draws, in order: pypdf calls the operator visitor
+    before the text visitor, so the last ``rg`` seen is the colour a run is drawn in."""
+    runs, colour = [], [None]
+
+    def operand(op, args, cm, tm):
+        if op == b"rg":
+            colour[0] = tuple(round(float(a), 3) for a in args)
+
+    def text(t, cm, tm, font, size):
+        if t.strip():
+            runs.append((t, colour[0]))
+
+    for page in reader.pages:
+        page.extract_text(visitor_operand_before=operand, visitor_text=text)
+    return runs
+
+
+def _words(text: str) -> set[str]:
+    """Words, split at white space and at brackets and punctuation around them (which pypdf may or may
+    not set apart from an inline element); a hyphen or slash stays part of its word."""
+    return set(re.findall(r"[^\s()\[\];,:\"']+", text))
+
+
+def test_the_pdf_is_the_html_laid_out_for_print(run):
+    """report.pdf is report.html through WeasyPrint: every section title of the HTML in its text, one
+    page at least per section, numbered pages, no word of the HTML broken across lines, and verdicts
+    in their colour."""
+    import html as html_mod
+
     pypdf = pytest.importorskip("pypdf")
-    reader = pypdf.PdfReader(run[1]["pdf"])
-    assert len(reader.pages) >= 12  # title, tables, one page per figure, study file, appendix
-    text = "\n".join(p.extract_text() for p in reader.pages)
-    for s in (
-        "jaxquad report: tiny-report",
-        "Provenance",
-        "Mean [95% CI] per controller",
-        "The paper's claims",
-        "Distributions per controller",
-        "interpretation defaults",
-        "seed",
-    ):
-        assert s in text, s
-    assert "reproduced" in text
+    from jaxquad.report.content import Table, collect
+
+    out, paths = run
+    html = paths["html"].read_text()
+    reader = pypdf.PdfReader(paths["pdf"])
+    pages = [p.extract_text() for p in reader.pages]
+    text = "\n".join(pages)
+
+    def heads(tag):
+        return [
+            html_mod.unescape(re.sub(r"<[^>]+>", "", t)) for t in re.findall(rf"<{tag}>(.*?)</{tag}>", html)
+        ]
+
+    titles = heads("h2")
+    assert len(titles) >= 10 and "Results at a glance" in titles[0] and titles[-1] == "Provenance"
+    for t in titles + heads("h3"):
+        assert " ".join(t.split()) in " ".join(text.split()), t
+    # Each section starts a page: the page a title is on grows with the section.
+    first = [next(i for i, p in enumerate(pages) if t.split(":")[0] in p) for t in titles]
+    assert first == sorted(first) and len(set(first)) == len(titles)
+    assert all(f"page {i + 1} of {len(pages)}" in p for i, p in enumerate(pages))
+    # Every word the PDF shows is a word of the page (or of its page footers): a word broken across
+    # two lines would leave two fragments that are not. Prose may break after a hyphen, as print does.
+    body = re.sub(r"<(style|script)[^>]*>.*?</\1>", " ", html, flags=re.S)
+    inline_joined = re.sub(r"</?(code|strong|span)\b[^>]*>", "", body)
+    allowed = _words(html_mod.unescape(re.sub(r"<[^>]+>", " ", inline_joined)))
+    allowed |= _words(f"page of {len(pages)} " + " ".join(map(str, range(len(pages) + 1))))
+    lines = text.splitlines()
+    at_hyphen = {
+        w
+        for a, b in zip(lines, lines[1:], strict=False)
+        if a.split() and b.split() and a.split()[-1].endswith("-")
+        for w in _words(f"{a.split()[-1]} {b.split()[0]}")
+        if _words(a.split()[-1] + b.split()[0]) <= allowed
+    }
+    broken = sorted(_words(text) - allowed - at_hyphen)
+    assert broken == [], broken[:20]
+    # And the table cells' words in particular (the claims' reasons and the CIs wrap the most).
+    cells = {w for s in collect(out).sections for b in s.blocks if isinstance(b, Table)
+             for row in b.rows for c in row for w in _words(str(c))}  # fmt: skip
+    assert cells - _words(text) == set()
+    # Verdicts drawn in their colours (html.py's .v-* rules).
+    colour = {"not reproduced": (0.698, 0.235, 0.0), "reproduced": (0.0, 0.42, 0.31)}
+    drawn = {(t.strip(), c) for t, c in _pdf_runs(reader) if t.strip() in colour}
+    assert drawn and all(c == colour[t] for t, c in drawn), drawn
+
+
+def test_without_weasyprint_the_html_is_written_and_the_pdf_removed(run, tmp_path, monkeypatch):
+    import jaxquad.report.pdf as pdf
+    from jaxquad.report import build_report
+
+    copy = tmp_path / "run"
+    shutil.copytree(run[0], copy)
+    assert (copy / "report.pdf").is_file()
+    monkeypatch.setattr(pdf, "_weasyprint", lambda: (None, "OSError: cannot load library 'libpango-1.0-0'"))
+    with pytest.warns(RuntimeWarning, match="libpango-1.0-0 libpangoft2-1.0-0; report.html is complete"):
+        paths = build_report(copy)
+    assert "pdf" not in paths and not (copy / "report.pdf").exists()
+    assert paths["html"].read_text() == run[1]["html"].read_text().replace(
+        str(run[0].resolve()), str(copy.resolve())
+    ).replace(_written(run[1]["html"]), _written(paths["html"]))
+
+
+def _written(path) -> str:
+    return re.search(r"<dt>report written</dt><dd>([^<]*)</dd>", path.read_text()).group(1)
+
+
+def test_the_report_opens_with_its_results_and_shows_no_markup_or_paths(run):
+    import numpy as np
+    import pandas as pd
+
+    from jaxquad.report.content import collect
+
+    out, paths = run
+    html = paths["html"].read_text()
+    order = [m.group(1) for m in re.finditer(r'<section id="([\w-]+)"', html)]
+    assert order[0] == "results" and order[-2:] == ["appendix", "provenance"]
+    # The headline's "vs do-afmpc" is the ratio of paired means, computed here from results.parquet.
+    res = pd.read_parquet(out / "results.parquet")
+    res["rmse_norm_rad"] = np.sqrt(sum(res[f"rmse_{a}_rad"] ** 2 for a in ("roll", "pitch", "yaw")))
+    head = next(s for s in collect(out).sections if s.id == "results")
+    rows = {r[0]: r for r in head.blocks[1].rows}
+    wide = res.pivot(index="sample", columns="controller", values="rmse_norm_rad")
+    ok = ~res.pivot(index="sample", columns="controller", values="diverged").astype(bool)
+    both = ok["pid"] & ok["do-afmpc"] & np.isfinite(wide["pid"]) & np.isfinite(wide["do-afmpc"])
+    change = wide.loc[both, "pid"].mean() / wide.loc[both, "do-afmpc"].mean() - 1
+    assert rows["pid"][2].startswith(f"{100 * change:+.1f}% [")
+    assert rows["do-afmpc"][2] == "(baseline)"
+    assert rows["pid"][4] == f"{int((~ok['pid']).sum())} / 16"
+    # No literal markdown, no file of the development tree.
+    visible = re.sub(r"<(style|script)[^>]*>.*?</\1>", " ", html, flags=re.S)
+    for literal in ("\\|", "**", "`", "docs/", "shared/", "README"):
+        assert literal not in visible, literal
+
+
+def test_a_spread_that_dwarfs_the_others_gets_one_axis_per_controller():
+    import numpy as np
+    import pandas as pd
+
+    from jaxquad.report import figures as F
+
+    rng = np.random.default_rng(0)
+    n = 200
+    wide = rng.lognormal(0, 1.0, n)  # PID-like long tail
+    narrow = 1 + 0.01 * rng.standard_normal(n)  # an MPC, 1% spread
+    res = pd.DataFrame(
+        {
+            "controller": ["a"] * n + ["b"] * n,
+            "sample": list(range(n)) * 2,
+            "diverged": False,
+            "m_rad": np.r_[wide, narrow],
+            "same_rad": np.r_[narrow, narrow + 0.01],
+        }
+    )
+    fig = F.distributions(res, ["a", "b"], ["m_rad", "same_rad"])
+    per_row = [len(sub.axes) for sub in fig.subfigs]
+    assert per_row == [2, 1]  # m: own axis per controller; same: one shared axis
+    assert "one axis per controller" in fig.subfigs[0]._suptitle.get_text()
 
 
 def test_html_renders_in_headless_chromium(run, tmp_path):
@@ -235,6 +368,12 @@ window.addEventListener('load', function () {
   document.body.setAttribute('data-errors', errs.join(' | ') || 'none');
   document.body.setAttribute('data-width', document.documentElement.scrollWidth);
   document.body.setAttribute('data-viewport', window.innerWidth);
+  var boxes = [].slice.call(document.querySelectorAll('.wrap'));
+  var wide = boxes.filter(function (w) { return w.scrollWidth > w.clientWidth + 1; });
+  document.body.setAttribute('data-tables', boxes.length);
+  document.body.setAttribute('data-scrolling', wide.map(function (w) {
+    var h = w.previousElementSibling; return (h ? h.textContent : '?') + ' ' + w.scrollWidth;
+  }).join(' | ') || 'none');
 });
 </script>"""
     assert "script-src 'none'" in html
@@ -280,8 +419,12 @@ window.addEventListener('load', function () {
         attrs = dict(re.findall(r'data-(\w+)="([^"]*)"', body.group(1)))
         assert attrs.get("errors") == "none", attrs
         assert int(attrs["images"]) >= 6 and attrs["broken"] == "0", attrs
-        # The page itself never scrolls sideways (wide tables scroll inside their own box).
+        # The page itself never scrolls sideways (on a phone, wide tables scroll inside their own box);
+        # in a 1280 px window no table has a hidden part to scroll to.
         assert int(attrs["viewport"]) == width and int(attrs["width"]) <= width, attrs
+        assert int(attrs["tables"]) >= 10, attrs
+        if label == "desktop":
+            assert attrs["scrolling"] == "none", attrs
         shots[label] = tmp_path / f"report-{label}.png"
         subprocess.run(
             [*common, f"--window-size={size}", f"--screenshot={shots[label]}", frame.as_uri()],

@@ -67,9 +67,7 @@ class Table:
     headers: tuple[str, ...]
     rows: tuple[tuple[str, ...], ...]
     note: str = ""
-    #: One CSS class per row ("" for none), e.g. a verdict.
-    row_classes: tuple[str, ...] = ()
-    #: Cells of prose that should wrap (else numbers, kept on one line; the table scrolls).
+    #: Cells of prose (wider columns); else numbers, which wrap only between a value and its CI.
     wrap: bool = False
 
 
@@ -79,7 +77,6 @@ class Figure:
     title: str
     caption: str
     png: bytes
-    fig: object = dataclasses.field(repr=False, compare=False, default=None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -235,7 +232,7 @@ def _param_units(study, params) -> dict[str, str]:
 
 
 def _figure(name, title, caption, fig) -> Figure:
-    return Figure(name=name, title=title, caption=caption, png=F.png_bytes(fig), fig=fig)
+    return Figure(name=name, title=title, caption=caption, png=F.png_bytes(fig))
 
 
 def _summary_section(res, controllers) -> Section:
@@ -256,16 +253,13 @@ def _summary_section(res, controllers) -> Section:
             "not settled" if d["n_used"] == 0 else value if share == 1 else f"{value} ({share:.0%} settled)"
         )
 
+    # Metrics as rows, controllers as columns: four or five columns fit any window, eleven did not.
     means = Table(
         "Mean [95% CI] per controller",
-        ("controller", "failed", *(F.axis_label(m) for m in metrics)),
-        tuple(
-            (
-                c,
-                str(int(desc.loc[(c, metrics[0]), "n_failed"])),
-                *(cell(c, m) for m in metrics),
-            )
-            for c in controllers
+        ("metric", *controllers),
+        (
+            ("failed samples", *(str(int(desc.loc[(c, metrics[0]), "n_failed"])) for c in controllers)),
+            *((F.axis_label(m), *(cell(c, m) for c in controllers)) for m in metrics),
         ),
         note="Means over the samples that did not diverge and whose value is finite; the settling time "
         "(||e|| < 0.05 rad for good) is over the runs that settle, with their share when not all do. The CI "
@@ -289,13 +283,76 @@ def _summary_section(res, controllers) -> Section:
         tuple(rows),
         note="CVaR 95%: the mean of the worst 5% of the samples; worst: the largest value (lower is better).",
     )
+    axes = [m for m in ("rmse_roll_rad", "rmse_pitch_rad", "rmse_yaw_rad") if m in res]
     dist = _figure(
         "distributions",
         "Distributions per controller",
-        f"{F.display(KEY_METRIC)[0]} and the roll RMSE of every sample, per controller.",
-        F.distributions(res, controllers, [KEY_METRIC, "rmse_roll_rad"]),
+        f"The per-axis RMSE of every sample, per controller ({DISTRIBUTION_KEY}).",
+        F.distributions(res, controllers, axes),
     )
     return Section("summary", "Summary", (means, dist, tails))
+
+
+DISTRIBUTION_KEY = "violin: density; box: quartiles; dots: samples"
+
+
+def _headline_section(res, controllers, baseline, paper, timing) -> Section:
+    """What a reader wants first: the verdicts on the paper's claims and the key metric per controller
+    against the baseline (one table, one figure); the sections after it hold the details."""
+    blocks = []
+    verdicts = claims_mod.evaluate(paper, res, timing) if paper is not None else []
+    if verdicts:
+        blocks.append(
+            Table(
+                "The paper's claims: verdicts",
+                ("claim", "verdict", "reason"),
+                tuple((v.claim.text, v.verdict, v.reason) for v in verdicts),
+                note=CLAIM_RULE,
+                wrap=True,
+            )
+        )
+    label, factor, unit = F.display(KEY_METRIC)
+    desc = stats.describe(res, [KEY_METRIC]).set_index("controller")
+    others = [c for c in controllers if c != baseline]
+    pairs = stats.paired(res, KEY_METRIC, baseline=baseline).set_index("controller") if others else None
+    rows = []
+    for c in controllers:
+        d = desc.loc[c]
+        mean = fmt_ci(*(d[k] * factor for k in ("mean", "mean_ci_low", "mean_ci_high")))
+        if c == baseline:
+            versus, wins = "(baseline)", "-"
+        else:
+            p = pairs.loc[c]
+            versus = pct_ci(p["rel_diff"], p["rel_ci_low"], p["rel_ci_high"])
+            wins = f"{100 * p['win_rate']:.0f}%"
+        rows.append((c, mean, versus, wins, f"{int(d['n_failed'])} / {int(d['n_samples'])}"))
+    blocks.append(
+        Table(
+            f"{label} per controller, against {baseline}",
+            (
+                "controller",
+                f"mean [95% CI] [{unit}]",
+                f"vs {baseline} [95% CI]",
+                f"lower than {baseline} on",
+                "failed",
+            )  # fmt: skip
+            if others
+            else ("controller", f"mean [95% CI] [{unit}]", "-", "-", "failed"),
+            tuple(rows),
+            note=f"vs {baseline}: the paired relative difference of the mean (negative: lower, i.e. better, "
+            f"than {baseline}); lower on: the share of samples where the controller's value is below "
+            f"{baseline}'s (ties count half); failed: diverged or non-finite samples, left out of the mean.",
+        )
+    )
+    blocks.append(
+        _figure(
+            "headline",
+            f"{label} per controller",
+            f"Every sample's {label} ({DISTRIBUTION_KEY}).",
+            F.distributions(res, controllers, [KEY_METRIC]),
+        )
+    )
+    return Section("results", "Results at a glance", tuple(blocks))
 
 
 def _baseline(study, controllers) -> str:
@@ -535,7 +592,7 @@ def _timing_section(run_dir) -> Section | None:
 
 
 def _paper_section(paper, res, timing, source: str) -> Section | None:
-    if paper is None or not (paper.tables or paper.claims):
+    if paper is None or not (paper.tables or paper.note):
         return None
     blocks = []
     if paper.note:
@@ -562,18 +619,6 @@ def _paper_section(paper, res, timing, source: str) -> Section | None:
                 + "Paper: as printed. Ours: mean [95% CI] in the paper's printed unit where a conversion "
                 "exists "
                 "(rad to deg, us to ms); '-' where no sample has a valid value (e.g. no run settled).",
-            )
-        )
-    verdicts = claims_mod.evaluate(paper, res, timing)
-    if verdicts:
-        blocks.append(
-            Table(
-                "The paper's claims",
-                ("claim", "verdict", "reason"),
-                tuple((v.claim.text, v.verdict, v.reason) for v in verdicts),
-                note=CLAIM_RULE,
-                wrap=True,
-                row_classes=tuple(v.verdict.replace(" ", "-") for v in verdicts),
             )
         )
     return Section("paper", f"The paper's figures beside ours ({source})", tuple(blocks))
@@ -604,7 +649,7 @@ def _readings_section(run_dir: Path, paper) -> Section | None:
     n = index["samples"]
     intro = Text(
         f"The study's first {n} samples, run again under each alternative reading of the paper alone (the "
-        "controllers it can change; docs/paper-notes.md says what each reading is), against the same samples "
+        "controllers it can change; the appendix says what each reading is), against the same samples "
         "under jaxquad's default readings. A change is the paired relative change of the mean with its 95% "
         "bootstrap CI. Single closed loops can move much more than these means: the comparison that holds "
         "is the distribution over samples."
@@ -654,7 +699,8 @@ def parse_markdown(text: str) -> tuple:
 
     def flush():
         if para:
-            blocks.append(("p", " ".join(para)))
+            # Pipes are escaped in the notes' paragraphs too (|phi|), as GitHub needs them in tables.
+            blocks.append(("p", " ".join(para).replace("\\|", "|")))
             para.clear()
         if table:
             cells = [
@@ -672,8 +718,7 @@ def parse_markdown(text: str) -> tuple:
             blocks.append(("h", level, line.lstrip("#").strip()))
         elif line.strip().startswith("|"):
             if para:
-                blocks.append(("p", " ".join(para)))
-                para.clear()
+                flush()
             table.append(line)
         elif not line.strip():
             flush()
@@ -858,6 +903,7 @@ def collect(run_dir: Path) -> Report:
     baseline = _baseline(study, controllers)
     source = paper.source if paper is not None and paper.source else "paper"
     sections = [
+        _headline_section(res, controllers, baseline, paper, timing),
         _paper_section(paper, res, timing, source),
         _readings_section(run_dir, paper),
         _summary_section(res, controllers),

@@ -127,33 +127,65 @@ def _values(res, controller: str, metric: str) -> np.ndarray:
 # ---------------------------------------------------------------------------
 
 
+#: A controller whose middle 90% spans less than this share of a shared axis reads as a flat line
+#: (e.g. three MPCs beside PID's long tail): its metric then gets one panel per controller.
+SQUASHED = 1 / 10
+
+
+def _squashed(data) -> bool:
+    filled = [d for d in data if len(d)]
+    if len(filled) < 2:
+        return False
+    lo = min(d.min() for d in filled)
+    hi = max(d.max() for d in filled)
+    if not hi > lo:
+        return False
+    spans = [np.subtract(*np.percentile(d, [95, 5])) for d in filled]
+    return min(spans) < SQUASHED * (hi - lo)
+
+
+def _violin(ax, data, positions, colours, rng) -> None:
+    """Violin (density), box (quartiles) and jittered dots (samples) of each array at its position."""
+    parts = ax.violinplot(data, positions=positions, showextrema=False, widths=0.8)
+    for body, c in zip(parts["bodies"], colours, strict=True):
+        body.set_facecolor(c)
+        body.set_alpha(0.35)
+    ax.boxplot(data, positions=positions, widths=0.18, showfliers=False, medianprops={"color": "black"})
+    for x, d, c in zip(positions, data, colours, strict=True):
+        ax.plot(x + 0.28 + rng.uniform(-0.08, 0.08, len(d)), d, ".", ms=2.5, alpha=0.5, color=c)
+
+
 @styled
 def distributions(res, controllers, metrics):
-    """Violin + box + points of each metric per controller, one panel per metric."""
+    """Violin + box + points of each metric per controller, one row per metric.
+
+    A row shares one axis across controllers where that reads; where one controller's spread dwarfs
+    another's (:data:`SQUASHED`), each controller gets its own panel and axis, and the row's title says so.
+    """
     n = len(metrics)
-    fig = new_figure(2.8 * n)
-    axes = fig.subplots(n, 1, squeeze=False)[:, 0]
+    fig = new_figure(3.0 * n)
+    rows = fig.subfigures(n, 1, squeeze=False)[:, 0]
     col = colors(controllers)
     rng = np.random.default_rng(0)
-    for ax, metric in zip(axes, metrics, strict=True):
+    for sub, metric in zip(rows, metrics, strict=True):
         _, factor, _ = display(metric)
         data = [_values(res, c, metric) * factor for c in controllers]
+        if _squashed(data):
+            sub.suptitle(f"{axis_label(metric)}: one axis per controller (spreads differ widely)", size=10)
+            axes = sub.subplots(1, len(controllers), squeeze=False)[0]
+            for ax, c, d in zip(axes, controllers, data, strict=True):
+                if len(d):
+                    _violin(ax, [d], [0], [col[c]], rng)
+                else:
+                    ax.text(0.5, 0.5, "no valid\nsamples", ha="center", va="center", transform=ax.transAxes)
+                ax.set_xticks([0], [c])
+                ax.set_xlim(-0.6, 0.6)
+            axes[0].set_ylabel(display(metric)[2])
+            continue
+        ax = sub.subplots()
         pos = [i for i, d in enumerate(data) if len(d)]
         if pos:
-            parts = ax.violinplot([data[i] for i in pos], positions=pos, showextrema=False, widths=0.8)
-            for body, i in zip(parts["bodies"], pos, strict=True):
-                body.set_facecolor(col[controllers[i]])
-                body.set_alpha(0.35)
-            ax.boxplot(
-                [data[i] for i in pos],
-                positions=pos,
-                widths=0.18,
-                showfliers=False,
-                medianprops={"color": "black"},
-            )
-            for i in pos:
-                jitter = rng.uniform(-0.08, 0.08, len(data[i]))
-                ax.plot(i + 0.28 + jitter, data[i], ".", ms=2.5, alpha=0.5, color=col[controllers[i]])
+            _violin(ax, [data[i] for i in pos], pos, [col[controllers[i]] for i in pos], rng)
         for i, d in enumerate(data):
             if not len(d):
                 ax.text(
@@ -162,7 +194,6 @@ def distributions(res, controllers, metrics):
         ax.set_xticks(range(len(controllers)), controllers)
         ax.set_xlim(-0.6, len(controllers) - 0.4)
         ax.set_ylabel(axis_label(metric))
-    axes[-1].set_xlabel("controller (violin: density; box: quartiles; dots: samples)")
     return fig
 
 
