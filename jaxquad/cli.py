@@ -8,6 +8,7 @@ runs: JAX, matplotlib and pandas take seconds to import, which ``jaxquad --help`
 from __future__ import annotations
 
 import functools
+import inspect
 import json
 import math
 import sys
@@ -27,10 +28,62 @@ from jaxquad.scenario import SCENARIOS
 from jaxquad.simulate import DISTURBANCE_STEPS
 from jaxquad.study.errors import OptionError, StudyError
 
+# Help texts: Typer shows them through rich, which reads "[cluster]" as markup and keeps a
+# docstring's line breaks, so a paragraph broke mid-sentence at any width. Every command (and the
+# group) is built by these classes: each docstring paragraph becomes one line (rich wraps it to the
+# terminal), list items stay lines, every help text is escaped, and an option with choices gets a
+# short metavar (long ones wrapped mid-word) and a help that names the choices.
+
+
+def _reflow(doc: str) -> str:
+    """One line per paragraph of a docstring and per item of a list ("- "); rich markup escaped."""
+    from rich.markup import escape
+
+    paragraphs = []
+    for para in inspect.cleandoc(doc).split("\n\n"):
+        items: list[str] = []
+        for line in para.splitlines():
+            if line.lstrip().startswith(("- ", "* ")) or not items:
+                items.append(line.strip())
+            else:
+                items[-1] += " " + line.strip()
+        paragraphs.append("\n".join(escape(i) for i in items))
+    return "\n\n".join(paragraphs)
+
+
+def _tidy(command) -> None:
+    from rich.markup import escape
+
+    command.help = _reflow(command.help or "")
+    for p in command.params:
+        text = getattr(p, "help", None) or ""
+        desc = getattr(p, "type_descriptor", None)  # Typer's own record of the annotation
+        choices = [getattr(c, "value", c) for c in desc.choices or ()] if desc and desc.is_choice else None
+        if choices and p.metavar is None:
+            p.metavar = f"<{p.name.replace('_', '-')}>"
+            if not all(str(c) in text for c in choices):
+                text = f"{text} One of: {', '.join(map(str, choices))}.".strip()
+        if text:
+            p.help = escape(text)
+
+
+class _Command(typer.core.TyperCommand):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        _tidy(self)
+
+
+class _Group(typer.core.TyperGroup):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        _tidy(self)
+
+
 app = typer.Typer(
     help="JAX-vectorised robustness studies for quadrotor attitude control (DO-AFMPC and baselines).",
     no_args_is_help=True,
     add_completion=False,
+    cls=_Group,
 )
 
 ScenarioName = Enum("ScenarioName", {n.replace("-", "_"): n for n in SCENARIOS}, type=str)
@@ -139,7 +192,7 @@ def _bad(param: str, message: str) -> typer.BadParameter:
     return typer.BadParameter(message, param_hint=param)
 
 
-@app.command()
+@app.command(cls=_Command)
 def simulate(
     ctx: typer.Context,
     controller: Annotated[
@@ -269,7 +322,7 @@ def simulate(
     typer.echo(json.dumps(result.summary) if as_json else result.table())
 
 
-@app.command()
+@app.command(cls=_Command)
 def sweep(
     ctx: typer.Context,
     study: Annotated[
@@ -319,7 +372,7 @@ def sweep(
         str | None,
         typer.Option(
             help="Run the chunks on a dask.distributed cluster, e.g. tcp://127.0.0.1:8786 (needs "
-            "jaxquad\\[cluster]). Chunks are stored here as they finish; results equal a local run.",
+            "jaxquad[cluster]). Chunks are stored here as they finish; results equal a local run.",
             show_default=False,
         ),
     ] = None,
@@ -369,7 +422,7 @@ def sweep(
     _finish_sweep(ctx, _sweep_or_exit(ctx, run_sweep, study, **options), report, readings, devices, progress)
 
 
-@app.command("resume")
+@app.command("resume", cls=_Command)
 def resume_command(
     ctx: typer.Context,
     run_dir: Annotated[
@@ -452,7 +505,7 @@ def _write_report(ctx: typer.Context, run_dir: Path, *, after_sweep: bool = Fals
     typer.echo(f"report: {paths['html']}" + (f" and {paths['pdf']}" if "pdf" in paths else " (no PDF)"))
 
 
-@app.command("readings")
+@app.command("readings", cls=_Command)
 def readings_command(
     ctx: typer.Context,
     run_dir: Annotated[
@@ -506,7 +559,7 @@ def readings_command(
         _write_report(ctx, run_dir)
 
 
-@app.command("report")
+@app.command("report", cls=_Command)
 def report_command(
     ctx: typer.Context,
     run_dir: Annotated[
@@ -527,7 +580,7 @@ def report_command(
     _write_report(ctx, run_dir)
 
 
-@app.command()
+@app.command(cls=_Command)
 def tune(
     ctx: typer.Context,
     study: Annotated[Path, typer.Argument(help="Study file (TOML): its plants, scenario, controllers.")],
@@ -610,7 +663,7 @@ def tune(
         _write_report(ctx, result.out / "heldout", after_sweep=True)
 
 
-@app.command("worst-case")
+@app.command("worst-case", cls=_Command)
 def worst_case(
     ctx: typer.Context,
     study: Annotated[Path, typer.Argument(help="Study file (TOML): its uncertain parameters are the box.")],

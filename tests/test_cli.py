@@ -1,6 +1,7 @@
 """`jaxquad simulate`: JSON output, plots, and exit code 2 with a named option on bad input."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -217,3 +218,51 @@ def test_plain_progress_lines_come_while_nothing_advances(monkeypatch, capsys):
     assert len(lines) >= 3
     assert any("[a 0/4 (first chunk (compiles))]" in line for line in lines)
     assert lines[-1].startswith("job: 4/4 samples (100%)") and "ETA 0:00:00" in lines[-1]
+
+
+def _help(args, width):
+    """The help of a command as rich draws it at a terminal width (rich reads COLUMNS)."""
+    res = CliRunner().invoke(app, [*args, "--help"], env={"COLUMNS": str(width), "TERM": "dumb"})
+    assert res.exit_code == 0, res.output
+    return res.output
+
+
+def _flat(text: str) -> str:
+    """The help's words in order, without the option boxes' frames."""
+    return " ".join(re.sub(r"[│╭╮╰╯─]", " ", text).split())
+
+
+@pytest.mark.parametrize("command", ["sweep", "simulate", "readings", "tune", "worst-case"])
+def test_help_paragraphs_reflow_to_the_terminal_width(command):
+    import inspect
+
+    from jaxquad import cli
+
+    callback = next(c.callback for c in app.registered_commands if c.callback.__name__.replace("_", "-")
+                    in (command, f"{command}-command"))  # fmt: skip
+    doc = inspect.cleandoc(callback.__doc__)
+    for width in (80, 160):
+        out = _help([command], width)
+        head = out.split("╭")[0]  # the command's own text, above the option boxes
+        paragraphs = [p.splitlines() for p in re.split(r"\n\s*\n", head) if p.strip()][1:]  # after Usage
+        for lines in paragraphs:
+            lines = [ln.strip() for ln in lines]
+            if any(ln.startswith(("- ", "* ")) for ln in lines):
+                continue  # a list: a line per item
+            # A line of a paragraph ends only where the next word would not fit: every line but the
+            # last is filled to within a word of the width (rich draws a 1-space margin each side).
+            for ln, nxt in zip(lines, lines[1:], strict=False):
+                assert len(ln) + 1 + len(nxt.split()[0]) > width - 2, (width, ln)
+        # Every paragraph of the docstring is there, word for word.
+        for para in cli._reflow(doc).split("\n\n"):
+            assert " ".join(para.replace("\\[", "[").split()) in _flat(head), para
+
+
+def test_help_shows_square_brackets_and_names_the_choices():
+    sweep = _flat(_help(["sweep"], 120))
+    assert "Run the study's [readings] at the end" in sweep  # was eaten as rich markup
+    assert "(needs jaxquad[cluster])" in sweep and "\\[" not in sweep
+    simulate = _help(["simulate"], 80)
+    # A choice option shows a short metavar (a long one wrapped mid-word) and its help names the choices.
+    assert "<scenario>" in simulate and "<limits>" in simulate and "hover-disturba " not in simulate
+    assert "One of: paper, motor-x, motor-plus." in _flat(simulate)
