@@ -211,12 +211,12 @@ def test_plain_progress_lines_come_while_nothing_advances(monkeypatch, capsys):
 
     monkeypatch.setattr(progress, "PLAIN_INTERVAL_S", 0.05)
     with progress.ProgressBar(True, label="job", unit="samples", parts={"a": (4, 0)}, terminal=False) as bar:
-        bar.status("first chunk (compiles)", part="a")
+        bar.status("compiling", part="a")
         time.sleep(0.3)  # a compilation: no advance, lines still come
         bar.advance(4, part="a")
     lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("job: ")]
     assert len(lines) >= 3
-    assert any("[a 0/4 (first chunk (compiles))]" in line for line in lines)
+    assert any("[a 0/4 (compiling)]" in line for line in lines)
     assert lines[-1].startswith("job: 4/4 samples (100%)") and "ETA 0:00:00" in lines[-1]
 
 
@@ -266,3 +266,30 @@ def test_help_shows_square_brackets_and_names_the_choices():
     # A choice option shows a short metavar (a long one wrapped mid-word) and its help names the choices.
     assert "<scenario>" in simulate and "<limits>" in simulate and "hover-disturba " not in simulate
     assert "One of: paper, motor-x, motor-plus." in _flat(simulate)
+
+
+def test_the_eta_comes_from_measured_block_times_without_the_compiling_one(monkeypatch, capsys):
+    from jaxquad.sweep import progress
+
+    clock = [0.0]
+    monkeypatch.setattr(progress.time, "perf_counter", lambda: clock[0])
+    parts = {"a": (10, 0), "b": (10, 0)}
+    with progress.ProgressBar(True, label="job", unit="samples", parts=parts, terminal=False) as bar:
+        bar.status("compiling", part="a")  # at t = 0
+        assert bar.eta_s() is None  # nothing measured yet
+        for t, k in ((5.0, 2), (6.0, 2), (7.0, 2)):  # the first block took 5 s: it compiled
+            clock[0] = t
+            bar.advance(k, part="a")
+        # a: 4 samples in the 2 s after its first block, 0.5 s each; 4 left: 2 s. Its start-up: 5 s
+        # less its 2 samples' 1 s. b, not started: the same start-up, then 10 x 0.5 s.
+        assert bar.eta_s("a") == 2.0 and bar.eta_s("b") == 9.0 and bar.eta_s() == 11.0
+        bar._plain(force=True)
+        clock[0] = 8.0
+        bar.status("compiling", part="b")
+        clock[0] = 11.0  # b has compiled for 3 s of the 4 s start-up
+        assert bar.eta_s("b") == 6.0
+        for _ in range(2):
+            bar.advance(2, part="a")
+        assert bar.eta_s("a") == 0.0
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("job: ")]
+    assert any(line.startswith("job: 6/20 samples (30%)") and "ETA 0:00:11" in line for line in lines)

@@ -471,3 +471,26 @@ def test_a_sweep_leaves_the_process_precision_as_it_found_it(tmp_path):
         assert jax.config.jax_enable_x64 is False
     finally:
         jax.config.update("jax_enable_x64", before)
+
+
+def test_a_chunk_reports_each_block_and_equals_the_chunk_in_one_call(tmp_path):
+    """run_chunk runs a chunk a block at a time (what the progress bar counts): the blocks' samples
+    are reported as each finishes, and the rows equal one call of the whole padded chunk (lax.map
+    over its blocks), bit for bit. PID, 25 steps: a cheap program."""
+    from jaxquad.study.columns import flatten
+    from jaxquad.sweep.chunk import ChunkTask, chunk_program, padded, run_chunk
+    from jaxquad.sweep.inputs import design_rows
+
+    study = load_study(write_study(tmp_path, samples=100))
+    design = draw_design(study)
+    samples = np.arange(100)
+    task = ChunkTask(study, "pid", 0, samples, design_rows(design, samples), chunk_size=256, lanes=32)
+    blocks = []
+    rows = run_chunk(task, on_block=blocks.append)
+    assert blocks == [32, 32, 32, 4]  # the padding of the chunk to 256 is never run
+    pad = padded(samples, 128)
+    with sw.precision(study.precision):
+        inputs = sw.loop_inputs(study, "pid", {k: v[pad] for k, v in task.rows.items()}, pad)
+        whole = flatten(*chunk_program(inputs, lanes=32)[:2])
+    for name, col in whole.items():
+        assert np.array_equal(rows[name].to_numpy(), col[:100], equal_nan=True), name

@@ -368,7 +368,7 @@ def _descend(spec: TuneSpec, inputs) -> tuple[pd.DataFrame, dict, dict, float]:
 
     rows, best = [], (math.inf, theta)
     with ProgressBar(spec.progress, total=spec.steps, label=f"tune {spec.controller}") as bar:
-        bar.status("first step (compiles)")
+        bar.status("compiling")
         for k in range(spec.steps + 1):  # step `steps` only evaluates the final parameters
             (value, (_, diverged)), grads = value_and_grad(theta, inputs)
             value, grad_norm = float(value), float(optax.tree.norm(grads))

@@ -180,7 +180,7 @@ def monte_carlo(
     out = []
     label = f"worst-case {controller}: Monte Carlo"
     with ProgressBar(progress, total=len(indices), label=label, unit="samples") as bar:
-        bar.status("first batch (compiles)")
+        bar.status("compiling")
         for start in range(0, len(indices), MC_BATCH):
             idx = indices[start : start + MC_BATCH]
             if len(indices) > MC_BATCH:
@@ -229,7 +229,7 @@ def _ascend(spec: SearchSpec, values_at, u0) -> tuple[np.ndarray, np.ndarray, li
     best_u, best_j = np.asarray(u0), np.full(u0.shape[0], -np.inf)
     rows = []
     with ProgressBar(spec.progress, total=spec.steps, label=f"worst-case {spec.controller}: search") as bar:
-        bar.status("first step (compiles)")
+        bar.status("compiling")
         for k in range(spec.steps + 1):
             j = np.asarray(forward(u))
             rows += [{"step": k, "start": s, "cost": float(v)} for s, v in enumerate(j)]

@@ -1,11 +1,13 @@
-"""One chunk of a sweep: samples through one controller as a single compiled, vmapped program.
+"""One chunk of a sweep: samples through one controller, block by block, in one compiled program.
 
-A chunk of at most ``chunk_size`` samples is padded (with copies of its last sample, dropped
-afterwards) to whole blocks of ``lanes`` samples, so every chunk of a controller has the same
-shapes and compiles once, whatever the sample count. The program is
-``jit(lax.map(vmap(simulate + certificate)))`` over the blocks, the blocks sharded over the local
-devices (``jax.shard_map``). Each device runs whole blocks of the same program, so a sample's
-result does not depend on the chunk size or the device count, bit for bit (tests/test_sweep.py).
+A chunk of at most ``chunk_size`` samples runs in steps of one block of ``lanes`` samples per
+device (the last padded with copies of its last sample, dropped afterwards), so every step of a
+controller has the same shapes and compiles once, whatever the sample count. The program is
+``jit(lax.map(vmap(simulate + certificate)))`` over blocks, the blocks sharded over the local
+devices (``jax.shard_map``); a step is its one-block-per-device call, and the chunk queues all
+its steps before it awaits the first, so the caller can count finished blocks. Every block runs
+the same program, so a sample's result does not depend on the chunk size or the device count,
+bit for bit (tests/test_sweep.py).
 
 Why a fixed block width: XLA's CPU kernels round differently for different batch widths (measured
 in float32: widths 8 and 16 agree bit for bit, 32 and 64 differ from them in the last bits).
@@ -44,7 +46,8 @@ DEFAULT_CHUNK_SIZE = 256
 class ChunkTask:
     """Chunk ``index`` of ``controller``: samples ``samples`` with their design ``rows``.
 
-    ``chunk_size`` (the run's, which the padding follows) and ``lanes`` fix the program's shapes.
+    ``chunk_size`` (the run's: how many devices share a chunk's steps) and ``lanes`` fix the program's
+    shapes.
     Everything a worker needs, in a few kB: a task never depends on another worker's data.
     """
 
@@ -103,17 +106,33 @@ def padded(samples: np.ndarray, size: int) -> np.ndarray:
     return np.concatenate([np.arange(n), np.full(size - n, n - 1)])
 
 
-def run_chunk(task: ChunkTask, devices: int = 1) -> pd.DataFrame:
-    """The results rows of one chunk, sharded over ``devices`` local devices."""
+def run_chunk(task: ChunkTask, devices: int = 1, on_block=None) -> pd.DataFrame:
+    """The results rows of one chunk, sharded over ``devices`` local devices.
+
+    The chunk runs as steps of one block per device, each the same compiled program (a sample's
+    numbers depend on its block alone, never on the chunk size), dispatched asynchronously and
+    then awaited in order: ``on_block(k)`` hears of each finished step with its ``k`` real samples,
+    so progress moves per block. Steps holding only padding are not run.
+    """
     study, n = task.study, len(task.samples)
     devices = chunk_devices(task.chunk_size, devices, task.lanes)
-    pad = padded(task.samples, padded_size(task.chunk_size, devices, task.lanes))
+    step = task.lanes * devices
+    pad = padded(task.samples, -(-n // step) * step)
     rows = {k: v[pad] for k, v in task.rows.items()}
+    samples = np.asarray(task.samples)[pad]
     # Full float32 products on GPUs too (their default may be TF32); no effect on CPU.
     with precision(study.precision), jax.default_matmul_precision("highest"):
-        inputs = loop_inputs(study, task.controller, rows, np.asarray(task.samples)[pad])
-        metrics, cert, _ = chunk_program(inputs, devices=devices, lanes=task.lanes)
-        cols = {k: v[:n] for k, v in flatten(metrics, cert).items()}
+        running = []
+        for start in range(0, len(pad), step):
+            part = slice(start, start + step)
+            inputs = loop_inputs(study, task.controller, {k: v[part] for k, v in rows.items()}, samples[part])
+            running.append(chunk_program(inputs, devices=devices, lanes=task.lanes)[:2])
+        done = []
+        for i, out in enumerate(running):
+            done.append(flatten(*jax.device_get(out)))
+            if on_block is not None:
+                on_block(min(step, n - i * step))
+    cols = {k: np.concatenate([d[k] for d in done])[:n] for k in done[0]}
     return pd.DataFrame(
         {
             "controller": task.controller,

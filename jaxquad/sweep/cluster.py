@@ -141,8 +141,10 @@ class ClusterExecutor:
             "hardware": sorted(self.hardware),
         }
 
-    def run(self, tasks: list[ChunkTask]) -> Iterator[tuple[ChunkTask, pd.DataFrame]]:
-        """Submit every task; yield (task, rows) as each finishes, in completion order.
+    def run(self, tasks: list[ChunkTask], report=None) -> Iterator[tuple[ChunkTask, pd.DataFrame]]:
+        """Submit every task; yield (task, rows) as each finishes, in completion order. ``report``
+        (:data:`jaxquad.sweep.executors.Report`) hears of a chunk when it is submitted and when it is
+        stored: a worker's blocks are not seen from here.
 
         A chunk whose task failed on every attempt does not stop the others: they are all stored,
         then ClusterError lists the failed ones. A worker with other versions than the client's (one
@@ -160,6 +162,8 @@ class ClusterExecutor:
                 pure=False,
             )
             self._futures[fut] = task
+            if report is not None:
+                report(task, 0)
         mine, failed = _versions(), []
         for fut in as_completed(list(self._futures), loop=self.client.loop):
             task = self._futures.pop(fut)
@@ -175,6 +179,8 @@ class ClusterExecutor:
                 failed.append(f"{where} (computed with {theirs}, here {mine})")
                 continue
             self.hardware.add(hardware)
+            if report is not None:
+                report(task, len(task.samples))
             yield task, df
         if failed:
             raise ClusterError(

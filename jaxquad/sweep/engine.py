@@ -243,14 +243,21 @@ def _execute(plan: Plan, run: RunDir, executor: Executor, progress: bool) -> pd.
         for c, i in todo
     ]
     n = study.sampler.samples
-    # One bar per controller, counting its samples; a controller's first chunk compiles its programs.
+    # One bar per controller, counting its samples as their blocks finish; a controller's first
+    # block compiles its programs.
     parts = {c: (n, n - sum(len(t.samples) for t in tasks if t.controller == c)) for c in names}
     with ProgressBar(progress, label=study.name, unit="samples", parts=parts) as bar:
-        for c in dict.fromkeys(t.controller for t in tasks):
-            bar.status("first chunk (compiles)", part=c)
-        for task, rows in executor.run(tasks):
+        started = set()
+
+        def report(task: ChunkTask, k: int) -> None:
+            if k:
+                bar.advance(k, part=task.controller)
+            elif task.controller not in started:
+                started.add(task.controller)
+                bar.status("compiling", part=task.controller)
+
+        for task, rows in executor.run(tasks, report):
             run.write_chunk(task.controller, task.index, rows)
-            bar.advance(len(task.samples), part=task.controller)
     results = run.read_chunks(names, chunks)
     run.write_output("results.parquet", results)
     run.write_output("summary.csv", summarise(results))

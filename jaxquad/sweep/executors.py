@@ -6,7 +6,7 @@ stores them as they come, so storage, resume and results do not depend on where 
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Protocol
 
 import pandas as pd
@@ -14,14 +14,20 @@ import pandas as pd
 from jaxquad.sweep.chunk import ChunkTask, run_chunk
 from jaxquad.sweep.runtime import device_kind
 
+#: ``report(task, k)``: progress of a task (k samples more done; 0 when it starts).
+Report = Callable[[ChunkTask, int], None]
+
 
 class Executor(Protocol):
     def describe(self) -> dict:
         """What the manifest records of this session's compute (devices, or scheduler and workers)."""
         ...
 
-    def run(self, tasks: list[ChunkTask]) -> Iterator[tuple[ChunkTask, pd.DataFrame]]:
-        """Compute every task; yield (task, rows) as each finishes."""
+    def run(
+        self, tasks: list[ChunkTask], report: Report | None = None
+    ) -> Iterator[tuple[ChunkTask, pd.DataFrame]]:
+        """Compute every task; yield (task, rows) as each finishes. ``report(task, k)``: ``k`` more of
+        the task's samples are done, as finely as the executor sees them; ``k = 0``: it starts."""
         ...
 
     def close(self) -> None:
@@ -38,9 +44,14 @@ class LocalExecutor:
     def describe(self) -> dict:
         return {"executor": "local", "devices": self.devices, "device_kind": device_kind()}
 
-    def run(self, tasks: list[ChunkTask]) -> Iterator[tuple[ChunkTask, pd.DataFrame]]:
+    def run(
+        self, tasks: list[ChunkTask], report: Report | None = None
+    ) -> Iterator[tuple[ChunkTask, pd.DataFrame]]:
+        report = report or (lambda task, k: None)
         for task in tasks:
-            yield task, run_chunk(task, self.devices)
+            report(task, 0)
+            # Block by block: run_chunk awaits its blocks in order.
+            yield task, run_chunk(task, self.devices, on_block=lambda k, task=task: report(task, k))
 
     def close(self) -> None:
         pass

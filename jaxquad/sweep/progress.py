@@ -3,8 +3,12 @@
 On standard error, so that a command's results on standard output stay clean when piped. On a
 terminal: a ``rich`` bar per part (a sweep's controllers, each counting its own samples). Anywhere
 else (a log file, a pipe, CI): a plain line every few seconds, from a thread of its own so that it
-also comes while XLA compiles, and one at the end. A part can carry a status ("first chunk
-(compiles)") until its first work is done. A no-op when disabled.
+also comes while XLA compiles, and one at the end. A part can carry a status ("compiling") until
+its first work is done. A no-op when disabled.
+
+The ETA comes from measured times between advances (a sweep's blocks): each part's own time per
+unit, leaving out its first advance, which holds its compilation; a part not started yet is
+estimated at the mean of the parts measured so far, plus their mean start-up (compilation) time.
 """
 
 from __future__ import annotations
@@ -22,7 +26,6 @@ from rich.progress import (
     TaskProgressColumn,
     TextColumn,
     TimeElapsedColumn,
-    TimeRemainingColumn,
 )
 
 #: Seconds between two plain lines when standard error is not a terminal.
@@ -57,6 +60,9 @@ class ProgressBar:
         self.parts = dict(parts) if parts else {None: (total, done)}
         self.done = {p: d for p, (_, d) in self.parts.items()}
         self.status_of = dict.fromkeys(self.parts, "")
+        # (time, units) of each advance, per part: what the ETA is measured from.
+        self._marks: dict = {p: [] for p in self.parts}
+        self._began: dict = {}  # part -> time of its first status or advance
         self.terminal = terminal
         self._bar: Progress | None = None
         self._live = False
@@ -82,13 +88,12 @@ class ProgressBar:
                 TaskProgressColumn(),
                 TextColumn("{task.fields[status]}"),
                 TimeElapsedColumn(),
-                TextColumn("ETA"),
-                TimeRemainingColumn(),
+                TextColumn("ETA {task.fields[eta]}"),
                 console=console,
             )
             self._bar.__enter__()
             self._tasks = {
-                p: self._bar.add_task(self._name(p), total=t, completed=d, status="")
+                p: self._bar.add_task(self._name(p), total=t, completed=d, status="", eta="-")
                 for p, (t, d) in self.parts.items()
             }
         else:
@@ -106,6 +111,47 @@ class ProgressBar:
     def _rate(self) -> float:
         return (sum(self.done.values()) - self._start) / max(time.perf_counter() - self._t0, 1e-9)
 
+    def _seconds_per_unit(self, part) -> float | None:
+        """A part's measured time per unit: from its first advance to its last (the first holds the
+        compilation); None before two advances."""
+        marks = self._marks[part]
+        if len(marks) < 2:
+            return None
+        units = sum(k for _, k in marks[1:])
+        return (marks[-1][0] - marks[0][0]) / max(units, 1)
+
+    def eta_s(self, part=...) -> float | None:
+        """Seconds left, of one part or (by default) of all; None while nothing is measured.
+
+        A part's units at its measured time per unit (else the mean of the parts measured); a part
+        whose first advance is still to come also pays the start-up the others paid before theirs
+        (their compilation: the first advance's time beyond its units' share), less what it waited.
+        """
+        parts = self.parts if part is ... else [part]
+        left = {p: self.parts[p][0] - self.done[p] for p in parts}
+        if not any(left.values()):
+            return 0.0
+        per_unit = {p: s for p in self.parts if (s := self._seconds_per_unit(p)) is not None}
+        if not per_unit:
+            return None
+        guess = sum(per_unit.values()) / len(per_unit)
+        overheads = [
+            max(self._marks[p][0][0] - t0 - self._marks[p][0][1] * per_unit.get(p, guess), 0.0)
+            for p, t0 in self._began.items()
+            if self._marks[p]
+        ]
+        overhead = sum(overheads) / len(overheads) if overheads else 0.0
+        now, total = time.perf_counter(), 0.0
+        for p, k in left.items():
+            total += k * per_unit.get(p, guess)
+            if k and not self._marks[p]:
+                total += max(overhead - (now - self._began[p] if p in self._began else 0.0), 0.0)
+        return total
+
+    def _eta(self, part=...) -> str:
+        left = self.eta_s(part)
+        return "-" if left is None else str(timedelta(seconds=round(left)))
+
     def _plain(self, force: bool = False) -> None:
         with self._lock:
             now = time.perf_counter()
@@ -118,7 +164,7 @@ class ProgressBar:
         total = sum(t for t, _ in self.parts.values())
         done = sum(self.done.values())
         rate = self._rate()
-        eta = "-" if rate <= 0 else str(timedelta(seconds=round((total - done) / rate)))
+        eta = self._eta()
         parts = "; ".join(
             f"{p} {self.done[p]}/{t}{f' ({self.status_of[p]})' if self.status_of[p] else ''}"
             for p, (t, _) in self.parts.items()
@@ -138,6 +184,7 @@ class ProgressBar:
         """Show ``text`` beside a part (e.g. "compiling") until the next :meth:`advance` of it."""
         if not self._live:
             return
+        self._began.setdefault(part, time.perf_counter())
         self.status_of[part] = text
         if self._bar is not None:
             self._bar.update(self._tasks[part], status=text)
@@ -146,12 +193,17 @@ class ProgressBar:
         if not self._live:
             return
         self.done[part] += k
+        now = time.perf_counter()
+        self._began.setdefault(part, self._marks[part][-1][0] if self._marks[part] else now)
+        self._marks[part].append((now, k))
         if self.unit and not status:
             status = f"{self._rate():,.0f} {self.unit}/s"
         # A plain line shows a single part's own status (tune's objective), not a rate it has already.
         self.status_of[part] = status if self._bar is not None or not self.unit else ""
         if self._bar is not None:
             self._bar.update(self._tasks[part], advance=k, status=status)
+            for p, task in self._tasks.items():
+                self._bar.update(task, eta=self._eta(p))
         else:
             self._plain()
 
