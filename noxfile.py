@@ -1,10 +1,10 @@
-"""Developer sessions: `nox -s tests`, `nox -s lint`, `nox -s bench`."""
+"""Developer sessions: `nox -s tests`, `nox -s lint`, `nox -s docs`, `nox -s bench`."""
 
 from pathlib import Path
 
 import nox
 
-nox.options.sessions = ["lint", "tests"]
+nox.options.sessions = ["lint", "tests", "docs"]
 nox.options.default_venv_backend = "venv"
 
 
@@ -23,6 +23,14 @@ def lint(session: nox.Session) -> None:
     session.run("ruff", "format", "--check", "jaxquad", "tests", "benchmarks", "examples", "noxfile.py")
     # grimp reads the source; it only needs to find the package, not its dependencies.
     session.run("lint-imports", "--no-cache", env={"PYTHONPATH": str(Path(__file__).parent)})
+
+
+@nox.session
+def docs(session: nox.Session) -> None:
+    """The documentation site (mkdocs.yml), API reference from the docstrings; every warning (a broken
+    link or anchor, a page missing from the nav, a docstring griffe cannot read) fails it. ``site/``."""
+    session.install("-e", ".[docs]")
+    session.run("mkdocs", "build", "--strict", *session.posargs)
 
 
 #: ``nox -s bench -- --quick``: every benchmark at small sizes, to check the harness (not the figures).

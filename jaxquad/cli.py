@@ -613,7 +613,7 @@ def tune(
     ] = 0.05,
     clip: Annotated[float, typer.Option(help="Global-norm gradient clipping threshold.")] = 1.0,
     gradient_window: Annotated[
-        int, typer.Option(help="Truncated backpropagation window, samples (see README, Gradients).")
+        int, typer.Option(help="Truncated backpropagation window, samples (docs/model.md, Gradient health).")
     ] = 10,
     seed: Annotated[int | None, typer.Option(help="Training design seed. Default: the study's.")] = None,
     test_seed: Annotated[int | None, typer.Option(help="Held-out design seed. Default: seed + 1.")] = None,
@@ -680,7 +680,7 @@ def worst_case(
     steps: Annotated[int, typer.Option(help="Gradient-ascent steps per start.")] = 20,
     learning_rate: Annotated[float, typer.Option(help="Adam step in unit-box coordinates.")] = 0.05,
     gradient_window: Annotated[
-        int, typer.Option(help="Truncated backpropagation window, samples (see README, Gradients).")
+        int, typer.Option(help="Truncated backpropagation window, samples (docs/model.md, Gradient health).")
     ] = 10,
     out: Annotated[Path | None, typer.Option(help="Output folder. Default: runs/<study>/worst-case.")] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,

@@ -126,7 +126,7 @@ def simulate(
             within each window only. None (default): the full derivative. The
             forward values are unchanged either way. Long closed loops of these
             saturated, switching controllers can have sensitivities that grow
-            by orders of magnitude per 10 s; see the README, "Gradients through the closed loop".
+            by orders of magnitude per 10 s; see docs/model.md, "Gradient health".
 
     Returns:
         SimResult with the trajectory and its metrics.

@@ -4,7 +4,7 @@ central finite differences in float64.
 Reference: the jitted forward loop re-run on perturbed parameters, at two step sizes, at several
 points (two plants, the tracking and the hover-disturbance scenario). The points are smooth ones: the
 quotients at h and h/10 agree to 1e-5 relative, so no active-set switch, horizon change or saturation
-edge lies within h (these loops are rough at small scales, README "Gradients through the closed
+edge lies within h (these loops are rough at small scales, docs/model.md "Gradients through the closed
 loop": a jump gives O(1) disagreement). Steps are 1e-5 of max(|value|, 0.1), relative for the small
 inertias; the quotient's noise then comes from the QP's 1e-6 tolerance on non-polished solves and stays
 below 1e-6 relative. Tolerance 1e-5 relative (+1e-9 absolute); a missing chain-rule term gives O(1).

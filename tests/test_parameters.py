@@ -166,5 +166,5 @@ def test_one_registry_serves_design_search_and_report():
     assert unit_of("inertia_x", controllers) == "kg m^2" and unit_of("d.sigma_deg", controllers) == "deg"
     assert unit_of("p.wn", controllers) == "rad/s"
     names = [*PLANT_AND_SCENARIO, *CONTROLLER_OPTIONS["mpc"], *CONTROLLER_OPTIONS["pid"]]
-    readme = (Path(__file__).parent.parent / "README.md").read_text()
-    assert [n for n in names if f"`{n}`" not in readme] == []  # every parameter documented
+    page = (Path(__file__).parent.parent / "docs" / "sweeps.md").read_text()  # the study file format
+    assert [n for n in names if f"`{n}`" not in page] == []  # every parameter documented

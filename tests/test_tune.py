@@ -5,6 +5,7 @@ every cost the searches report; the study file parser for the tuned controller t
 """
 
 import json
+import re
 
 import jax
 import jax.numpy as jnp
@@ -105,19 +106,21 @@ def test_tracking_cost_penalises_divergence():
 
 @pytest.mark.slow
 def test_gradient_window_keeps_values_and_is_exact_when_longer_than_the_run():
-    ctrl = make_controller("do-afmpc")
+    # The window is simulate's, the same for every controller: PID (its integral carries the state
+    # across the windows) compiles in a fraction of an MPC's time.
+    ctrl = make_controller("pid")
     scen = paper_scenario("tracking", steps=20)
     pl = plant([0.03, 0.028, 0.055])
 
-    def cost(q, window):
-        run = simulate(replace(ctrl, q=q), scen, pl, gradient_window=window)
+    def cost(kp, window):
+        run = simulate(replace(ctrl, kp=kp), scen, pl, gradient_window=window)
         return jnp.sum(run.metrics.rmse_rad**2)
 
-    full = jax.grad(lambda q: cost(q, None))(ctrl.q)
-    long = jax.grad(lambda q: cost(q, 20))(ctrl.q)
-    short_value, short = jax.value_and_grad(lambda q: cost(q, 5))(ctrl.q)
+    full = jax.grad(lambda kp: cost(kp, None))(ctrl.kp)
+    long = jax.grad(lambda kp: cost(kp, 20))(ctrl.kp)
+    short_value, short = jax.value_and_grad(lambda kp: cost(kp, 5))(ctrl.kp)
     np.testing.assert_array_equal(full, long)
-    assert float(short_value) == pytest.approx(float(cost(ctrl.q, None)), rel=1e-12)  # other program
+    assert float(short_value) == pytest.approx(float(cost(ctrl.kp, None)), rel=1e-12)  # other program
     assert not np.allclose(short, full)  # truncation changes the derivative, not the value
 
 
@@ -158,8 +161,8 @@ def test_tuning_lowers_the_held_out_objective_without_recompiling(tmp_path):
     assert sorted(held.controller.unique()) == ["pid", "pid-tuned"] and len(held) == 32
     assert (r.out / "learning-curve.png").stat().st_size > 10_000
     paths = build_report(tmp_path / "run")
-    html = paths["html"].read_text()
-    assert "Gain tuning of pid" in html and "held-out batch" in html
+    text = re.sub(r"<[^>]+>", "", paths["html"].read_text())  # what the page shows
+    assert "Gain tuning of pid" in text and "held-out batch" in text
     assert paths["figure:tuning-learning-curve"].stat().st_size > 10_000
 
 

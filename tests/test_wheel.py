@@ -1,6 +1,7 @@
 """jaxquad as a user installs it: a wheel, in a fresh virtual environment, run outside the repository.
 The report's appendix (the interpretation defaults) is package data, so `jaxquad report` works there."""
 
+import re
 import shutil
 import subprocess
 import sys
@@ -72,7 +73,7 @@ def test_jaxquad_report_works_from_an_installed_wheel(tmp_path):
         timeout=600,
     )
     assert report.returncode == 0, report.stderr[-3000:]
-    html = (run / "report.html").read_text()
+    html = re.sub(r"<[^>]+>", "", (run / "report.html").read_text())  # what the page shows
     notes = (ROOT / "jaxquad" / "report" / "paper-notes.md").read_text()
     heading = next(line.lstrip("# ").strip() for line in notes.splitlines() if line.startswith("## "))
     assert heading in html and "not found" not in html

@@ -77,7 +77,7 @@ DEFAULT_PARAMS = {"mpc": ("q", "w"), "pid": ("kp", "ki", "kd")}
 #: DO-AFMPC, float32, d J / d Q over 150 samples: median / max gradient norm 2.6e-3 / inf with the
 #: full derivative, 7.8e-4 / 4.5e7 with a 50-sample window, 7.8e-4 / 122 at 25, 3.2e-4 / 2.0e-2 at
 #: 10. The loops are locally very sensitive (the implicit gradient matches central differences only
-#: for steps below ~1e-8; README, "Gradients through the closed loop"), so the full derivative says
+#: for steps below ~1e-8; docs/model.md, "Gradient health"), so the full derivative says
 #: little about larger steps.
 DEFAULT_GRADIENT_WINDOW = 10
 

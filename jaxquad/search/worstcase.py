@@ -277,7 +277,7 @@ def _search(spec: SearchSpec) -> WorstCaseResult:
 
     # Score the starts and the found points with the plain unbatched loop (no vmap, no gradient
     # truncation): these loops can be so sensitive that the batched and the unbatched evaluation of
-    # the same point differ by amplified float32 rounding (README, "Gradients through the closed
+    # the same point differ by amplified float32 rounding (docs/model.md, "Gradients through the closed
     # loop"), so every reported figure comes from this one evaluation, and a start stays its own
     # answer if the search's point scores lower here.
     def verify(u) -> np.ndarray:

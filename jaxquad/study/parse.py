@@ -3,7 +3,7 @@
 A study names the controllers under test, the scenario every closed loop runs, the uncertain
 parameters with their distributions and the sampler. Every error is a :class:`StudyError` whose
 message starts with the offending key (``uncertain.inertia_x.low: must be <= high (got 1.2 >
-1.1)``). The format, key by key, is documented in the README's "Study file format" section.
+1.1)``). The format, key by key, is documented in docs/sweeps.md, "Study file format".
 """
 
 from __future__ import annotations
