@@ -23,6 +23,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from report_checks import check_pdf_is_the_html
 
 ROOT = Path(__file__).resolve().parent.parent
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
@@ -206,6 +207,7 @@ def check_main_job(folder: Path, stdout: str) -> None:
     for name in ("results.parquet", "summary.csv", "manifest.json", "report.html", "report.pdf"):
         assert (run_dir / name).is_file(), name
     assert (folder / "do-afmpc-tracking.png").stat().st_size > 0
+    check_pdf_is_the_html(run_dir)  # the check, on the paper-inertia report itself
     assert re.search(r"^do-afmpc\s+64\s+0\s", stdout, re.M)
 
 
