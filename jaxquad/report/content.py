@@ -235,9 +235,8 @@ def _figure(name, title, caption, fig) -> Figure:
     return Figure(name=name, title=title, caption=caption, png=F.png_bytes(fig))
 
 
-def _summary_section(res, controllers) -> Section:
+def _summary_section(res, controllers, desc) -> Section:
     metrics = [m for m in SUMMARY if m in res]
-    desc = stats.describe(res, metrics).set_index(["controller", "metric"])
 
     def scaled(c, m, k):
         return desc.loc[(c, m), k] * F.display(m)[1]
@@ -296,7 +295,7 @@ def _summary_section(res, controllers) -> Section:
 DISTRIBUTION_KEY = "violin: density; box: quartiles; dots: samples"
 
 
-def _headline_section(res, controllers, baseline, paper, timing) -> Section:
+def _headline_section(res, controllers, baseline, paper, timing, desc, pairs) -> Section:
     """What a reader wants first: the verdicts on the paper's claims and the key metric per controller
     against the baseline (one table, one figure); the sections after it hold the details."""
     blocks = []
@@ -312,17 +311,16 @@ def _headline_section(res, controllers, baseline, paper, timing) -> Section:
             )
         )
     label, factor, unit = F.display(KEY_METRIC)
-    desc = stats.describe(res, [KEY_METRIC]).set_index("controller")
     others = [c for c in controllers if c != baseline]
-    pairs = stats.paired(res, KEY_METRIC, baseline=baseline).set_index("controller") if others else None
+    key = pairs[KEY_METRIC].set_index("controller") if others else None
     rows = []
     for c in controllers:
-        d = desc.loc[c]
+        d = desc.loc[(c, KEY_METRIC)]
         mean = fmt_ci(*(d[k] * factor for k in ("mean", "mean_ci_low", "mean_ci_high")))
         if c == baseline:
             versus, wins = "(baseline)", "-"
         else:
-            p = pairs.loc[c]
+            p = key.loc[c]
             versus = pct_ci(p["rel_diff"], p["rel_ci_low"], p["rel_ci_high"])
             wins = f"{100 * p['win_rate']:.0f}%"
         rows.append((c, mean, versus, wins, f"{int(d['n_failed'])} / {int(d['n_samples'])}"))
@@ -366,13 +364,11 @@ def _baseline(study, controllers) -> str:
     return controllers[0]
 
 
-def _paired_section(res, controllers, baseline) -> Section | None:
+def _paired_section(controllers, baseline, pairs) -> Section | None:
     if len(controllers) < 2:
         return None
-    frames, rows = [], []
-    for m in PAIRED:
-        p = stats.paired(res, m, baseline=baseline)
-        frames.append((m, p))
+    frames, rows = list(pairs.items()), []
+    for m, p in frames:
         for _, r in p.iterrows():
             _, factor, unit = F.display(m)
             rows.append(
@@ -902,12 +898,15 @@ def collect(run_dir: Path) -> Report:
         prov.append(("note", load_note))
     baseline = _baseline(study, controllers)
     source = paper.source if paper is not None and paper.source else "paper"
+    # The statistics the headline, the summary and the paired comparison share, computed once.
+    desc = stats.describe(res, [m for m in SUMMARY if m in res]).set_index(["controller", "metric"])
+    pairs = {m: stats.paired(res, m, baseline=baseline) for m in PAIRED} if len(controllers) > 1 else {}
     sections = [
-        _headline_section(res, controllers, baseline, paper, timing),
+        _headline_section(res, controllers, baseline, paper, timing, desc, pairs),
         _paper_section(paper, res, timing, source),
         _readings_section(run_dir, paper),
-        _summary_section(res, controllers),
-        _paired_section(res, controllers, baseline),
+        _summary_section(res, controllers, desc),
+        _paired_section(controllers, baseline, pairs),
         _sensitivity_section(res, controllers, study, params),
         _convergence_section(res, controllers),
         _traces_section(run_dir, res, controllers),
