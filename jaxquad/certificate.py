@@ -11,12 +11,13 @@ of the 9 operating points x_i of Table 2 (rates 0, yaw 0):
 - the sample's *true* plant there is the Euler-discretised linearisation
   x+ = A_p x + B_p u built from the plant's inertia;
 - the local closed loop is A_cl = A_p + B_p K, for Np in {Np_min, Np_init,
-  Np_max}. A fixed-horizon controller has them all equal, so its frozen loop
-  is certified exactly. For the adaptive horizon these are the loops it starts
-  in and saturates at; intermediate horizons are not checked (each costs as
-  much again: the certificate already costs about 0.5x a 150-step closed
-  loop in float32), and stable frozen loops would not prove the switched loop stable in
-  any case, so this is a diagnostic, not a proof.
+  Np_max} with the adaptive horizon and Np = Np_init without it, so a
+  fixed-horizon controller's frozen loop is certified exactly. For the
+  adaptive horizon these are the loops it starts in and saturates at;
+  intermediate horizons are not checked (each costs as much again: the
+  certificate already costs about 0.5x a 150-step closed loop in float32),
+  and stable frozen loops would not prove the switched loop stable in any
+  case, so this is a diagnostic, not a proof.
 
 Reported per sample: ``spectral_radius`` = max rho(A_cl) over points and
 horizons; ``lyapunov_min_eig`` = min over them of lambda_min(P) for P solving
@@ -35,12 +36,12 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from jaxquad import linalg
 from jaxquad._pytree import pytree_dataclass
 from jaxquad.controllers.mpc import MPC
 from jaxquad.fuzzy import PAPER_OPERATING_POINTS_DEG, fuzzy_model, linearise, model_at, operating_state
 from jaxquad.observer import observer_gain
 from jaxquad.prediction import condense
-from jaxquad.qp import _cholesky, _solve_lower, _solve_upper_t
 
 
 @pytree_dataclass
@@ -91,9 +92,9 @@ def spectral_radius(A: Array) -> Array:
 
 def _solve_spd(H: Array, B: Array) -> Array:
     """H^-1 B for symmetric positive definite H, B (n, k)."""
-    r = _cholesky(H)
-    w = _solve_lower(r, B)
-    return jax.vmap(lambda col: _solve_upper_t(r, col), in_axes=1, out_axes=1)(w)
+    r = linalg.cholesky(H)
+    w = linalg.solve_lower(r, B)
+    return jax.vmap(lambda col: linalg.solve_upper_t(r, col), in_axes=1, out_axes=1)(w)
 
 
 def mpc_feedback(controller: MPC, lin, horizon: Array) -> Array:
@@ -135,12 +136,18 @@ def mpc_certificate(controller: MPC, plant_inertia: Array) -> Certificate:
     dtype = plant_inertia.dtype
     dt = controller.dt
     rules = fuzzy_model(
-        controller.model_inertia, dt, centers_deg=controller.centers_deg, sigma_deg=controller.sigma_deg
+        controller.model_inertia,
+        dt,
+        centers_deg=controller.centers_deg,
+        sigma_deg=controller.sigma_deg,
+        active=controller.rules_active,
     )
     points = jax.vmap(operating_state)(jnp.deg2rad(jnp.asarray(PAPER_OPERATING_POINTS_DEG, dtype)))
+    # Without the adaptive horizon Np stays np_init.
     horizons = jnp.stack(
         [controller.np_min, controller.np_init, jnp.asarray(controller.np_max, jnp.int32)]
     ).astype(jnp.int32)
+    horizons = jnp.where(controller.adaptive, horizons, controller.np_init.astype(jnp.int32))
 
     def at_point(x_op, horizon):
         model = model_at(rules, x_op)
@@ -160,8 +167,7 @@ def mpc_certificate(controller: MPC, plant_inertia: Array) -> Certificate:
     K_obs = observer_gain(model_at(rules, hover).B, controller.observer_lambda)
     B_p = linearise(hover, plant_inertia, dt).B
     contraction = spectral_radius(jnp.eye(3, dtype=dtype) - K_obs @ B_p)
-    if not controller.observer:
-        contraction = jnp.full((), jnp.nan, dtype)
+    contraction = jnp.where(controller.observer, contraction, jnp.nan)
     return Certificate(
         spectral_radius=jnp.max(rho).astype(dtype),
         lyapunov_min_eig=jnp.min(min_eig).astype(dtype),

@@ -63,6 +63,13 @@ Ingredients (each measured; see ``docs/qp.md``):
    guess once, primal-dual active-set style (Hintermueller, Ito & Kunisch,
    SIAM J. Optim. 2002). With a warm start the polish is also tried before
    any iteration: the previous active set is usually still right.
+6. Under ``vmap``, a tail in groups (``batch_tail``): every lane gets the
+   setup and the first polish pass of its warm start; the lanes that pass
+   does not solve (about a quarter of DO-AFMPC's closed-loop QPs, of which a
+   fifth need iterations) are gathered a few at a time and finish there, so
+   the batch no longer runs the iterations of its slowest lane in every lane.
+   Each lane's operations are those of the unbatched solve, whichever group
+   it falls in: its answer does not depend on the other lanes.
 
 Derivatives
 -----------
@@ -79,7 +86,7 @@ constant (strict complementarity), a one-sided derivative at a switch.
 Everything has fixed shapes and uses ``jnp.where`` / ``lax.while_loop``, so the
 solver is jit- and vmap-compatible and never raises inside traced code; the
 dtype (float32 or float64) follows the inputs. The small factorisations are
-written in plain jnp (no LAPACK custom calls), see ``_cholesky``.
+written in plain jnp (no LAPACK custom calls), see :mod:`jaxquad.linalg`.
 """
 
 from __future__ import annotations
@@ -91,6 +98,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jaxquad import linalg
 from jaxquad._pytree import pytree_dataclass
 
 Array = jax.Array
@@ -151,53 +159,6 @@ def box_and_rate_constraints(n_inputs: int, n_moves: int, dtype: Any = None) -> 
     eye_in = jnp.eye(n_inputs, dtype=dtype)
     diff = jnp.eye(n_moves, dtype=dtype) - jnp.eye(n_moves, k=-1, dtype=dtype)
     return jnp.concatenate([jnp.eye(nu, dtype=dtype), jnp.kron(diff, eye_in)], axis=0)
-
-
-# --------------------------------------------------------------------------
-# Small dense linear algebra in plain jnp
-# --------------------------------------------------------------------------
-# The matrices are tiny (9 x 9 and 18 x 18) and always batched. LAPACK custom
-# calls (jnp.linalg.cholesky, jax.scipy.linalg.solve_triangular) deadlocked
-# here intermittently under vmap: jaxlib 0.10.2's batched LAPACK kernels park
-# XLA:CPU's intra-op pool threads waiting for sub-tasks queued on that same
-# pool (gdb on 2 cores: both pool threads in ParallelBatchMap -> BlockingCounter
-# ::Wait inside two concurrent dtrsm thunks). These loops have no custom calls.
-# They are rolled (fori_loop) on purpose: a Python-unrolled 18 x 18 Cholesky
-# and solves ran ~2x faster but added ~7 s of XLA compile time per call site.
-
-
-def _cholesky(a: Array, floor: Array | float = 0.0) -> Array:
-    """Lower Cholesky factor ``R`` of ``a = R R'`` (left-looking, rolled).
-
-    Each pivot is clamped to ``>= floor``; with ``floor = 0`` a matrix that is
-    not positive definite gives inf/NaN, which the callers detect.
-    """
-    n = a.shape[-1]
-    idx = jnp.arange(n)
-
-    def column(j, r):
-        v = a[:, j] - r @ r[j]  # r's columns >= j are still zero
-        d = jnp.sqrt(jnp.maximum(v[j], floor))
-        return r.at[:, j].set(jnp.where(idx >= j, v / d, 0))
-
-    return lax.fori_loop(0, n, column, jnp.zeros_like(a))
-
-
-def _solve_lower(r: Array, b: Array) -> Array:
-    """Solve ``R w = b`` for lower triangular ``R``; ``b`` is (n,) or (n, k)."""
-    n = r.shape[-1]
-    return lax.fori_loop(0, n, lambda j, w: w.at[j].set((b[j] - r[j] @ w) / r[j, j]), jnp.zeros_like(b))
-
-
-def _solve_upper_t(r: Array, w: Array) -> Array:
-    """Solve ``R' x = w`` for lower triangular ``R``; ``w`` is (n,)."""
-    n = r.shape[-1]
-
-    def row(i, x):
-        j = n - 1 - i
-        return x.at[j].set((w[j] - r[:, j] @ x) / r[j, j])
-
-    return lax.fori_loop(0, n, row, jnp.zeros_like(w))
 
 
 # --------------------------------------------------------------------------
@@ -289,7 +250,7 @@ def _prepare(H, g, C, lower, upper, *, scaling: bool, lipschitz: str, squarings:
     dtype = H.dtype
     eps = jnp.finfo(dtype).eps
     H = 0.5 * (H + H.T)
-    rinv = _solve_lower(_cholesky(H), jnp.eye(n, dtype=dtype))  # R^{-1}, H = R R'
+    rinv = linalg.solve_lower(linalg.cholesky(H), jnp.eye(n, dtype=dtype))  # R^{-1}, H = R R'
     x0 = -(rinv.T @ (rinv @ g))
     # B = C R^{-T} gives M = B B' (PSD by construction, better conditioned
     # than forming H^{-1} and then C H^{-1} C').
@@ -327,8 +288,22 @@ def _criterion(d: _Scaled, y, z, tol):
     return res <= tol * (1 + jnp.max(jnp.abs(z) * d.inv_d_bounded))
 
 
-def _polish(d: _Scaled, y, tol, passes: int):
-    """Active-set polish from the support of ``y``; returns (y, accepted).
+class _PolishCarry(NamedTuple):
+    """The polish between passes: the active-set guess and the first accepted point."""
+
+    act_up: Array  # (m,) rows guessed active at their upper bound
+    act_lo: Array  # (m,) ... at their lower bound
+    best: Array  # (m,) the accepted scaled multipliers (the starting point until one is)
+    accepted: Array  # bool scalar
+
+
+def _polish_start(d: _Scaled, y) -> _PolishCarry:
+    """The active-set guess of ``y``: rows with non-zero multipliers, side from the sign."""
+    return _PolishCarry((y > 0) & jnp.isfinite(d.up), (y < 0) & jnp.isfinite(d.lo), y, jnp.zeros((), bool))
+
+
+def _polish(d: _Scaled, carry: _PolishCarry, tol, passes: int) -> _PolishCarry:
+    """Active-set polish: ``passes`` more passes from ``carry``.
 
     Each pass solves the equality-constrained QP on the current guess of the
     active set A (rows at their bound, side from the sign), then, as in a
@@ -336,7 +311,7 @@ def _polish(d: _Scaled, y, tol, passes: int):
     with the wrong sign and adds inactive rows that came out violated. The
     first pass whose result meets the stopping criterion is kept.
     """
-    dtype = y.dtype
+    dtype = carry.best.dtype
     # Dependent active rows (e.g. an amplitude row and the first rate row of
     # the same input, both e_j) make M_AA singular; a pivot floor keeps the
     # Cholesky finite (ms has a unit diagonal when scaled, so the floor is
@@ -345,7 +320,7 @@ def _polish(d: _Scaled, y, tol, passes: int):
     # solved 0.2% more ill-conditioned instances in float32.
     floor = 1e-10 if dtype == jnp.float64 else 16 * jnp.finfo(dtype).eps
 
-    def one_pass(_, carry):
+    def one_pass(_, carry: _PolishCarry) -> _PolishCarry:
         act_up, act_lo, best, accepted = carry
         act = act_up | act_lo
         af = act.astype(dtype)
@@ -353,8 +328,8 @@ def _polish(d: _Scaled, y, tol, passes: int):
         # M_AA y_A = q_A - b_A and y = 0 off A, embedded in fixed shape as
         # K = diag(a) M diag(a) + diag(1 - a).
         kmat = af[:, None] * d.ms * af[None, :] + jnp.diag(1 - af)
-        r = _cholesky(kmat, floor)
-        yp = _solve_upper_t(r, _solve_lower(r, af * (d.q - bnd)))
+        r = linalg.cholesky(kmat, floor)
+        yp = linalg.solve_upper_t(r, linalg.solve_lower(r, af * (d.q - bnd)))
         zp = d.q - d.ms @ yp
         # Wrong-signed multipliers are zeroed; if they were significant the
         # criterion below rejects the result.
@@ -362,56 +337,68 @@ def _polish(d: _Scaled, y, tol, passes: int):
         zc = d.q - d.ms @ yc
         ok = jnp.all(jnp.isfinite(yc)) & _criterion(d, yc, zc, tol) & ~accepted
         free = ~act
-        return (
+        return _PolishCarry(
             (act_up & (yp > 0)) | (free & (zp > d.up)),
             (act_lo & (yp < 0)) | (free & (zp < d.lo)),
             jnp.where(ok, yc, best),
             accepted | ok,
         )
 
-    carry = ((y > 0) & jnp.isfinite(d.up), (y < 0) & jnp.isfinite(d.lo), y, jnp.zeros((), bool))
-    _, _, best, accepted = lax.fori_loop(0, passes, one_pass, carry)
-    return best, accepted
+    return lax.fori_loop(0, passes, one_pass, carry)
 
 
-def _solve(
-    H,
-    g,
-    C,
-    lower,
-    upper,
-    warm_start,
-    tol,
-    *,
-    max_iter: int,
-    polish: bool,
-    polish_passes: int,
-    polish_every: int,
-    check_every: int,
-    scaling: bool,
-    restart: bool,
-    lipschitz: str,
-    squarings: int,
-) -> QPSolution:
-    dtype = jnp.result_type(H, g, C, lower, upper, 1.0)
-    if not jnp.issubdtype(dtype, jnp.floating):
-        dtype = jnp.result_type(float)
-    H, g, C, lower, upper = (jnp.asarray(a, dtype) for a in (H, g, C, lower, upper))
+class _Options(NamedTuple):
+    """The static options of :func:`solve_qp` (hashable: one compiled solver per value)."""
+
+    max_iter: int
+    polish: bool
+    polish_passes: int
+    polish_every: int
+    check_every: int
+    scaling: bool
+    restart: bool
+    lipschitz: str
+    squarings: int
+    batch_tail: int
+
+
+def _start(H, g, C, lower, upper, warm_start, tol, o: _Options):
+    """Scaled data, the effective tolerance and the state before any polish or iteration."""
+    dtype = H.dtype
     m = C.shape[0]
     # Below ~64 eps the fixed-point residual of ill-conditioned instances sits
     # on its round-off floor (measured in float32: it stagnates at 2e-6 to
     # 3e-5 relative), so a smaller tolerance would only burn max_iter.
     tol = jnp.maximum(jnp.asarray(tol, dtype), 64 * jnp.finfo(dtype).eps)
-    d = _prepare(H, g, C, lower, upper, scaling=scaling, lipschitz=lipschitz, squarings=squarings)
-    inv_l = 1 / d.lip
-    lo_l, up_l = d.lo * inv_l, d.up * inv_l
-
+    d = _prepare(H, g, C, lower, upper, scaling=o.scaling, lipschitz=o.lipschitz, squarings=o.squarings)
     if warm_start is None:
         y0 = jnp.zeros((m,), dtype)
     else:
         y0 = jnp.asarray(warm_start, dtype) * d.inv_d
         y0 = jnp.where(jnp.isfinite(y0), y0, 0)
     z0 = d.q - d.ms @ y0
+    zero_i = jnp.zeros((), jnp.int32)
+    done0 = _criterion(d, y0, z0, tol)
+    state0 = _State(zero_i, zero_i, y0, y0, z0, z0, jnp.ones((), dtype), done0, jnp.zeros((), bool))
+    return d, tol, state0
+
+
+def _accept(d: _Scaled, s: _State, polish: _PolishCarry) -> _State:
+    """The state with the polish's point taken where it was accepted."""
+    acc = polish.accepted & ~s.polished
+    return s._replace(
+        y=jnp.where(acc, polish.best, s.y),
+        z=jnp.where(acc, d.q - d.ms @ polish.best, s.z),
+        done=s.done | acc,
+        polished=s.polished | acc,
+    )
+
+
+def _rounds(d: _Scaled, s: _State, tol, o: _Options) -> _State:
+    """GPAD iterations in rounds, each ended by a polish attempt, until converged or max_iter."""
+    inv_l = 1 / d.lip
+    lo_l, up_l = d.lo * inv_l, d.up * inv_l
+    check_every = o.check_every
 
     # z tracks C_s x(y) = q - M_s y; by linearity C_s x(w) is the same
     # extrapolation of z, so one matrix-vector product per iteration gives
@@ -424,7 +411,7 @@ def _solve(
         v = w + zw * inv_l
         y_new = v - jnp.clip(v, lo_l, up_l)
         z_new = d.q - d.ms @ y_new
-        if restart:
+        if o.restart:
             t_next = jnp.where(jnp.dot(w - y_new, y_new - s.y) > 0, jnp.ones_like(t_next), t_next)
         done = _criterion(d, y_new, z_new, tol) if check else s.done
         return s._replace(k=s.k + 1, y=y_new, y_prev=s.y, z=z_new, z_prev=s.z, t=t_next, done=done)
@@ -442,45 +429,40 @@ def _solve(
             s = lax.while_loop(lambda s: (s.k < stop) & ~s.done, lambda s: substep(s, True), s)
         return s
 
-    chunk = polish_every if (polish and 0 < polish_every < max_iter) else max_iter
-    # With a warm start, round 0 is a polish of y0 alone (no iterations). One
-    # polish call site for everything keeps the compiled program small.
-    warm_round = polish and warm_start is not None
+    chunk = o.polish_every if (o.polish and 0 < o.polish_every < o.max_iter) else o.max_iter
 
     def outer_cond(s: _State):
         # Round 0 always runs, so that lanes done at entry are polished too.
-        return ((s.k < max_iter) & ~s.done) | (s.rounds == 0)
+        return ((s.k < o.max_iter) & ~s.done) | (s.rounds == 0)
 
     def outer_body(s: _State) -> _State:
-        stop = jnp.minimum(s.k + chunk, max_iter)
-        if warm_round:
-            stop = jnp.where(s.rounds == 0, s.k, stop)
-        s = iterate(s, stop)
-        if polish:
+        s = iterate(s, jnp.minimum(s.k + chunk, o.max_iter))
+        if o.polish:
             # Also polish lanes that met the GPAD criterion: the polished
             # point is exact where the active set is right. (The cond only
             # saves work unbatched; under vmap both branches run.)
-            yp, acc = lax.cond(
+            carry = lax.cond(
                 s.polished,
-                lambda y: (y, jnp.zeros((), bool)),
-                lambda y: _polish(d, y, tol, polish_passes),
+                lambda y: _PolishCarry(y > 0, y < 0, y, jnp.zeros((), bool)),
+                lambda y: _polish(d, _polish_start(d, y), tol, o.polish_passes),
                 s.y,
             )
-            s = s._replace(
-                y=jnp.where(acc, yp, s.y),
-                z=jnp.where(acc, d.q - d.ms @ yp, s.z),
-                done=s.done | acc,
-                polished=s.polished | acc,
-            )
+            s = _accept(d, s, carry)
         return s._replace(rounds=s.rounds + 1)
 
-    zero_i = jnp.zeros((), jnp.int32)
-    done0 = _criterion(d, y0, z0, tol)
-    state0 = _State(zero_i, zero_i, y0, y0, z0, z0, jnp.ones((), dtype), done0, jnp.zeros((), bool))
-    s = lax.while_loop(outer_cond, outer_body, state0)
+    return lax.while_loop(outer_cond, outer_body, s)
 
+
+def _after_first_pass(d: _Scaled, s: _State, first: _PolishCarry, tol, o: _Options) -> _State:
+    """Round 0 after its first polish pass (the other passes), then the GPAD rounds."""
+    s = _accept(d, s, _polish(d, first, tol, o.polish_passes - 1))
+    return _rounds(d, s._replace(rounds=jnp.ones((), jnp.int32)), tol, o)
+
+
+def _result(H, g, C, lower, upper, d: _Scaled, s: _State) -> QPSolution:
     x = d.x0 - d.hinv_ct @ s.y
     y = d.dscale * s.y
+    dtype = x.dtype
     # Reported residuals, on the unscaled data.
     cx = C @ x
     prim = jnp.maximum(jnp.maximum(jnp.max(cx - upper), jnp.max(lower - cx)), jnp.zeros((), dtype))
@@ -500,18 +482,107 @@ def _solve(
     )
 
 
+def _solve_one(H, g, C, lower, upper, warm_start, tol, o: _Options) -> QPSolution:
+    """One QP. With a warm start and the polish, round 0 is a polish of the warm start alone (no
+    iterations); its first pass usually solves the QP, and the rest is skipped (unbatched: under
+    vmap both branches of the cond run, which is why the batched rule below exists)."""
+    d, tol, s = _start(H, g, C, lower, upper, warm_start, tol, o)
+    if o.polish and warm_start is not None:
+        first = _polish(d, _polish_start(d, s.y), tol, 1)
+        s = _accept(d, s, first)
+        s = lax.cond(s.polished, lambda: s, lambda: _after_first_pass(d, s, first, tol, o))
+    else:
+        s = _rounds(d, s, tol, o)
+    return _result(H, g, C, lower, upper, d, s)
+
+
+def _solve_batch(axis_size, in_batched, H, g, C, lower, upper, warm_start, tol, o: _Options):
+    """The batched solve: every lane's setup and first warm-start polish pass, then the lanes that
+    pass did not solve, gathered ``o.batch_tail`` at a time.
+
+    Under a plain vmap the rest of the solve (a second polish pass, the GPAD iterations, the final
+    polish) would run for every lane as long as the slowest lane needs it: measured on DO-AFMPC's
+    closed-loop QPs, the first pass solves about 95% of them, so most of that work was discarded.
+    Each lane's numbers come from the same per-lane operations as :func:`_solve_one`, whichever
+    group it falls in, so they do not depend on the other lanes of the batch.
+    """
+    args = [
+        a if batched else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
+        for a, batched in zip((H, g, C, lower, upper, warm_start, tol), in_batched, strict=True)
+    ]
+    H, g, C, lower, upper, warm_start, tol = args
+    d, tol, s = jax.vmap(lambda *a: _start(*a, o))(H, g, C, lower, upper, warm_start, tol)
+    first = jax.vmap(lambda d, y, t: _polish(d, _polish_start(d, y), t, 1))(d, s.y, tol)
+    s = jax.vmap(_accept)(d, s, first)
+    rest = jax.vmap(lambda d, s, f, t: _after_first_pass(d, s, f, t, o))
+    s = _in_groups(rest, (d, s, first, tol), ~s.polished, s, o.batch_tail)
+    sol = jax.vmap(_result)(H, g, C, lower, upper, d, s)
+    return sol, jax.tree_util.tree_map(lambda _: True, sol)
+
+
+def _in_groups(fn, operands, todo: Array, out, width: int):
+    """``out`` with ``fn(operands)`` written at the lanes where ``todo``, computed ``width`` lanes
+    at a time (fixed shapes: gather ``width`` lanes, solve, scatter back)."""
+    n = todo.shape[0]
+    # At least an eighth of the batch per group: on wide batches (thousands of lanes) groups of a
+    # few lanes would make the loop's trips, not the lanes, the cost.
+    width = min(n, max(width, -(-n // 8)))
+    n_todo = jnp.sum(todo.astype(jnp.int32))
+    order = jnp.argsort(~todo, stable=True)  # the lanes to do first, in lane order
+
+    def group(carry):
+        i, out = carry
+        # The last group may overlap the one before; its lanes are written once, by the group
+        # that owns their position.
+        start = jnp.minimum(i * width, n - width)
+        pos = start + jnp.arange(width)
+        lanes = lax.dynamic_slice(order, (start,), (width,))
+        new = fn(*jax.tree_util.tree_map(lambda a: a[lanes], operands))
+        write = (pos >= i * width) & (pos < n_todo)
+
+        def scatter(a, b):
+            keep = write.reshape((width,) + (1,) * (b.ndim - 1))
+            return a.at[lanes].set(jnp.where(keep, b, a[lanes]))
+
+        return i + 1, jax.tree_util.tree_map(scatter, out, new)
+
+    _, out = lax.while_loop(lambda c: c[0] * width < n_todo, group, (jnp.zeros((), jnp.int32), out))
+    return out
+
+
+@functools.cache
+def _solver(o: _Options):
+    """The solver for one set of options; with a warm start, the polish and ``batch_tail > 0``
+    its vmap is :func:`_solve_batch`."""
+    if not (o.polish and o.batch_tail > 0):
+        return lambda *a: _solve_one(*a, o)
+
+    @jax.custom_batching.custom_vmap
+    def solve(H, g, C, lower, upper, warm_start, tol):
+        return _solve_one(H, g, C, lower, upper, warm_start, tol, o)
+
+    solve.def_vmap(functools.partial(_solve_batch, o=o))
+    return solve
+
+
+def _solve(H, g, C, lower, upper, warm_start, tol, o: _Options) -> QPSolution:
+    if warm_start is None:
+        return _solve_one(H, g, C, lower, upper, None, tol, o)
+    return _solver(o)(H, g, C, lower, upper, warm_start, tol)
+
+
 # --------------------------------------------------------------------------
 # Implicit differentiation
 # --------------------------------------------------------------------------
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(7,))
-def _solve_diff(H, g, C, lower, upper, warm_start, tol, options: tuple) -> QPSolution:
-    return _solve(H, g, C, lower, upper, warm_start, tol, **dict(options))
+def _solve_diff(H, g, C, lower, upper, warm_start, tol, options: _Options) -> QPSolution:
+    return _solve(H, g, C, lower, upper, warm_start, tol, options)
 
 
 def _solve_fwd(H, g, C, lower, upper, warm_start, tol, options):
-    sol = _solve(H, g, C, lower, upper, warm_start, tol, **dict(options))
+    sol = _solve(H, g, C, lower, upper, warm_start, tol, options)
     return sol, (H, C, lower, upper, sol.x, sol.multipliers, warm_start, tol)
 
 
@@ -535,7 +606,7 @@ def _solve_bwd(options, res, ct: QPSolution):
     dtype = x.dtype
     m, n = C.shape
     Hs = 0.5 * (H + H.T)
-    rinv = _solve_lower(_cholesky(Hs), jnp.eye(n, dtype=dtype))  # R^{-1}, H = R R'
+    rinv = linalg.solve_lower(linalg.cholesky(Hs), jnp.eye(n, dtype=dtype))  # R^{-1}, H = R R'
     bt = rinv @ C.T  # (n, m): M = bt' bt = C H^{-1} C'
     act_up = (y > 0) & jnp.isfinite(upper)
     act_lo = (y < 0) & jnp.isfinite(lower)
@@ -548,10 +619,10 @@ def _solve_bwd(options, res, ct: QPSolution):
     ms = bts.T @ bts
     kmat = af[:, None] * ms * af[None, :] + jnp.diag(1 - af)
     floor = 1e-10 if dtype == jnp.float64 else 16 * eps
-    r = _cholesky(kmat, floor)
+    r = linalg.cholesky(kmat, floor)
     hinv_xbar = rinv.T @ (rinv @ xbar)
     rhs = af * dscale * (C @ hinv_xbar)
-    w = af * dscale * _solve_upper_t(r, _solve_lower(r, rhs))
+    w = af * dscale * linalg.solve_upper_t(r, linalg.solve_lower(r, rhs))
     v = hinv_xbar - rinv.T @ (rinv @ (C.T @ w))
     gbar = -v
     hbar = -0.5 * (jnp.outer(v, x) + jnp.outer(x, v))
@@ -577,6 +648,7 @@ _solve_diff.defvjp(_solve_fwd, _solve_bwd)
         "restart",
         "lipschitz",
         "squarings",
+        "batch_tail",
     ),
 )
 def solve_qp(
@@ -597,6 +669,7 @@ def solve_qp(
     restart: bool = True,
     lipschitz: str = "safe",
     squarings: int = 3,
+    batch_tail: int = 8,
 ) -> QPSolution:
     """Solve ``min 1/2 x'Hx + g'x  s.t.  lower <= C x <= upper`` by GPAD.
 
@@ -641,6 +714,11 @@ def solve_qp(
             ``"gershgorin"``, ``"frobenius"``, ``"power"``, or ``"exact"``
             (LAPACK eigvalsh, for measurements only).
         squarings: squarings in the ``"power"`` bound.
+        batch_tail: under ``vmap``, with a warm start and the polish, the lanes that the first
+            polish pass of the warm start does not solve are solved in groups of this many lanes
+            (or an eighth of the batch, if more), so the rest of the batch does not wait for them
+            (0: every lane runs the whole solve for as long as the slowest one, the plain
+            ``vmap``). It changes the cost, not the answer.
 
     Returns:
         :class:`QPSolution`, dtype following the inputs; ``iterations`` counts
@@ -650,21 +728,24 @@ def solve_qp(
     # Static options only: these checks run once at trace time.
     if lipschitz not in ("safe", "gershgorin", "frobenius", "power", "exact"):
         raise ValueError(f"unknown lipschitz bound {lipschitz!r}")
-    if max_iter < 0 or check_every < 1 or polish_passes < 1 or polish_every < 0 or squarings < 0:
-        raise ValueError("need max_iter >= 0, check_every >= 1, polish_passes >= 1, polish_every >= 0")
+    if min(max_iter, polish_every, squarings, batch_tail) < 0 or check_every < 1 or polish_passes < 1:
+        raise ValueError(
+            "need max_iter, polish_every, squarings, batch_tail >= 0, check_every >= 1 and polish_passes >= 1"
+        )
     dtype = jnp.result_type(H, g, C, lower, upper, 1.0)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
     H, g, C, lower, upper = (jnp.asarray(a, dtype) for a in (H, g, C, lower, upper))
-    options = (
-        ("max_iter", max_iter),
-        ("polish", polish),
-        ("polish_passes", polish_passes),
-        ("polish_every", polish_every),
-        ("check_every", check_every),
-        ("scaling", scaling),
-        ("restart", restart),
-        ("lipschitz", lipschitz),
-        ("squarings", squarings),
+    options = _Options(
+        max_iter,
+        polish,
+        polish_passes,
+        polish_every,
+        check_every,
+        scaling,
+        restart,
+        lipschitz,
+        squarings,
+        batch_tail,
     )
     return _solve_diff(H, g, C, lower, upper, warm_start, jnp.asarray(tol, dtype), options)

@@ -410,6 +410,65 @@ def test_warm_start_after_perturbation(instances):
     np.testing.assert_allclose(np.asarray(warm.x), np.asarray(cold.x), atol=1e-5)
 
 
+def _next_problems(instances, count, seed=11, size=0.6):
+    """Warm-started next problems far enough from the last ones that the lanes split into every
+    path of the batched solve: first polish pass, second pass, iterations."""
+    H, g, C, lo, up = (np.asarray(a[:count]) for a in instances)
+    rng = np.random.default_rng(seed)
+    g2 = g + size * np.abs(g).mean(1, keepdims=True) * rng.normal(size=g.shape)
+    first = batched(*(jnp.asarray(a) for a in (H, g, C, lo, up)))
+    return [jnp.asarray(a) for a in (H, g2, C, lo, up)], first.multipliers
+
+
+def test_batched_tail_is_each_lanes_own_solve(instances):
+    """Under vmap the lanes the first polish pass leaves are solved a few at a time
+    (``batch_tail``). A lane's answer does not depend on the other lanes (bit for bit, when they
+    change and with them the groups it falls in), and is its unbatched solve's and the plain
+    vmap's (``batch_tail=0``): the same iterations, x within 1e-12 (XLA rounds differently for
+    different batch widths, so not bit for bit across widths)."""
+    data, warm = _next_problems(instances, 40, size=1.0)
+    solve = jax.jit(
+        jax.vmap(
+            lambda H, g, C, lo, up, w, tail: solve_qp(H, g, C, lo, up, warm_start=w, batch_tail=tail),
+            in_axes=(0, 0, 0, 0, 0, 0, None),
+        ),
+        static_argnums=6,
+    )
+    plain, grouped = solve(*data, warm, 0), solve(*data, warm, 3)
+    # Groups of 5 (an eighth of 40): the lanes the first pass leaves fill more than one.
+    assert np.sum(np.asarray(plain.iterations) > 0) >= 3
+    for field in ("iterations", "converged"):
+        np.testing.assert_array_equal(np.asarray(getattr(grouped, field)), np.asarray(getattr(plain, field)))
+    np.testing.assert_allclose(np.asarray(grouped.x), np.asarray(plain.x), rtol=1e-12, atol=1e-14)
+    # The even lanes now start from their solution: they leave the tail, the odd lanes regroup.
+    even = np.arange(40) % 2 == 0
+    warm2 = jnp.where(even[:, None], grouped.multipliers, warm)
+    regrouped = solve(*data, warm2, 3)
+    assert np.asarray(regrouped.iterations)[even].max() == 0
+    for field in ("x", "multipliers", "primal_residual", "dual_residual", "gap", "iterations"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(regrouped, field))[~even], np.asarray(getattr(grouped, field))[~even]
+        )
+    for b in range(40):
+        one = solve_qp(*(a[b] for a in data), warm_start=warm[b])
+        np.testing.assert_allclose(np.asarray(one.x), np.asarray(grouped.x[b]), rtol=1e-10, atol=1e-12)
+        assert int(one.iterations) == int(grouped.iterations[b])
+
+
+def test_batched_tail_gradients_are_the_plain_vmaps(instances):
+    """Implicit differentiation under vmap goes through the batched rule's forward pass."""
+    data, warm = _next_problems(instances, 16)
+
+    def loss(g, H, C, lo, up, w, tail):
+        return jnp.sum(solve_qp(H, g, C, lo, up, warm_start=w, batch_tail=tail).x ** 2)
+
+    grads = [
+        jax.jit(jax.vmap(jax.grad(functools.partial(loss, tail=t))))(data[1], data[0], *data[2:], warm)
+        for t in (0, 8)
+    ]
+    np.testing.assert_allclose(np.asarray(grads[1]), np.asarray(grads[0]), rtol=1e-10, atol=1e-12)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "option",

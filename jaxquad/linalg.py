@@ -1,0 +1,57 @@
+"""Small dense linear algebra in plain jnp: Cholesky factorisation and triangular solves.
+
+The matrices are tiny (9 x 9 and 18 x 18 in the MPC) and always batched. LAPACK custom calls
+(jnp.linalg.cholesky, jax.scipy.linalg.solve_triangular) deadlocked here intermittently under
+vmap: jaxlib 0.10.2's batched LAPACK kernels park XLA:CPU's intra-op pool threads waiting for
+sub-tasks queued on that same pool (gdb on 2 cores: both pool threads in ParallelBatchMap ->
+BlockingCounter::Wait inside two concurrent dtrsm thunks). Nothing here is a custom call.
+
+The loops are rolled (``fori_loop``) on purpose. Measured alternatives: a Python-unrolled
+18 x 18 Cholesky and solves under ``vmap`` ran ~2x faster but added ~7 s of XLA compile time per
+call site; the same algorithm "lanes last" (``(n, n, L)`` arrays, unrolled, every operation a
+vector operation over the ``L`` lanes) made the QP's first polish pass 1.3x faster at 64 lanes
+(4.1 against 6.3 us per QP) for +5 s of compile time per program, which a sweep of 10,000
+samples does not earn back.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+Array = jax.Array
+
+
+def cholesky(a: Array, floor: Array | float = 0.0) -> Array:
+    """Lower Cholesky factor ``R`` of ``a = R R'`` (left-looking, rolled).
+
+    Each pivot is clamped to ``>= floor``; with ``floor = 0`` a matrix that is
+    not positive definite gives inf/NaN, which the callers detect.
+    """
+    n = a.shape[-1]
+    idx = jnp.arange(n)
+
+    def column(j, r):
+        v = a[:, j] - r @ r[j]  # r's columns >= j are still zero
+        d = jnp.sqrt(jnp.maximum(v[j], floor))
+        return r.at[:, j].set(jnp.where(idx >= j, v / d, 0))
+
+    return lax.fori_loop(0, n, column, jnp.zeros_like(a))
+
+
+def solve_lower(r: Array, b: Array) -> Array:
+    """Solve ``R w = b`` for lower triangular ``R``; ``b`` is (n,) or (n, k)."""
+    n = r.shape[-1]
+    return lax.fori_loop(0, n, lambda j, w: w.at[j].set((b[j] - r[j] @ w) / r[j, j]), jnp.zeros_like(b))
+
+
+def solve_upper_t(r: Array, w: Array) -> Array:
+    """Solve ``R' x = w`` for lower triangular ``R``; ``w`` is (n,)."""
+    n = r.shape[-1]
+
+    def row(i, x):
+        j = n - 1 - i
+        return x.at[j].set((w[j] - r[:, j] @ x) / r[j, j])
+
+    return lax.fori_loop(0, n, row, jnp.zeros_like(w))
