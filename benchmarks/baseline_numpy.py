@@ -149,12 +149,13 @@ class BaselineLoop:
         self.yaw_error_bound = float(np.asarray(plant.yaw_error_bound))
         self.substeps = plant.substeps
         self.np_max, self.n_c = c.np_max, c.n_c
-        self.adaptive, self.observer = c.adaptive, c.observer
+        self.adaptive, self.observer = bool(np.asarray(c.adaptive)), bool(np.asarray(c.observer))
         self.q, self.w, self.lam = _f(c.q), _f(c.w), _f(c.observer_lambda)
         self.threshold = float(np.asarray(c.threshold))
         self.np_init, self.np_min, self.alpha = (int(np.asarray(v)) for v in (c.np_init, c.np_min, c.alpha))
         self.u_max, self.du_max = _f(c.limits.u_max), _f(c.limits.du_max)
         self.centers = np.deg2rad(_f(c.centers_deg))
+        self.rules_active = np.asarray(c.rules_active, bool)
         self.sigma = float(np.deg2rad(np.asarray(c.sigma_deg, np.float64)))
         self.local = _local_models(_f(c.model_inertia), self.centers, float(np.asarray(c.dt)))
         # Inputs applied at prediction step j (held after Nc): the block index of each step.
@@ -170,6 +171,7 @@ class BaselineLoop:
     def _blend(self, x):
         z = np.array([x[0], x[2]])
         logw = -np.sum((z - self.centers) ** 2, axis=1) / (2 * self.sigma**2)
+        logw = np.where(self.rules_active, logw, -np.inf)
         mu = np.exp(logw - logw.max())
         mu /= mu.sum()
         As, Bs, Rs = self.local

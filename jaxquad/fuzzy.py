@@ -54,11 +54,15 @@ class FuzzyModel:
         local: LinearModel with a leading rule axis (N_rules, ...).
         centers: (N_rules, 2) premise centres (phi_i, theta_i), rad.
         sigma: membership width, rad.
+        active: (N_rules,) bool, the rules that take part; an inactive rule's membership is
+            exactly 0 (a rule base of one active rule is that rule's linear model, bit for bit,
+            in the shapes of a larger one: the linear MPC shares AFMPC's compiled program).
     """
 
     local: LinearModel
     centers: Array
     sigma: Array
+    active: Array
 
 
 def operating_state(center: Array) -> Array:
@@ -82,6 +86,7 @@ def fuzzy_model(
     *,
     centers_deg=PAPER_OPERATING_POINTS_DEG,
     sigma_deg=DEFAULT_SIGMA_DEG,
+    active=None,
 ) -> FuzzyModel:
     """Build the rule base for the given model inertia.
 
@@ -90,23 +95,26 @@ def fuzzy_model(
         dt: sample time, s.
         centers_deg: (N_rules, 2) operating points (roll, pitch), degrees.
         sigma_deg: membership width, degrees (scalar, may be traced).
+        active: (N_rules,) bool, the rules that take part (default: all).
     """
     dtype = inertia.dtype
     centers = jnp.deg2rad(jnp.asarray(centers_deg, dtype))
     dt = jnp.asarray(dt, dtype)
     local = jax.vmap(lambda c: linearise(operating_state(c), inertia, dt))(centers)
-    return FuzzyModel(local=local, centers=centers, sigma=jnp.deg2rad(jnp.asarray(sigma_deg, dtype)))
+    active = jnp.ones(centers.shape[0], bool) if active is None else jnp.asarray(active, bool)
+    sigma = jnp.deg2rad(jnp.asarray(sigma_deg, dtype))
+    return FuzzyModel(local=local, centers=centers, sigma=sigma, active=active)
 
 
 def memberships(model: FuzzyModel, phi: Array, theta: Array) -> Array:
     """Normalised memberships mu (N_rules,) at premise (phi, theta).
 
     Computed as a softmax of the log-weights: the same value as w_i / sum w,
-    but it cannot underflow to 0/0 far outside the rule grid.
+    but it cannot underflow to 0/0 far outside the rule grid. Inactive rules get 0.
     """
     z = jnp.stack([phi, theta])
     logw = -jnp.sum((z - model.centers) ** 2, axis=-1) / (2 * model.sigma**2)
-    return jax.nn.softmax(logw)
+    return jax.nn.softmax(jnp.where(model.active, logw, -jnp.inf))
 
 
 def blend(model: FuzzyModel, mu: Array) -> LinearModel:

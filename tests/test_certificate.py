@@ -31,9 +31,19 @@ def _gain_by_powers(A, B, q, w, n_p, n_c):
 
 
 def _reference(ctrl, inertia):
-    rules = fuzzy_model(ctrl.model_inertia, ctrl.dt, centers_deg=ctrl.centers_deg, sigma_deg=ctrl.sigma_deg)
+    rules = fuzzy_model(
+        ctrl.model_inertia,
+        ctrl.dt,
+        centers_deg=ctrl.centers_deg,
+        sigma_deg=ctrl.sigma_deg,
+        active=ctrl.rules_active,
+    )
     rhos, mins = [], []
-    for n_p in sorted({int(ctrl.np_min), int(ctrl.np_init), ctrl.np_max}):
+    # Without the adaptive horizon Np stays np_init (the linear MPC's np_max is AFMPC's 20).
+    horizons = (
+        {int(ctrl.np_min), int(ctrl.np_init), ctrl.np_max} if bool(ctrl.adaptive) else {int(ctrl.np_init)}
+    )
+    for n_p in sorted(horizons):
         for c in np.deg2rad(PAPER_OPERATING_POINTS_DEG):
             x = operating_state(jax.numpy.asarray(c))
             m = model_at(rules, x)
@@ -58,7 +68,7 @@ def test_certificate_matches_numpy_and_scipy(make, scale):
     np.testing.assert_allclose(cert.spectral_radius, rho, rtol=1e-9)
     np.testing.assert_allclose(cert.lyapunov_min_eig, min_eig, rtol=1e-8)
     assert bool(cert.lyapunov_ok) == (rho < 1)
-    if ctrl.observer:
+    if bool(ctrl.observer):
         lam = np.asarray(ctrl.observer_lambda)
         expected = np.max(np.abs(1 - (1 - lam) * NOMINAL / inertia))
         np.testing.assert_allclose(cert.observer_contraction, expected, rtol=1e-9)

@@ -38,6 +38,17 @@ def run(controller, scenario, p):
     return SIM(controller, scenario, p)
 
 
+def counted_simulate():
+    """A jitted simulate and the list its traces append to."""
+    traces = []
+
+    def counted(ctrl, scenario, p):
+        traces.append(1)
+        return simulate(ctrl, scenario, p)
+
+    return jax.jit(counted), traces
+
+
 def assert_limits_respected(u, limits):
     """|u| <= u_max and |u(k) - u(k-1)| <= du_max on every step (u(-1) = 0).
 
@@ -97,7 +108,9 @@ def test_vmap_equals_python_loop(name, rng):
                 np.testing.assert_array_equal(b, a, err_msg=jax.tree_util.keystr(path))
 
 
-@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+# MPC and AFMPC run DO-AFMPC's code with other leaves (one program), and op-by-op execution computes
+# both sides of every jnp.where anyway: DO-AFMPC's case covers them (each MPC case costs ~1 min).
+@pytest.mark.parametrize("name", [n for n in CONTROLLER_NAMES if n not in ("mpc", "afmpc")])
 def test_jit_equals_no_jit(name):
     ctrl = make_controller(name)
     # Two samples: the second starts from the state the first carried (eager execution is slow).
@@ -112,13 +125,7 @@ def test_jit_equals_no_jit(name):
 
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)
 def test_second_call_with_new_values_does_not_recompile(name):
-    traces = []
-
-    def counted(ctrl, scenario, p):
-        traces.append(1)
-        return simulate(ctrl, scenario, p)
-
-    f = jax.jit(counted)
+    f, traces = counted_simulate()
     scenario = paper_scenario("tracking", steps=10)
     f(make_controller(name), scenario, plant(NOMINAL)).metrics.rmse_rad.block_until_ready()
     # New gains, limits, inertias and disturbance values: leaves only, same shapes.
@@ -127,6 +134,45 @@ def test_second_call_with_new_values_does_not_recompile(name):
     )
     f(other, paper_scenario("hover-disturbance", steps=10), plant(NOMINAL * 0.9))
     assert len(traces) == 1
+
+
+def test_the_mpc_family_shares_one_compiled_program():
+    """MPC, AFMPC and DO-AFMPC differ in leaves only: one trace serves all three (the first run
+    of a study compiles one MPC program, not three)."""
+    f, traces = counted_simulate()
+    scenario = paper_scenario("tracking", steps=10)
+    for make in (linear_mpc, afmpc, do_afmpc):
+        f(make(), scenario, plant(NOMINAL)).metrics.rmse_rad.block_until_ready()
+    assert len(traces) == 1
+
+
+def test_linear_mpc_in_afmpc_shapes_is_the_hover_model_at_np_10():
+    """The linear MPC's hover rule among eight inactive ones blends to the hover model exactly,
+    and its QP (predicted over Np_max = 20, the steps beyond Np = 10 masked) is the one of a
+    10-step prediction built independently (numpy, by powers of A)."""
+    ctrl = linear_mpc()
+    assert int(ctrl.np_init) == 10 and ctrl.np_max == 20 and not bool(ctrl.adaptive)
+    x = jnp.asarray([0.3, 0.1, -0.2, 0.05, 0.1, 0.0])  # far from hover: the blend would move
+    state = ctrl.init(x)
+    hover = jax.tree_util.tree_map(lambda m: m[0], state.model.local)
+    problem = ctrl.qp_problem(state, x, jnp.zeros((21, 3)))
+    for a, b in zip(jax.tree_util.tree_leaves(problem.model), jax.tree_util.tree_leaves(hover), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    A, B, R = (np.asarray(v) for v in (hover.A, hover.B, hover.R))
+    out = [0, 2, 4]
+    free, G = [], np.zeros((30, 9))
+    xj = np.asarray(x)
+    for j in range(1, 11):
+        xj = A @ xj + R
+        free.append(xj[out])
+        for i in range(j):
+            blk = min(i, 2)
+            G[3 * (j - 1) : 3 * j, 3 * blk : 3 * blk + 3] += (np.linalg.matrix_power(A, j - 1 - i) @ B)[out]
+    q = np.tile(np.asarray(ctrl.q), 10)
+    H = 2 * (G.T @ (q[:, None] * G) + np.diag(np.tile(np.asarray(ctrl.w), 3)))
+    g = 2 * G.T @ (q * np.concatenate(free))
+    np.testing.assert_allclose(np.asarray(problem.H), H, rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(problem.g), g, rtol=1e-10, atol=1e-12)
 
 
 def test_unconstrained_long_horizon_mpc_equals_discrete_lqr(rng):

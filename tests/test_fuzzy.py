@@ -77,3 +77,20 @@ def test_local_models_follow_the_inertia():
     m1 = fuzzy_model(J, DT)
     m2 = fuzzy_model(J * 1.1, DT)
     np.testing.assert_allclose(m2.local.B[:, 1, 0], m1.local.B[:, 1, 0] / 1.1, rtol=1e-12)
+
+
+def test_inactive_rules_have_zero_membership():
+    """An inactive rule's membership is exactly 0 and the others renormalise; one active rule is
+    that rule's model, bit for bit."""
+    model = fuzzy_model(J, DT, active=np.arange(9) == 4)
+    mu = np.asarray(memberships(model, jnp.asarray(0.3), jnp.asarray(-0.2)))
+    assert mu[4] == 1.0 and np.all(np.delete(mu, 4) == 0.0)
+    one = model_at(model, jnp.asarray([0.3, 0.0, -0.2, 0.0, 0.0, 0.0]))
+    np.testing.assert_array_equal(np.asarray(one.A), np.asarray(model.local.A[4]))
+    pair = fuzzy_model(J, DT, active=np.isin(np.arange(9), [3, 4]))
+    full = fuzzy_model(J, DT, centers_deg=PAPER_OPERATING_POINTS_DEG[[3, 4]])
+    np.testing.assert_allclose(
+        np.asarray(memberships(pair, jnp.asarray(0.3), jnp.asarray(-0.2)))[[3, 4]],
+        np.asarray(memberships(full, jnp.asarray(0.3), jnp.asarray(-0.2))),
+        rtol=1e-12,
+    )

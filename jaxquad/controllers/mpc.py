@@ -6,6 +6,12 @@ One controller, three configurations (note 12):
 - ``afmpc``: the T-S fuzzy model of Table 2 + the adaptive horizon.
 - ``do_afmpc``: AFMPC + the disturbance observer and its compensation.
 
+The three differ in leaves only (the active rules, ``adaptive``, ``observer``, the horizons), not in
+shapes or static fields: the linear MPC's one rule is the hover rule of a nine-rule base with the
+other eight inactive, and it predicts over AFMPC's Np_max = 20 with the steps beyond its Np = 10
+masked. So one compiled program serves all three (the first run of a study compiles one MPC
+instead of three), and a sweep may mix them.
+
 Each sample: blend the model at the measured state (frozen over the horizon,
 note 10), estimate the disturbance, adapt Np, condense the cost over Np_max
 with the steps beyond Np masked, solve the QP for the feedback moves u_c, and
@@ -33,6 +39,7 @@ study may compare readings without recompiling:
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -67,6 +74,8 @@ from jaxquad.qp import box_and_rate_constraints, solve_qp
 HORIZON_UPDATES = ("before-solve", "after-solve")
 INPUT_WEIGHTS = ("feedback", "applied")
 CONSTRAINTS = ("applied", "feedback")
+#: AFMPC's Np_max (the paper's), the default prediction length of the whole family.
+NP_MAX = 20
 
 
 @pytree_dataclass
@@ -109,6 +118,7 @@ class MPC:
     """Attributes (leaves can be swept without recompiling):
     model_inertia: (3,) inertias of the prediction model, kg m^2.
     centers_deg: (N_rules, 2) premise centres (roll, pitch), deg.
+    rules_active: (N_rules,) bool, the rules that take part (the linear MPC: hover only).
     sigma_deg: membership width, deg.
     q: (3,) output weights, diag(Q).
     w: (3,) input weights, diag(W).
@@ -120,11 +130,14 @@ class MPC:
     qp_tol: QP tolerance.
     adapt_before_solve, weight_applied, constrain_applied, previous_input_zero: the readings of the
         module docstring as booleans (True: ``before-solve``, ``applied``, ``applied``, ``zero``).
-    Static: np_max, n_c, adaptive, observer, qp_max_iter, qp_polish.
+    adaptive: bool, the adaptive horizon (else Np stays np_init).
+    observer: bool, the disturbance observer and its compensation.
+    Static: np_max, n_c, qp_max_iter, qp_polish.
     """
 
     model_inertia: Array
     centers_deg: Array
+    rules_active: Array
     sigma_deg: Array
     q: Array
     w: Array
@@ -140,10 +153,10 @@ class MPC:
     weight_applied: Array
     constrain_applied: Array
     previous_input_zero: Array
+    adaptive: Array
+    observer: Array
     np_max: int = static_field(default=20)
     n_c: int = static_field(default=3)
-    adaptive: bool = static_field(default=True)
-    observer: bool = static_field(default=True)
     qp_max_iter: int = static_field(default=100)
     qp_polish: bool = static_field(default=True)
 
@@ -181,7 +194,11 @@ class MPC:
 
     def init(self, x0: Array) -> MPCState:
         model = fuzzy_model(
-            self.model_inertia, self.dt, centers_deg=self.centers_deg, sigma_deg=self.sigma_deg
+            self.model_inertia,
+            self.dt,
+            centers_deg=self.centers_deg,
+            sigma_deg=self.sigma_deg,
+            active=self.rules_active,
         )
         lin = model_at(model, x0)
         K = observer_gain(lin.B, self.observer_lambda)
@@ -213,9 +230,10 @@ class MPC:
         fallback = jnp.where(jnp.isfinite(state.u_prev), state.u_prev, 0.0)
         command = jnp.where(jnp.isfinite(u_c + u_d), u_c + u_d, fallback)
         u = saturate(command, state.u_prev, self.limits)
-        observer = state.observer
-        if self.observer:
-            observer = observer_update(state.observer, problem.K, problem.model, x, u, problem.d_hat)
+        updated = observer_update(state.observer, problem.K, problem.model, x, u, problem.d_hat)
+        observer = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(self.observer, a, b), updated, state.observer
+        )
         new_state = MPCState(
             model=state.model,
             u_prev=u,
@@ -239,21 +257,19 @@ class MPC:
         """Everything ``step`` decides before the QP: model, d_hat, Np, and the QP itself."""
         lin = model_at(state.model, x)
         K = observer_gain(lin.B, self.observer_lambda)
-        d_hat = estimate(state.observer, K, x) if self.observer else jnp.zeros(3, x.dtype)
-        if self.adaptive:
-            error = jnp.linalg.norm(x[jnp.array(OUTPUT_INDEX)] - reference_preview[0])
-            adapted = adapt_horizon(
-                state.horizon,
-                error,
-                threshold=self.threshold,
-                alpha=self.alpha,
-                np_min=self.np_min,
-                np_max=self.np_max,
-            )
-            # Step k's QP uses the Np adapted from e(k), or the one it had (then adapted for k+1).
-            horizon = jnp.where(self.adapt_before_solve, adapted, state.horizon)
-        else:
-            horizon = adapted = state.horizon
+        d_hat = jnp.where(self.observer, estimate(state.observer, K, x), 0.0)
+        error = jnp.linalg.norm(x[jnp.array(OUTPUT_INDEX)] - reference_preview[0])
+        adapted = adapt_horizon(
+            state.horizon,
+            error,
+            threshold=self.threshold,
+            alpha=self.alpha,
+            np_min=self.np_min,
+            np_max=self.np_max,
+        )
+        adapted = jnp.where(self.adaptive, adapted, state.horizon)
+        # Step k's QP uses the Np adapted from e(k), or the one it had (then adapted for k+1).
+        horizon = jnp.where(self.adapt_before_solve, adapted, state.horizon)
         u_d = compensation(d_hat)
         cost = condense(lin, x, reference_preview[1:], self.q, self.w, horizon, n_c=self.n_c)
         # W on the applied u = u_c + u_d: (u_c + u_d)' W (u_c + u_d) adds 2 W u_d to each move's gradient.
@@ -305,6 +321,7 @@ def _mpc(
     centers_deg,
     adaptive: bool,
     observer: bool,
+    rules_active=None,
     inertia=NOMINAL_INERTIA,
     q=(1.0, 1.0, 1.0),
     w=(0.075, 0.075, 0.045),
@@ -313,7 +330,7 @@ def _mpc(
     threshold: float = 0.01,
     np_init: int = 10,
     np_min: int = 6,
-    np_max: int = 20,
+    np_max: int = NP_MAX,
     alpha: int = 1,
     n_c: int = 3,
     limits: InputLimits | None = None,
@@ -334,6 +351,9 @@ def _mpc(
     return MPC(
         model_inertia=f(inertia),
         centers_deg=f(centers_deg),
+        rules_active=jnp.ones(len(centers_deg), bool)
+        if rules_active is None
+        else jnp.asarray(rules_active, bool),
         sigma_deg=f(sigma_deg),
         q=f(q),
         w=f(w),
@@ -350,20 +370,27 @@ def _mpc(
         weight_applied=~reading("input_weight", input_weight, INPUT_WEIGHTS),
         constrain_applied=reading("constraints", constraints, CONSTRAINTS),
         previous_input_zero=reading("previous_input", previous_input, PREVIOUS_INPUTS),
+        adaptive=jnp.asarray(adaptive, bool),
+        observer=jnp.asarray(observer, bool),
         np_max=np_max,
         n_c=n_c,
-        adaptive=adaptive,
-        observer=observer,
         qp_max_iter=qp_max_iter,
         qp_polish=qp_polish,
     )
 
 
 def linear_mpc(*, np_horizon: int = 10, **options) -> MPC:
-    """Baseline MPC: one linear model at hover, fixed Np (default 10), no observer."""
-    options.setdefault("np_max", np_horizon)
+    """Baseline MPC: one linear model at hover, fixed Np (default 10), no observer.
+
+    In AFMPC's shapes (module docstring): the hover rule and eight inactive copies of it, and
+    predictions over AFMPC's default Np_max (or ``np_horizon``, if larger) with the steps beyond
+    ``np_horizon`` masked.
+    """
+    options.setdefault("np_max", max(np_horizon, NP_MAX))
+    n_rules = len(PAPER_OPERATING_POINTS_DEG)
     return _mpc(
-        centers_deg=HOVER_OPERATING_POINT_DEG,
+        centers_deg=np.repeat(HOVER_OPERATING_POINT_DEG, n_rules, axis=0),
+        rules_active=np.arange(n_rules) == 0,
         adaptive=False,
         observer=False,
         np_init=np_horizon,

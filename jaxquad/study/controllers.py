@@ -114,7 +114,7 @@ def build_controller(spec: ControllerSpec, *, dtype=None, limits=None, dt: float
         opts["limits"] = limits
     ctrl = make_controller(spec.type, dt=dt, dtype=dtype, **opts)
     if "adaptive" in after:
-        ctrl = replace(ctrl, adaptive=after.pop("adaptive"))
+        ctrl = replace(ctrl, adaptive=jnp.asarray(after.pop("adaptive"), bool))
     if after:  # fixed PID gains replace the pole-placement ones
         ctrl = replace(ctrl, **{k: jnp.asarray(v, ctrl.kp.dtype) for k, v in after.items()})
     ctrl.validate()

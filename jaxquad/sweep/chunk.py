@@ -84,7 +84,8 @@ def _one(inputs: LoopInputs, with_trajectory: bool):
 def chunk_program(inputs: LoopInputs, *, with_trajectory: bool = False, devices: int = 1, lanes: int = LANES):
     """``(metrics, certificate, trajectory or None)`` of every sample of ``inputs`` (leading axis a
     multiple of ``lanes * devices``), as ``lax.map`` over blocks of ``lanes`` sharded over the first
-    ``devices`` local devices. Compiled once per controller structure, chunk shape and settings."""
+    ``devices`` local devices. Compiled once per controller structure (MPC, AFMPC and DO-AFMPC share
+    one), chunk shape and settings."""
 
     def blocks(batch):
         shaped = jax.tree_util.tree_map(lambda v: v.reshape((-1, lanes, *v.shape[1:])), batch)
