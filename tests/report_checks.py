@@ -85,7 +85,11 @@ def check_pdf_is_the_html(out: Path) -> None:
              for row in b.rows for c in row for w in _words(str(c))}  # fmt: skip
     assert cells - _words(text) == set()
     # Verdicts drawn in their colours (html.py's .v-* rules).
-    colour = {"not reproduced": (0.698, 0.235, 0.0), "reproduced": (0.0, 0.42, 0.31)}
+    colour = {
+        "not reproduced": (0.698, 0.235, 0.0),
+        "partly reproduced": (0.604, 0.357, 0.0),
+        "reproduced": (0.0, 0.42, 0.31),
+    }
     drawn = {(t.strip(), c) for t, c in _pdf_runs(reader) if t.strip() in colour}
     assert all(c == colour[t] for t, c in drawn), drawn
     assert bool(drawn) == ('class="verdict' in html)  # every report with verdicts draws them
