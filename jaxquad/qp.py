@@ -498,11 +498,12 @@ def _solve_one(H, g, C, lower, upper, warm_start, tol, o: _Options) -> QPSolutio
 
 def _solve_batch(axis_size, in_batched, H, g, C, lower, upper, warm_start, tol, o: _Options):
     """The batched solve: every lane's setup and first warm-start polish pass, then the lanes that
-    pass did not solve, gathered ``o.batch_tail`` at a time.
+    pass did not solve, in groups of at least ``o.batch_tail`` (see :func:`_in_groups`).
 
     Under a plain vmap the rest of the solve (a second polish pass, the GPAD iterations, the final
     polish) would run for every lane as long as the slowest lane needs it: measured on DO-AFMPC's
-    closed-loop QPs, the first pass solves about 95% of them, so most of that work was discarded.
+    closed-loop QPs, the first pass solves about 75% of them and the second most of the rest (5%
+    need iterations), so most of that work was discarded.
     Each lane's numbers come from the same per-lane operations as :func:`_solve_one`, whichever
     group it falls in, so they do not depend on the other lanes of the batch.
     """
