@@ -204,9 +204,12 @@ def test_without_weasyprint_the_html_is_written_and_the_pdf_removed(run, tmp_pat
     with pytest.warns(RuntimeWarning, match="libpango-1.0-0 libpangoft2-1.0-0; report.html is complete"):
         paths = build_report(copy)
     assert "pdf" not in paths and not (copy / "report.pdf").exists()
+    # Only the "report written" time differs (the run's "finished" time may be the same second as
+    # it, so the replacement names the field).
+    written = "<dt>report written</dt><dd>{}</dd>"
     assert paths["html"].read_text() == run[1]["html"].read_text().replace(
         str(run[0].resolve()), str(copy.resolve())
-    ).replace(_written(run[1]["html"]), _written(paths["html"]))
+    ).replace(written.format(_written(run[1]["html"])), written.format(_written(paths["html"])))
 
 
 def _written(path) -> str:
