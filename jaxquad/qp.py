@@ -69,7 +69,10 @@ Ingredients (each measured; see ``docs/qp.md``):
    fifth need iterations) are gathered a few at a time and finish there, so
    the batch no longer runs the iterations of its slowest lane in every lane.
    Each lane's operations are those of the unbatched solve, whichever group
-   it falls in: its answer does not depend on the other lanes.
+   it falls in: its answer does not depend on the other lanes. Without a warm
+   start the same holds for the GPAD iterations: every lane runs the first
+   100, the lanes still running finish in groups, so a generous ``max_iter``
+   (2000 by default) costs only the lanes that need it.
 
 Derivatives
 -----------
@@ -394,8 +397,12 @@ def _accept(d: _Scaled, s: _State, polish: _PolishCarry) -> _State:
     )
 
 
-def _rounds(d: _Scaled, s: _State, tol, o: _Options) -> _State:
-    """GPAD iterations in rounds, each ended by a polish attempt, until converged or max_iter."""
+def _iterate(d: _Scaled, s: _State, tol, o: _Options, stop) -> _State:
+    """GPAD iterations from ``s`` until the stopping rule holds or ``stop`` iterations are done.
+
+    The stopping rule is tested every ``o.check_every`` iterations counted from 0, so a run
+    split at a multiple of ``check_every`` (as the batched cold start does) is the same run.
+    """
     inv_l = 1 / d.lip
     lo_l, up_l = d.lo * inv_l, d.up * inv_l
     check_every = o.check_every
@@ -423,12 +430,27 @@ def _rounds(d: _Scaled, s: _State, tol, o: _Options) -> _State:
             s = substep(s, check=i == check_every - 1)
         return s
 
-    def iterate(s: _State, stop) -> _State:
-        s = lax.while_loop(lambda s: (s.k + check_every <= stop) & ~s.done, block, s)
-        if check_every > 1:
-            s = lax.while_loop(lambda s: (s.k < stop) & ~s.done, lambda s: substep(s, True), s)
-        return s
+    s = lax.while_loop(lambda s: (s.k + check_every <= stop) & ~s.done, block, s)
+    if check_every > 1:
+        s = lax.while_loop(lambda s: (s.k < stop) & ~s.done, lambda s: substep(s, True), s)
+    return s
 
+
+def _final_polish(d: _Scaled, s: _State, tol, o: _Options) -> _State:
+    """The polish that ends a round: also of lanes that met the GPAD criterion, whose polished
+    point is exact where the active set is right. (The cond only saves work unbatched; under
+    vmap both branches run.)"""
+    carry = lax.cond(
+        s.polished,
+        lambda y: _PolishCarry(y > 0, y < 0, y, jnp.zeros((), bool)),
+        lambda y: _polish(d, _polish_start(d, y), tol, o.polish_passes),
+        s.y,
+    )
+    return _accept(d, s, carry)
+
+
+def _rounds(d: _Scaled, s: _State, tol, o: _Options) -> _State:
+    """GPAD iterations in rounds, each ended by a polish attempt, until converged or max_iter."""
     chunk = o.polish_every if (o.polish and 0 < o.polish_every < o.max_iter) else o.max_iter
 
     def outer_cond(s: _State):
@@ -436,18 +458,9 @@ def _rounds(d: _Scaled, s: _State, tol, o: _Options) -> _State:
         return ((s.k < o.max_iter) & ~s.done) | (s.rounds == 0)
 
     def outer_body(s: _State) -> _State:
-        s = iterate(s, jnp.minimum(s.k + chunk, o.max_iter))
+        s = _iterate(d, s, tol, o, jnp.minimum(s.k + chunk, o.max_iter))
         if o.polish:
-            # Also polish lanes that met the GPAD criterion: the polished
-            # point is exact where the active set is right. (The cond only
-            # saves work unbatched; under vmap both branches run.)
-            carry = lax.cond(
-                s.polished,
-                lambda y: _PolishCarry(y > 0, y < 0, y, jnp.zeros((), bool)),
-                lambda y: _polish(d, _polish_start(d, y), tol, o.polish_passes),
-                s.y,
-            )
-            s = _accept(d, s, carry)
+            s = _final_polish(d, s, tol, o)
         return s._replace(rounds=s.rounds + 1)
 
     return lax.while_loop(outer_cond, outer_body, s)
@@ -480,6 +493,14 @@ def _result(H, g, C, lower, upper, d: _Scaled, s: _State) -> QPSolution:
         iterations=s.k,
         converged=s.done,
     )
+
+
+# Without a warm start, the iterations every lane of a batch runs before the tail takes over. On
+# 2,000 random MPC-shaped QPs with cond(H) 30-500 (benchmarks/bench_qp_cold.py, one core) a lane
+# needs 77 iterations on average and at most 530 (float64); 50, 100 and 200 cost the same within
+# the machine's noise (73-103 us/QP, against 210 for the plain vmap at max_iter 2000), and 100
+# leaves the fewest lanes to the groups for that cost.
+_COLD_SHARED_ITERATIONS = 100
 
 
 def _solve_one(H, g, C, lower, upper, warm_start, tol, o: _Options) -> QPSolution:
@@ -517,6 +538,31 @@ def _solve_batch(axis_size, in_batched, H, g, C, lower, upper, warm_start, tol, 
     s = jax.vmap(_accept)(d, s, first)
     rest = jax.vmap(lambda d, s, f, t: _after_first_pass(d, s, f, t, o))
     s = _in_groups(rest, (d, s, first, tol), ~s.polished, s, o.batch_tail)
+    sol = jax.vmap(_result)(H, g, C, lower, upper, d, s)
+    return sol, jax.tree_util.tree_map(lambda _: True, sol)
+
+
+def _cold_shared(o: _Options) -> int:
+    """Iterations every lane of a batched cold start runs before the tail takes over: a multiple
+    of ``check_every`` (so the split run is the same run), at most ``max_iter``."""
+    return min(o.max_iter, -(-_COLD_SHARED_ITERATIONS // o.check_every) * o.check_every)
+
+
+def _solve_cold_batch(axis_size, in_batched, H, g, C, lower, upper, tol, o: _Options):
+    """The batched cold start: every lane's setup and first ``_cold_shared(o)`` GPAD
+    iterations, then the lanes still running, in groups, up to ``max_iter``; then every lane's
+    polish. The same per-lane operations as :func:`_solve_one` without a warm start."""
+    args = [
+        a if batched else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
+        for a, batched in zip((H, g, C, lower, upper, tol), in_batched, strict=True)
+    ]
+    H, g, C, lower, upper, tol = args
+    d, tol, s = jax.vmap(lambda *a: _start(*a[:5], None, a[5], o))(H, g, C, lower, upper, tol)
+    s = jax.vmap(lambda d, s, t: _iterate(d, s, t, o, _cold_shared(o)))(d, s, tol)
+    rest = jax.vmap(lambda d, s, t: _iterate(d, s, t, o, o.max_iter))
+    s = _in_groups(rest, (d, s, tol), ~s.done & (s.k < o.max_iter), s, o.batch_tail)
+    if o.polish:
+        s = jax.vmap(lambda d, s, t: _final_polish(d, s, t, o))(d, s, tol)
     sol = jax.vmap(_result)(H, g, C, lower, upper, d, s)
     return sol, jax.tree_util.tree_map(lambda _: True, sol)
 
@@ -566,9 +612,26 @@ def _solver(o: _Options):
     return solve
 
 
+@functools.cache
+def _cold_solver(o: _Options):
+    """The solver without a warm start; with ``batch_tail > 0`` and rounds that end only at
+    ``max_iter`` (``polish_every`` off), its vmap is :func:`_solve_cold_batch`."""
+    if not (o.batch_tail > 0 and _cold_shared(o) < o.max_iter) or (
+        o.polish and 0 < o.polish_every < o.max_iter
+    ):
+        return lambda *a: _solve_one(*a[:5], None, a[5], o)
+
+    @jax.custom_batching.custom_vmap
+    def solve(H, g, C, lower, upper, tol):
+        return _solve_one(H, g, C, lower, upper, None, tol, o)
+
+    solve.def_vmap(functools.partial(_solve_cold_batch, o=o))
+    return solve
+
+
 def _solve(H, g, C, lower, upper, warm_start, tol, o: _Options) -> QPSolution:
     if warm_start is None:
-        return _solve_one(H, g, C, lower, upper, None, tol, o)
+        return _cold_solver(o)(H, g, C, lower, upper, tol)
     return _solver(o)(H, g, C, lower, upper, warm_start, tol)
 
 
@@ -660,7 +723,7 @@ def solve_qp(
     upper: Array,
     *,
     warm_start: Array | None = None,
-    max_iter: int = 200,
+    max_iter: int = 2000,
     tol: float | Array = 1e-6,
     polish: bool = True,
     polish_passes: int = 2,
@@ -699,7 +762,9 @@ def solve_qp(
         warm_start: ``(m,)`` initial multipliers (e.g. the previous solution's
             ``multipliers``, shifted), or None for zeros. With ``polish``, the
             active set it implies is tried first.
-        max_iter: iteration cap.
+        max_iter: iteration cap. The default 2000 solves every one of the random MPC-shaped QPs
+            with cond(H) up to 500 of the tests (the slowest about 700 iterations; 0.2-0.4% of
+            them stop unconverged at 200); under ``vmap`` only the lanes that need it pay.
         tol: relative tolerance of the stopping rule (may be traced).
         polish: polish with the active set of the final iterate; accepted
             only if it meets the stopping rule.
@@ -717,9 +782,10 @@ def solve_qp(
         squarings: squarings in the ``"power"`` bound.
         batch_tail: under ``vmap``, with a warm start and the polish, the lanes that the first
             polish pass of the warm start does not solve are solved in groups of this many lanes
-            (or an eighth of the batch, if more), so the rest of the batch does not wait for them
-            (0: every lane runs the whole solve for as long as the slowest one, the plain
-            ``vmap``). It changes the cost, not the answer.
+            (or an eighth of the batch, if more), so the rest of the batch does not wait for them;
+            without a warm start (and ``polish_every=0``), the lanes still running after 100
+            iterations (0: every lane runs the whole solve for as long as the slowest one, the
+            plain ``vmap``). It changes the cost, not the answer.
 
     Returns:
         :class:`QPSolution`, dtype following the inputs; ``iterations`` counts

@@ -15,18 +15,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from qp_instances import BATCH, N, conditioned_instances, mpc_instances
 from qp_reference import daqp_solve
 
 from jaxquad.qp import QPSolution, box_and_rate_constraints, solve_qp
 
-# The MPC's QP: 3 inputs x 3 moves, amplitude and rate rows.
-N_IN, N_MV = 3, 3
-N, M = N_IN * N_MV, 2 * N_IN * N_MV
-AMP = np.array([1.182, 1.182, 0.131])  # N m
-RATE = 0.709  # N m per sample
-W_DIAG = np.tile([0.075, 0.075, 0.045], N_MV)
-C_NP = np.asarray(box_and_rate_constraints(N_IN, N_MV, dtype=jnp.float64))
-BATCH = 2000
+ATOL_COND = {jnp.float64: 1e-5, jnp.float32: 1e-4}
 
 # One compiled program per dtype and calling convention, shared by the tests.
 batched = jax.jit(jax.vmap(solve_qp))
@@ -36,52 +30,6 @@ batched_warm = jax.jit(jax.vmap(lambda H, g, C, lo, up, w: solve_qp(H, g, C, lo,
 # --------------------------------------------------------------------------
 # Instances and the reusable DAQP comparison
 # --------------------------------------------------------------------------
-
-
-def mpc_bounds(rng, count):
-    """Amplitude bounds +-AMP shifted by a small offset; rate rows around a
-    previous input inside the amplitude box, so u = u_prev is always feasible."""
-    off = rng.uniform(-0.1, 0.1, size=(count, N_IN)) * AMP
-    amp_lo, amp_hi = -AMP + off, AMP + off
-    u_prev = rng.uniform(amp_lo, amp_hi)
-    rest = np.full((count, N_IN * (N_MV - 1)), RATE)
-    lower = np.concatenate([np.tile(amp_lo, N_MV), u_prev - RATE, -rest], axis=1)
-    upper = np.concatenate([np.tile(amp_hi, N_MV), u_prev + RATE, rest], axis=1)
-    return lower, upper
-
-
-def dynamic_matrix(rng, count, horizon=20):
-    """G of a step-response (dynamic-matrix) MPC: 3x3 first-order-plus-delay
-    plants, 20 outputs steps x 3 moves. Its columns are strongly correlated,
-    so H is ill-conditioned (cond ~1e3 - 2e4), unlike a random G."""
-    gain = rng.normal(size=(count, 3, 3))
-    tau = rng.uniform(1.0, 10.0, size=(count, 3, 3))
-    delay = rng.integers(0, 3, size=(count, 3, 3))
-    k = np.arange(horizon + 1)[None, :, None, None]
-    step = gain[:, None] * np.where(k > delay[:, None], 1 - np.exp(-(k - delay[:, None]) / tau[:, None]), 0.0)
-    G = np.zeros((count, 3 * horizon, N))
-    for p in range(1, horizon + 1):
-        for j in range(min(p, N_MV)):
-            G[:, 3 * (p - 1) : 3 * p, 3 * j : 3 * j + 3] = step[:, p - j]
-    return G
-
-
-def mpc_instances(seed, count=BATCH, family="random"):
-    """Feasible QPs of the MPC's shape: H = 2 (G'G + W), g = -2 G'e.
-
-    ``family="random"``: G ~ N(0, 0.5^2), 60 x 9 (cond(H) ~ 2 - 8).
-    ``family="dynamic"``: the ill-conditioned step-response G above.
-    The tracking error e has a log-uniform scale in [0.1, 3], so that some
-    instances are unconstrained and most saturate something.
-    """
-    rng = np.random.default_rng(seed)
-    G = rng.normal(size=(count, 60, N)) * 0.5 if family == "random" else dynamic_matrix(rng, count)
-    H = 2 * (np.einsum("bki,bkj->bij", G, G) + np.diag(W_DIAG))
-    scale = np.exp(rng.uniform(np.log(0.1), np.log(3.0), size=(count, 1)))
-    g = -2 * np.einsum("bki,bk->bi", G, rng.normal(size=(count, G.shape[1])) * scale)
-    lower, upper = mpc_bounds(rng, count)
-    C = np.broadcast_to(C_NP, (count, M, N)).copy()
-    return H, g, C, lower, upper
 
 
 def assert_matches_daqp(H, g, C, lower, upper, sol, atol, *, y_atol=None):
@@ -239,20 +187,43 @@ def test_reported_residuals(solved, instances):
     np.testing.assert_allclose(np.asarray(sol.gap), gap, atol=rtol * scale.max())
 
 
+@pytest.fixture(scope="module")
+def conditioned():
+    return conditioned_instances(seed=12, count=1000)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32], ids=["f64", "f32"])
+def test_default_settings_converge_on_conditioned_family(conditioned, dtype):
+    """cond(H) 30-500, no warm start, every option at its default: every lane converges and is
+    DAQP's solution. With the former default ``max_iter=200``, 0.4% of such QPs stopped
+    unconverged (the slowest measured needs about 700 iterations; the default is 2000).
+
+    Tolerances (relative x error): float64 1e-5, the GPAD rule at tol 1e-6 with cond(H) up to
+    500, for a lane the polish did not make exact (measured max 8.3e-7); float32 1e-4, about
+    eps x cond(H) = 3e-5 (measured max 7.1e-6).
+    """
+    H, g, C, lo, up = conditioned
+    sol = batched(*(jnp.asarray(a, dtype) for a in conditioned))
+    assert bool(np.all(sol.converged)), np.flatnonzero(~np.asarray(sol.converged))
+    stats = assert_matches_daqp(H, g, C, lo, up, sol, atol=ATOL_COND[dtype])
+    assert stats["frac_active"] >= 0.5, stats
+
+
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32], ids=["f64", "f32"])
 def test_ill_conditioned_family(dtype):
-    """Step-response H, cond ~1e3 - 2e4: GPAD needs more iterations, and some
-    lanes stop at max_iter. What must hold: a lane that says converged is
-    accurate, and nearly all lanes converge (measured 99.6%).
+    """Step-response H, cond ~1e3 - 2e4, default settings: GPAD needs up to ~800 iterations
+    (float64), and in float32 a lane may stop at max_iter on its round-off floor. What must hold:
+    a lane that says converged is accurate, and nearly all lanes converge (measured: float64
+    100%, float32 99.95%; with the former max_iter=200, 99.5% and 99.25%).
 
     Tolerances: float64, the GPAD rule at tol 1e-6 (measured max error of a
-    converged lane 4e-8 relative); float32, eps x cond ~ 1e-3 at worst
-    (measured 2.3e-5).
+    converged lane 3e-14, the polish makes them exact); float32, eps x cond ~ 1e-3 at worst
+    (measured 4e-5).
     """
     H, g, C, lo, up = mpc_instances(seed=1, family="dynamic")
     sol = batched(*(jnp.asarray(a, dtype) for a in (H, g, C, lo, up)))
     conv = np.asarray(sol.converged)
-    assert conv.mean() >= 0.985, conv.mean()
+    assert conv.mean() >= (1.0 if dtype == jnp.float64 else 0.998), conv.mean()
     atol = 1e-5 if dtype == jnp.float64 else 1e-3
     idx = np.flatnonzero(conv)[:500]
     part = QPSolution(
@@ -451,6 +422,34 @@ def test_batched_tail_is_each_lanes_own_solve(instances):
         )
     for b in range(40):
         one = solve_qp(*(a[b] for a in data), warm_start=warm[b])
+        np.testing.assert_allclose(np.asarray(one.x), np.asarray(grouped.x[b]), rtol=1e-10, atol=1e-12)
+        assert int(one.iterations) == int(grouped.iterations[b])
+
+
+def test_cold_tail_is_each_lanes_own_solve(conditioned):
+    """Without a warm start, under vmap every lane runs the first 100 iterations and the lanes
+    still running finish in groups. A lane's answer is the plain vmap's (``batch_tail=0``) and its
+    unbatched solve's, and does not change when the other lanes do (bit for bit)."""
+    data = [jnp.asarray(a[:40]) for a in conditioned]
+    plain = jax.jit(jax.vmap(functools.partial(solve_qp, batch_tail=0)))(*data)
+    grouped = jax.jit(jax.vmap(functools.partial(solve_qp, batch_tail=3)))(*data)
+    slow = np.asarray(plain.iterations) > 100
+    assert 3 <= slow.sum() < 40, slow.sum()  # groups of 5 (an eighth of 40), more than one
+    for field in ("x", "multipliers", "iterations", "converged"):
+        np.testing.assert_array_equal(np.asarray(getattr(grouped, field)), np.asarray(getattr(plain, field)))
+    # The fast lanes become unconstrained problems (infinite bounds: solved at entry, no
+    # iteration); the slow ones regroup and keep their answers.
+    H, g, C, lo, up = data
+    fast = jnp.asarray(~slow)[:, None]
+    lo, up = jnp.where(fast, -jnp.inf, lo), jnp.where(fast, jnp.inf, up)
+    regrouped = jax.jit(jax.vmap(functools.partial(solve_qp, batch_tail=3)))(H, g, C, lo, up)
+    assert np.asarray(regrouped.iterations)[~slow].max() == 0
+    for field in ("x", "multipliers", "primal_residual", "dual_residual", "gap", "iterations"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(regrouped, field))[slow], np.asarray(getattr(grouped, field))[slow]
+        )
+    for b in np.flatnonzero(slow)[:4]:
+        one = solve_qp(*(a[b] for a in data))
         np.testing.assert_allclose(np.asarray(one.x), np.asarray(grouped.x[b]), rtol=1e-10, atol=1e-12)
         assert int(one.iterations) == int(grouped.iterations[b])
 
