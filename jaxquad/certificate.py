@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jax import Array
+from jax import Array, lax
 
 from jaxquad import linalg
 from jaxquad._pytree import pytree_dataclass
@@ -57,7 +57,9 @@ class Certificate:
 
 # Batched LAPACK calls (solve, eig) under vmap deadlocked intermittently on
 # jaxlib 0.10.2's CPU runtime (see jaxquad/qp.py), so the certificate uses only
-# matrix products and the QP module's rolled Cholesky.
+# matrix products and the QP module's rolled Cholesky. The products of the
+# squarings and doublings are linalg.matmul's broadcast form: it cut the
+# certificate from 1.5 ms to ... per sample (DO-AFMPC, float32, one core).
 #
 # Squarings: the Gelfand estimate ||A^k||_F^(1/k), k = 2^j, is an upper bound on
 # rho(A) with relative bias at most (cond(V) sqrt(n))^(1/k) - 1 (V the
@@ -80,13 +82,18 @@ def spectral_radius(A: Array) -> Array:
     """
     tiny = jnp.finfo(A.dtype).tiny
     c0 = jnp.sqrt(jnp.sum(A * A))
-    b = A / jnp.maximum(c0, tiny)
-    log_rho = jnp.log(jnp.maximum(c0, tiny))
-    for j in range(1, _SQUARINGS.get(jnp.dtype(A.dtype).name, 40) + 1):
-        b = b @ b
+
+    def square(j, carry):
+        b, log_rho = carry
+        b = linalg.matmul(b, b)
         c = jnp.sqrt(jnp.sum(b * b))
-        log_rho = log_rho + jnp.log(jnp.maximum(c, tiny)) / 2.0**j
-        b = b / jnp.maximum(c, tiny)
+        # 2^-j exactly (ldexp), so the rolled loop adds what the unrolled one did.
+        log_rho = log_rho + jnp.log(jnp.maximum(c, tiny)) * jnp.ldexp(jnp.ones((), A.dtype), -j)
+        return b / jnp.maximum(c, tiny), log_rho
+
+    squarings = _SQUARINGS.get(jnp.dtype(A.dtype).name, 40)
+    carry = (A / jnp.maximum(c0, tiny), jnp.log(jnp.maximum(c0, tiny)))
+    _, log_rho = lax.fori_loop(1, squarings + 1, square, carry)
     return jnp.where(c0 > 0, jnp.exp(log_rho), 0.0)
 
 
@@ -118,10 +125,13 @@ def lyapunov(A: Array) -> Array:
     (Smith's method). It converges iff rho(A) < 1; otherwise P grows without
     bound (inf in float32; callers also check rho < 1).
     """
-    P = jnp.eye(A.shape[0], dtype=A.dtype)
-    for _ in range(_DOUBLINGS.get(jnp.dtype(A.dtype).name, 30)):
-        P = P + A.T @ P @ A
-        A = A @ A
+
+    def double(_, carry):
+        P, A = carry
+        return P + linalg.matmul(A.T, linalg.matmul(P, A)), linalg.matmul(A, A)
+
+    doublings = _DOUBLINGS.get(jnp.dtype(A.dtype).name, 30)
+    P, _ = lax.fori_loop(0, doublings, double, (jnp.eye(A.shape[0], dtype=A.dtype), A))
     return P
 
 

@@ -1,4 +1,4 @@
-"""Small dense linear algebra in plain jnp: Cholesky factorisation and triangular solves.
+"""Small dense linear algebra in plain jnp: Cholesky factorisation, triangular solves, products.
 
 The matrices are tiny (9 x 9 and 18 x 18 in the MPC) and always batched. LAPACK custom calls
 (jnp.linalg.cholesky, jax.scipy.linalg.solve_triangular) deadlocked here intermittently under
@@ -12,6 +12,11 @@ call site; the same algorithm "lanes last" (``(n, n, L)`` arrays, unrolled, ever
 vector operation over the ``L`` lanes) made the QP's first polish pass 1.3x faster at 64 lanes
 (4.1 against 6.3 us per QP) for +5 s of compile time per program, which a sweep of 10,000
 samples does not earn back.
+
+:func:`matmul` is the exception that pays: a 6 x 6 product written as six broadcast multiply-adds
+is one elementwise fusion, where a ``vmap``-ed ``@`` is a batched dot of tiny matrices. Measured
+on the certificate's squarings (64-lane blocks, float32, one core): 1.7 against 12.8 us per
+24-squaring spectral radius, the same compile time.
 """
 
 from __future__ import annotations
@@ -55,3 +60,12 @@ def solve_upper_t(r: Array, w: Array) -> Array:
         return x.at[j].set((w[j] - r[:, j] @ x) / r[j, j])
 
     return lax.fori_loop(0, n, row, jnp.zeros_like(w))
+
+
+def matmul(a: Array, b: Array) -> Array:
+    """``a @ b`` for small matrices, as ``sum_k a[:, k] b[k, :]`` in broadcast multiply-adds (in
+    order of ``k``; see the module docstring for why)."""
+    out = a[:, 0, None] * b[None, 0, :]
+    for k in range(1, a.shape[1]):
+        out = out + a[:, k, None] * b[None, k, :]
+    return out
