@@ -40,6 +40,7 @@ QUICK = {
     "bench_profile.py": ["--samples", "256", "--steps", "30", "--repeats", "2"],
     "bench_qp.py": ["--plants", "64", "--steps", "30", "--repeats", "2"],
     "bench_qp_cold.py": ["--count", "200", "--repeats", "2", "--shared", "100"],
+    "bench_certificate.py": ["--samples", "128", "--repeats", "2"],
     "bench_memory.py": ["--samples", "1000", "--consolidate", "1000", "10000", "--chunk-size", "256"],
     "bench_sweep.py": ["--samples", "1000", "--devices", "1", "--cluster", "2", "--repeats", "1"],
     "bench_gradient.py": ["--batch", "32", "--repeats", "2"],

@@ -14,8 +14,8 @@ of the 9 operating points x_i of Table 2 (rates 0, yaw 0):
   Np_max} with the adaptive horizon and Np = Np_init without it, so a
   fixed-horizon controller's frozen loop is certified exactly. For the
   adaptive horizon these are the loops it starts in and saturates at;
-  intermediate horizons are not checked (each costs as much again: the
-  certificate already costs about 0.5x a 150-step closed loop in float32),
+  intermediate horizons are not checked (each costs as much again; the
+  three cost about a twelfth of a 150-step closed loop in float32),
   and stable frozen loops would not prove the switched loop stable in any
   case, so this is a diagnostic, not a proof.
 
@@ -59,7 +59,8 @@ class Certificate:
 # jaxlib 0.10.2's CPU runtime (see jaxquad/qp.py), so the certificate uses only
 # matrix products and the QP module's rolled Cholesky. The products of the
 # squarings and doublings are linalg.matmul's broadcast form: it cut the
-# certificate from 1.5 ms to ... per sample (DO-AFMPC, float32, one core).
+# certificate from 1,513 to 275 us per sample (DO-AFMPC, float32, 64-lane
+# blocks over 1,280 inertias, one core), with the same compile time (~5 s).
 #
 # Squarings: the Gelfand estimate ||A^k||_F^(1/k), k = 2^j, is an upper bound on
 # rho(A) with relative bias at most (cond(V) sqrt(n))^(1/k) - 1 (V the
