@@ -39,7 +39,7 @@ from jax import Array, lax
 from jaxquad import linalg
 from jaxquad._pytree import pytree_dataclass
 from jaxquad.controllers.mpc import MPC
-from jaxquad.fuzzy import PAPER_OPERATING_POINTS_DEG, fuzzy_model, linearise, model_at, operating_state
+from jaxquad.fuzzy import PAPER_OPERATING_POINTS_DEG, linearise, model_at, operating_state
 from jaxquad.observer import observer_gain
 from jaxquad.prediction import condense
 
@@ -146,13 +146,7 @@ def mpc_certificate(controller: MPC, plant_inertia: Array) -> Certificate:
     """The certificate of one sample (see the module docstring)."""
     dtype = plant_inertia.dtype
     dt = controller.dt
-    rules = fuzzy_model(
-        controller.model_inertia,
-        dt,
-        centers_deg=controller.centers_deg,
-        sigma_deg=controller.sigma_deg,
-        active=controller.rules_active,
-    )
+    rules = controller.rule_base()
     points = jax.vmap(operating_state)(jnp.deg2rad(jnp.asarray(PAPER_OPERATING_POINTS_DEG, dtype)))
     # Without the adaptive horizon Np stays np_init.
     horizons = jnp.stack(

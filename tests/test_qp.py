@@ -454,15 +454,26 @@ def test_cold_tail_is_each_lanes_own_solve(conditioned):
         assert int(one.iterations) == int(grouped.iterations[b])
 
 
-def test_batched_tail_gradients_are_the_plain_vmaps(instances):
-    """Implicit differentiation under vmap goes through the batched rule's forward pass."""
-    data, warm = _next_problems(instances, 16)
+@pytest.mark.parametrize("start", ["warm", "cold"])
+def test_batched_tail_gradients_are_the_plain_vmaps(instances, conditioned, start):
+    """Implicit differentiation under vmap goes through the batched rule's forward pass (with a
+    warm start, and without one on QPs some of which need more than the shared 100 iterations)."""
+    if start == "warm":
+        data, warm = _next_problems(instances, 16)
+    else:
+        data, warm = [jnp.asarray(a[:16]) for a in conditioned], None
+        assert np.any(np.asarray(batched(*data).iterations) > 100)  # the tail has lanes to do
 
     def loss(g, H, C, lo, up, w, tail):
         return jnp.sum(solve_qp(H, g, C, lo, up, warm_start=w, batch_tail=tail).x ** 2)
 
     grads = [
-        jax.jit(jax.vmap(jax.grad(functools.partial(loss, tail=t))))(data[1], data[0], *data[2:], warm)
+        jax.jit(
+            jax.vmap(
+                jax.grad(functools.partial(loss, tail=t)),
+                in_axes=(0, 0, 0, 0, 0, None if warm is None else 0),
+            )
+        )(data[1], data[0], *data[2:], warm)
         for t in (0, 8)
     ]
     np.testing.assert_allclose(np.asarray(grads[1]), np.asarray(grads[0]), rtol=1e-10, atol=1e-12)

@@ -192,14 +192,19 @@ class MPC:
         if float(val("sigma_deg")) <= 0:
             raise ValueError(f"sigma_deg must be > 0, got {float(val('sigma_deg'))}")
 
-    def init(self, x0: Array) -> MPCState:
-        model = fuzzy_model(
+    def rule_base(self) -> FuzzyModel:
+        """The T-S rule base of the model inertia: what ``init`` puts in the state, and what the
+        stability certificate linearises."""
+        return fuzzy_model(
             self.model_inertia,
             self.dt,
             centers_deg=self.centers_deg,
             sigma_deg=self.sigma_deg,
             active=self.rules_active,
         )
+
+    def init(self, x0: Array) -> MPCState:
+        model = self.rule_base()
         lin = model_at(model, x0)
         K = observer_gain(lin.B, self.observer_lambda)
         return MPCState(
