@@ -58,9 +58,10 @@ class Certificate:
 # Batched LAPACK calls (solve, eig) under vmap deadlocked intermittently on
 # jaxlib 0.10.2's CPU runtime (see jaxquad/qp.py), so the certificate uses only
 # matrix products and the QP module's rolled Cholesky. The products of the
-# squarings and doublings are linalg.matmul's broadcast form: it cut the
-# certificate from 1,513 to 275 us per sample (DO-AFMPC, float32, 64-lane
-# blocks over 1,280 inertias, one core), with the same compile time (~5 s).
+# squarings and doublings are linalg.matmul's broadcast form, in rolled loops:
+# they cut the certificate from 1,916 to 251 us per sample and its compile
+# time from 7.5 to 4.0 s (benchmarks/bench_certificate.py: DO-AFMPC, float32,
+# 64-lane blocks, one core; the unrolled broadcast form compiled twice as long).
 #
 # Squarings: the Gelfand estimate ||A^k||_F^(1/k), k = 2^j, is an upper bound on
 # rho(A) with relative bias at most (cond(V) sqrt(n))^(1/k) - 1 (V the

@@ -15,8 +15,9 @@ samples does not earn back.
 
 :func:`matmul` is the exception that pays: a 6 x 6 product written as six broadcast multiply-adds
 is one elementwise fusion, where a ``vmap``-ed ``@`` is a batched dot of tiny matrices. Measured
-on the certificate's squarings (64-lane blocks, float32, one core): 1.7 against 12.8 us per
-24-squaring spectral radius, the same compile time.
+on the certificate's squarings alone (64-lane blocks, float32, one core): 1.7 against 12.8 us per
+24-squaring spectral radius. For matrix-vector products (the Cholesky's ``r @ r[j]``) the dot
+stays: the broadcast and the multiply-and-sum forms measured 1.5-2x slower there.
 """
 
 from __future__ import annotations

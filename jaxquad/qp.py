@@ -497,9 +497,9 @@ def _result(H, g, C, lower, upper, d: _Scaled, s: _State) -> QPSolution:
 
 # Without a warm start, the iterations every lane of a batch runs before the tail takes over. On
 # 2,000 random MPC-shaped QPs with cond(H) 30-500 (benchmarks/bench_qp_cold.py, one core) a lane
-# needs 77 iterations on average and at most 530 (float64); 50, 100 and 200 cost the same within
-# the machine's noise (73-103 us/QP, against 210 for the plain vmap at max_iter 2000), and 100
-# leaves the fewest lanes to the groups for that cost.
+# needs 77 iterations on average and at most 530 (float64). 50, 100 and 200 cost the same within
+# the machine's noise (73-103 us/QP, against 210 for the plain vmap at max_iter 2000); after 100
+# about a quarter of the lanes are still running, after 200 3%. 100 is the middle of that range.
 _COLD_SHARED_ITERATIONS = 100
 
 
