@@ -763,7 +763,7 @@ def solve_qp(
             ``multipliers``, shifted), or None for zeros. With ``polish``, the
             active set it implies is tried first.
         max_iter: iteration cap. The default 2000 solves every one of the random MPC-shaped QPs
-            with cond(H) up to 500 of the tests (the slowest about 700 iterations; 0.2-0.4% of
+            with cond(H) up to 500 of the tests (the slowest about 600 iterations; 0.1-0.4% of
             them stop unconverged at 200); under ``vmap`` only the lanes that need it pay.
         tol: relative tolerance of the stopping rule (may be traced).
         polish: polish with the active set of the final iterate; accepted

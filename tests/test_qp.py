@@ -195,8 +195,9 @@ def conditioned():
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32], ids=["f64", "f32"])
 def test_default_settings_converge_on_conditioned_family(conditioned, dtype):
     """cond(H) 30-500, no warm start, every option at its default: every lane converges and is
-    DAQP's solution. With the former default ``max_iter=200``, 0.4% of such QPs stopped
-    unconverged (the slowest measured needs about 700 iterations; the default is 2000).
+    DAQP's solution. With the former default ``max_iter=200``, 0.1-0.4% of such QPs stopped
+    unconverged, depending on the draw (here 1 of the 1,000 in float64); the slowest of these
+    needs 580 iterations, and the default is now 2000.
 
     Tolerances (relative x error): float64 1e-5, the GPAD rule at tol 1e-6 with cond(H) up to
     500, for a lane the polish did not make exact (measured max 8.3e-7); float32 1e-4, about
