@@ -8,10 +8,11 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from jaxquad.analysis.claims import evaluate_claim, with_derived
+from jaxquad.analysis import stats
+from jaxquad.analysis.claims import evaluate, evaluate_claim, with_derived
 from jaxquad.cli import app
 from jaxquad.study import StudyError, load_study, parse_study
-from jaxquad.study.paper import Claim, parse_paper
+from jaxquad.study.paper import Claim, Paper, parse_paper
 
 AXES = ("roll", "pitch", "yaw")
 BASE = {
@@ -196,3 +197,29 @@ def test_derived_metrics():
     df = with_derived(_frame({"a": np.array([3.0, 4.0])}))
     np.testing.assert_allclose(df["rmse_norm_rad"], np.sqrt(3) * np.array([3.0, 4.0]))
     np.testing.assert_allclose(df["rmse_steady_mean_rad"], [3.0, 4.0])
+
+
+def test_a_papers_claims_share_their_paired_comparisons(base_values, monkeypatch):
+    """``evaluate`` computes each (metric, baseline) comparison once for all the claims of a paper,
+    and its verdicts are those of each claim evaluated on its own."""
+    b = base_values
+    frame = _frame({"a": b * 0.8, "b": b, "c": b * 1.2})
+    claims = (
+        _relative(),
+        Claim(text="t", kind="less", metric="rmse_roll_rad", controller="c", baseline="b"),
+        Claim(text="t", kind="ordering", metric="rmse_roll_rad", order=("a", "b", "c")),
+        Claim(text="t", kind="less", metric="rmse_norm_rad", controller="a", baseline="b"),
+    )
+    alone = [evaluate_claim(c, frame) for c in claims]
+    calls = []
+    paired = stats.paired
+
+    def counted(res, metric, **kw):
+        calls.append((metric, kw["baseline"]))
+        return paired(res, metric, **kw)
+
+    monkeypatch.setattr(stats, "paired", counted)
+    shared = evaluate(Paper(claims=claims), frame)
+    assert [(v.verdict, v.reason) for v in shared] == [(v.verdict, v.reason) for v in alone]
+    # rmse_roll_rad against b (four comparisons), against c (one), rmse_norm_rad against b.
+    assert sorted(calls) == [("rmse_norm_rad", "b"), ("rmse_roll_rad", "b"), ("rmse_roll_rad", "c")]

@@ -32,6 +32,7 @@ evaluated*.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -145,8 +146,16 @@ class _Comparison:
     text: str
 
 
-def _compare(res, timing, metric: str, a: str, b: str) -> _Comparison | str:
-    """``a`` against ``b`` on ``metric``; a string says why it cannot be compared."""
+def _paired_of(res):
+    """``stats.paired(res, metric, baseline=b)`` by ``(metric, b)``, each computed once: the
+    claims of a paper compare the same baselines on the same metrics again and again (the
+    bootstrap is seeded, so a repeated call returns the same frame)."""
+    return functools.cache(lambda metric, b: stats.paired(res, metric, baseline=b, confidence=CONFIDENCE))
+
+
+def _compare(res, timing, metric: str, a: str, b: str, paired_of=None) -> _Comparison | str:
+    """``a`` against ``b`` on ``metric``; a string says why it cannot be compared. ``paired_of``:
+    :func:`_paired_of` of ``res``, shared by the comparisons of one evaluation."""
     if metric in TIMING_METRICS:
         if timing is None:
             return "timing.csv is missing (the study's [timing] was off or the run predates it)"
@@ -160,7 +169,7 @@ def _compare(res, timing, metric: str, a: str, b: str) -> _Comparison | str:
             va > vb,
             f"{a} {va:.4g} us vs {b} {vb:.4g} us per step ({rel:+.1%}; one measurement, no CI)",
         )
-    p = stats.paired(res, metric, baseline=b, confidence=CONFIDENCE)
+    p = (paired_of or _paired_of(res))(metric, b)
     p = p[p["controller"] == a]
     if not len(p) or not p["n_pairs"].iloc[0]:
         why = " (NaN: no run settled)" if metric == "settling_time_s" else ""
@@ -196,19 +205,25 @@ def _judge_pair(claim: Claim, cmp: _Comparison) -> tuple[str, str]:
 
 def evaluate_claim(claim: Claim, results, timing=None) -> Verdict:
     """The verdict on one claim (see the module docstring for the rule)."""
-    missing = [c for c in claim.controllers if c not in set(results["controller"])]
+    if any(c not in set(results["controller"]) for c in claim.controllers):
+        return _evaluate_claim(claim, results, timing, None)  # "not evaluated", nothing derived
+    res = with_derived(results)
+    return _evaluate_claim(claim, res, timing, _paired_of(res))
+
+
+def _evaluate_claim(claim: Claim, res, timing, paired_of) -> Verdict:
+    missing = [c for c in claim.controllers if c not in set(res["controller"])]
     if missing:
         return Verdict(claim, "not evaluated", f"not in this run: {', '.join(missing)}")
-    res = with_derived(results)
     if claim.kind != "ordering":
-        cmp = _compare(res, timing, claim.metric, claim.controller, claim.baseline)
+        cmp = _compare(res, timing, claim.metric, claim.controller, claim.baseline, paired_of)
         if isinstance(cmp, str):
             # No valid pair is a measured outcome (nothing to support the claim); a missing file is not.
             return Verdict(claim, "not reproduced" if cmp.startswith("no sample") else "not evaluated", cmp)
         return Verdict(claim, *_judge_pair(claim, cmp))
     holds, notes = [], []
     for a, b in zip(claim.order, claim.order[1:], strict=False):
-        cmp = _compare(res, timing, claim.metric, a, b)
+        cmp = _compare(res, timing, claim.metric, a, b, paired_of)
         if isinstance(cmp, str):
             holds.append(False)
             notes.append(f"{a} < {b}: {cmp}")
@@ -225,4 +240,6 @@ def evaluate_claim(claim: Claim, results, timing=None) -> Verdict:
 
 def evaluate(paper: Paper, results, timing=None) -> list[Verdict]:
     """Verdicts on every claim of ``paper`` against a results frame (and timing.csv's frame)."""
-    return [evaluate_claim(c, results, timing) for c in paper.claims]
+    res = with_derived(results)
+    paired_of = _paired_of(res)
+    return [_evaluate_claim(c, res, timing, paired_of) for c in paper.claims]
