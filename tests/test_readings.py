@@ -9,6 +9,7 @@ import pytest
 from test_claims import _frame
 
 from jaxquad.analysis import readings as readings_mod
+from jaxquad.analysis.claims import evaluate
 from jaxquad.study import StudyError, parse_study
 from jaxquad.study.paper import Claim, Paper
 from jaxquad.study.readings import READINGS, affected, reading, variant
@@ -103,6 +104,9 @@ def test_a_reading_that_reverses_a_pair_flips_its_verdict(rng):
     assert readings_mod.flipped(paper, base, _frame({"d": 0.9 * b})) == []  # still below
     ((before, after),) = readings_mod.flipped(paper, base, _frame({"d": 1.2 * b}))
     assert (before.verdict, after.verdict) == ("reproduced", "not reproduced")
+    # The base's verdicts computed once for several readings (as the report does) give the same flips.
+    known = evaluate(paper, base)
+    assert readings_mod.flipped(paper, base, _frame({"d": 1.2 * b}), before=known) == [(before, after)]
 
 
 def test_readings_of_a_sweep_run_on_the_same_samples(tmp_path):

@@ -35,9 +35,14 @@ def effects(base: pd.DataFrame, reading: pd.DataFrame, metrics) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=EFFECT_COLUMNS)
 
 
-def flipped(paper: Paper, base: pd.DataFrame, reading: pd.DataFrame) -> list[tuple[Verdict, Verdict]]:
-    """(base verdict, verdict under the reading) of every claim whose verdict the reading changes."""
+def flipped(
+    paper: Paper, base: pd.DataFrame, reading: pd.DataFrame, *, before: list[Verdict] | None = None
+) -> list[tuple[Verdict, Verdict]]:
+    """(base verdict, verdict under the reading) of every claim whose verdict the reading changes.
+    ``before``: ``evaluate(paper, base)`` where the caller has it already (the report judges the
+    base once for all its readings)."""
     changed = set(reading["controller"])
     under = pd.concat([base[~base["controller"].isin(changed)], reading], ignore_index=True)
-    before, after = evaluate(paper, base), evaluate(paper, under)
+    before = evaluate(paper, base) if before is None else before
+    after = evaluate(paper, under)
     return [(b, a) for b, a in zip(before, after, strict=True) if b.verdict != a.verdict]

@@ -632,6 +632,7 @@ def _readings_section(run_dir: Path, paper) -> Section | None:
     for r in index["runs"]:
         check_run_dir(run_dir / r["folder"])
     rows, flips = [], []
+    base_verdicts = None if paper is None else claims_mod.evaluate(paper, base)
     for name, results in runs.items():
         r = reading(name)
         eff = readings_mod.effects(base, results, READING_METRICS).set_index(["controller", "metric"])
@@ -640,7 +641,7 @@ def _readings_section(run_dir: Path, paper) -> Section | None:
                      for m in READING_METRICS]  # fmt: skip
             rows.append((name, r.alternative, c, *cells))
         if paper is not None:
-            for before, after in readings_mod.flipped(paper, base, results):
+            for before, after in readings_mod.flipped(paper, base, results, before=base_verdicts):
                 flips.append((name, before.claim.text, before.verdict, after.verdict))
     n = index["samples"]
     intro = Text(
