@@ -517,6 +517,20 @@ def _solve_one(H, g, C, lower, upper, warm_start, tol, o: _Options) -> QPSolutio
     return _result(H, g, C, lower, upper, d, s)
 
 
+def _all_batched(axis_size, in_batched, *args):
+    """The arguments of a ``custom_vmap`` rule, each with the batch axis (broadcast where not)."""
+    return [
+        a if batched else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
+        for a, batched in zip(args, in_batched, strict=True)
+    ]
+
+
+def _batched_result(H, g, C, lower, upper, d: _Scaled, s: _State):
+    """A ``custom_vmap`` rule's return: every lane's :class:`QPSolution`, all of it batched."""
+    sol = jax.vmap(_result)(H, g, C, lower, upper, d, s)
+    return sol, jax.tree_util.tree_map(lambda _: True, sol)
+
+
 def _solve_batch(axis_size, in_batched, H, g, C, lower, upper, warm_start, tol, o: _Options):
     """The batched solve: every lane's setup and first warm-start polish pass, then the lanes that
     pass did not solve, in groups of at least ``o.batch_tail`` (see :func:`_in_groups`).
@@ -528,18 +542,15 @@ def _solve_batch(axis_size, in_batched, H, g, C, lower, upper, warm_start, tol, 
     Each lane's numbers come from the same per-lane operations as :func:`_solve_one`, whichever
     group it falls in, so they do not depend on the other lanes of the batch.
     """
-    args = [
-        a if batched else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
-        for a, batched in zip((H, g, C, lower, upper, warm_start, tol), in_batched, strict=True)
-    ]
-    H, g, C, lower, upper, warm_start, tol = args
+    H, g, C, lower, upper, warm_start, tol = _all_batched(
+        axis_size, in_batched, H, g, C, lower, upper, warm_start, tol
+    )
     d, tol, s = jax.vmap(lambda *a: _start(*a, o))(H, g, C, lower, upper, warm_start, tol)
     first = jax.vmap(lambda d, y, t: _polish(d, _polish_start(d, y), t, 1))(d, s.y, tol)
     s = jax.vmap(_accept)(d, s, first)
     rest = jax.vmap(lambda d, s, f, t: _after_first_pass(d, s, f, t, o))
     s = _in_groups(rest, (d, s, first, tol), ~s.polished, s, o.batch_tail)
-    sol = jax.vmap(_result)(H, g, C, lower, upper, d, s)
-    return sol, jax.tree_util.tree_map(lambda _: True, sol)
+    return _batched_result(H, g, C, lower, upper, d, s)
 
 
 def _cold_shared(o: _Options) -> int:
@@ -552,19 +563,14 @@ def _solve_cold_batch(axis_size, in_batched, H, g, C, lower, upper, tol, o: _Opt
     """The batched cold start: every lane's setup and first ``_cold_shared(o)`` GPAD
     iterations, then the lanes still running, in groups, up to ``max_iter``; then every lane's
     polish. The same per-lane operations as :func:`_solve_one` without a warm start."""
-    args = [
-        a if batched else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
-        for a, batched in zip((H, g, C, lower, upper, tol), in_batched, strict=True)
-    ]
-    H, g, C, lower, upper, tol = args
+    H, g, C, lower, upper, tol = _all_batched(axis_size, in_batched, H, g, C, lower, upper, tol)
     d, tol, s = jax.vmap(lambda *a: _start(*a[:5], None, a[5], o))(H, g, C, lower, upper, tol)
     s = jax.vmap(lambda d, s, t: _iterate(d, s, t, o, _cold_shared(o)))(d, s, tol)
     rest = jax.vmap(lambda d, s, t: _iterate(d, s, t, o, o.max_iter))
     s = _in_groups(rest, (d, s, tol), ~s.done & (s.k < o.max_iter), s, o.batch_tail)
     if o.polish:
         s = jax.vmap(lambda d, s, t: _final_polish(d, s, t, o))(d, s, tol)
-    sol = jax.vmap(_result)(H, g, C, lower, upper, d, s)
-    return sol, jax.tree_util.tree_map(lambda _: True, sol)
+    return _batched_result(H, g, C, lower, upper, d, s)
 
 
 def _in_groups(fn, operands, todo: Array, out, width: int):

@@ -153,7 +153,7 @@ def _paired_of(res):
     return functools.cache(lambda metric, b: stats.paired(res, metric, baseline=b, confidence=CONFIDENCE))
 
 
-def _compare(res, timing, metric: str, a: str, b: str, paired_of=None) -> _Comparison | str:
+def _compare(res, timing, metric: str, a: str, b: str, paired_of) -> _Comparison | str:
     """``a`` against ``b`` on ``metric``; a string says why it cannot be compared. ``paired_of``:
     :func:`_paired_of` of ``res``, shared by the comparisons of one evaluation."""
     if metric in TIMING_METRICS:
@@ -169,7 +169,7 @@ def _compare(res, timing, metric: str, a: str, b: str, paired_of=None) -> _Compa
             va > vb,
             f"{a} {va:.4g} us vs {b} {vb:.4g} us per step ({rel:+.1%}; one measurement, no CI)",
         )
-    p = (paired_of or _paired_of(res))(metric, b)
+    p = paired_of(metric, b)
     p = p[p["controller"] == a]
     if not len(p) or not p["n_pairs"].iloc[0]:
         why = " (NaN: no run settled)" if metric == "settling_time_s" else ""
@@ -205,10 +205,7 @@ def _judge_pair(claim: Claim, cmp: _Comparison) -> tuple[str, str]:
 
 def evaluate_claim(claim: Claim, results, timing=None) -> Verdict:
     """The verdict on one claim (see the module docstring for the rule)."""
-    if any(c not in set(results["controller"]) for c in claim.controllers):
-        return _evaluate_claim(claim, results, timing, None)  # "not evaluated", nothing derived
-    res = with_derived(results)
-    return _evaluate_claim(claim, res, timing, _paired_of(res))
+    return evaluate(Paper(claims=(claim,)), results, timing)[0]
 
 
 def _evaluate_claim(claim: Claim, res, timing, paired_of) -> Verdict:
