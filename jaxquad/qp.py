@@ -58,7 +58,8 @@ Ingredients (each measured; see ``docs/qp.md``):
 5. Active-set polishing (as in OSQP, Stellato et al., Math. Prog. Comp. 2020):
    the rows with non-zero final multipliers are taken as active at the side
    given by the sign, the equality-constrained QP is solved exactly through the
-   masked dual Schur complement, and the result is accepted only if it meets
+   dual Schur complement ``M_AA`` of the active rows, gathered into ``n`` slots
+   (an ``n x n`` factorisation, not ``m x m``), and the result is accepted only if it meets
    the same stopping criterion as the iterations. A second pass corrects the
    guess once, primal-dual active-set style (Hintermueller, Ito & Kunisch,
    SIAM J. Optim. 2002). With a warm start the polish is also tried before
@@ -305,6 +306,22 @@ def _polish_start(d: _Scaled, y) -> _PolishCarry:
     return _PolishCarry((y > 0) & jnp.isfinite(d.up), (y < 0) & jnp.isfinite(d.lo), y, jnp.zeros((), bool))
 
 
+def _first_active(act: Array, n: int, dtype) -> tuple[Array, Array]:
+    """The first ``n`` active rows as a 0/1 selection ``S`` (n, m), ``S[i, j] = 1`` where row ``j``
+    is the ``i``-th active one, and the (n,) mask of the slots that hold one.
+
+    An equality-constrained QP in ``n`` variables has at most ``n`` independent active rows, so
+    ``min(n, m)`` slots hold every active set that can be a solution's; a guess with more rows than that
+    is dependent, the rows after the ``n``-th get no multiplier, and the criterion judges the
+    result like any other guess. Products with ``S`` only copy entries, so the gathered system
+    is exactly ``M_AA``.
+    """
+    pos = jnp.cumsum(act.astype(jnp.int32)) - 1
+    slots = jnp.arange(n)
+    sel = act[None, :] & (pos[None, :] == slots[:, None])
+    return sel.astype(dtype), (slots <= pos[-1]).astype(dtype)
+
+
 def _polish(d: _Scaled, carry: _PolishCarry, tol, passes: int) -> _PolishCarry:
     """Active-set polish: ``passes`` more passes from ``carry``.
 
@@ -326,13 +343,13 @@ def _polish(d: _Scaled, carry: _PolishCarry, tol, passes: int) -> _PolishCarry:
     def one_pass(_, carry: _PolishCarry) -> _PolishCarry:
         act_up, act_lo, best, accepted = carry
         act = act_up | act_lo
-        af = act.astype(dtype)
         bnd = jnp.where(act_up, d.up, jnp.where(act_lo, d.lo, 0))
-        # M_AA y_A = q_A - b_A and y = 0 off A, embedded in fixed shape as
-        # K = diag(a) M diag(a) + diag(1 - a).
-        kmat = af[:, None] * d.ms * af[None, :] + jnp.diag(1 - af)
+        # M_AA y_A = q_A - b_A and y = 0 off A, on the first n active rows gathered into fixed
+        # shape (n, not m: 9 of the MPC's 18 rows) as K = S M S' + diag(1 - valid).
+        sel, valid = _first_active(act, min(d.x0.shape[0], act.shape[0]), dtype)
+        kmat = sel @ d.ms @ sel.T + jnp.diag(1 - valid)
         r = linalg.cholesky(kmat, floor)
-        yp = linalg.solve_upper_t(r, linalg.solve_lower(r, af * (d.q - bnd)))
+        yp = sel.T @ linalg.solve_upper_t(r, linalg.solve_lower(r, sel @ (d.q - bnd)))
         zp = d.q - d.ms @ yp
         # Wrong-signed multipliers are zeroed; if they were significant the
         # criterion below rejects the result.
