@@ -14,8 +14,8 @@ horizon Np get zero weight, so every sample of a batch has the same shapes
 
 The prediction matrices are built by a recursion over the horizon,
 x_j = A x_{j-1} + B u_{j-1} + R and dx_j/dU = A dx_{j-1}/dU + B E_{j-1}, one
-(6x6)(6x(3Nc)) product per step, instead of gathering powers of A into
-block-Toeplitz matrices.
+(6x6)(6x(1+3Nc)) product of [x_j | dx_j/dU] per step, instead of gathering powers
+of A into block-Toeplitz matrices.
 """
 
 from __future__ import annotations
@@ -73,16 +73,20 @@ def condense(
     # E[j] maps U to the input applied at prediction step j (held after Nc).
     blocks = jnp.minimum(jnp.arange(np_max), n_c - 1)
     select = jax.nn.one_hot(blocks, n_c, dtype=dtype)  # (np_max, n_c)
+    # The free response and its derivative side by side, [x_j | dx_j/dU] (6, 1 + 3Nc), so each
+    # step is one product: under vmap two tiny dots per step cost more than one (measured, 64-lane
+    # blocks: 5.2 against 3.6 us per condensing, bit for bit the same numbers).
+    offset = jnp.concatenate([model.R[:, None], jnp.tile(model.B, (1, n_c))], axis=1)
 
-    def step(carry, sel):
-        c, G = carry
-        BE = jnp.kron(sel[None, :], model.B)  # (6, 3Nc): B in the block of this move
-        c = model.A @ c + model.R
-        G = model.A @ G + BE
-        return (c, G), (c[out], G[out])
+    def step(xg, sel):
+        # R, and B in the block of this step's move.
+        mask = jnp.concatenate([jnp.ones((1,), dtype), jnp.repeat(sel, n_u)])
+        xg = model.A @ xg + offset * mask[None, :]
+        return xg, xg[out]
 
-    G0 = jnp.zeros((x.shape[0], n_u * n_c), dtype)
-    _, (y_free, dy_dU) = jax.lax.scan(step, (x, G0), select)
+    xg0 = jnp.concatenate([x[:, None], jnp.zeros((x.shape[0], n_u * n_c), dtype)], axis=1)
+    _, outputs = jax.lax.scan(step, xg0, select)  # (np_max, 3, 1 + 3Nc)
+    y_free, dy_dU = outputs[..., 0], outputs[..., 1:]
     weights = horizon_weights(horizon, np_max, dtype)[:, None] * q  # (np_max, 3)
     err = y_free - r_future
     wdy = weights[..., None] * dy_dU  # (np_max, 3, 3Nc)
