@@ -65,9 +65,9 @@ Ingredients (each measured; see ``docs/qp.md``):
    SIAM J. Optim. 2002). With a warm start the polish is also tried before
    any iteration: the previous active set is usually still right.
 6. Under ``vmap``, a tail in groups (``batch_tail``): every lane gets the
-   setup and the first polish pass of its warm start; the lanes that pass
-   does not solve (about a quarter of DO-AFMPC's closed-loop QPs, of which a
-   fifth need iterations) are gathered a few at a time and finish there, so
+   setup and the polish passes of its warm start; the lanes they do not
+   solve (about 5% of DO-AFMPC's closed-loop QPs, those that need
+   iterations) are gathered a few at a time and finish there, so
    the batch no longer runs the iterations of its slowest lane in every lane.
    Each lane's operations are those of the unbatched solve, whichever group
    it falls in: its answer does not depend on the other lanes. Without a warm
@@ -484,7 +484,8 @@ def _rounds(d: _Scaled, s: _State, tol, o: _Options) -> _State:
 
 
 def _after_first_pass(d: _Scaled, s: _State, first: _PolishCarry, tol, o: _Options) -> _State:
-    """Round 0 after its first polish pass (the other passes), then the GPAD rounds."""
+    """Round 0 after its first polish pass (the other passes), then the GPAD rounds (the
+    batched rule, :func:`_solve_batch`, runs the same steps in two parts)."""
     s = _accept(d, s, _polish(d, first, tol, o.polish_passes - 1))
     return _rounds(d, s._replace(rounds=jnp.ones((), jnp.int32)), tol, o)
 
@@ -549,13 +550,16 @@ def _batched_result(H, g, C, lower, upper, d: _Scaled, s: _State):
 
 
 def _solve_batch(axis_size, in_batched, H, g, C, lower, upper, warm_start, tol, o: _Options):
-    """The batched solve: every lane's setup and first warm-start polish pass, then the lanes that
-    pass did not solve, in groups of at least ``o.batch_tail`` (see :func:`_in_groups`).
+    """The batched solve: every lane's setup and the polish passes of its warm start, then the
+    lanes those passes did not solve, in groups of at least ``o.batch_tail`` (see
+    :func:`_in_groups`).
 
-    Under a plain vmap the rest of the solve (a second polish pass, the GPAD iterations, the final
-    polish) would run for every lane as long as the slowest lane needs it: measured on DO-AFMPC's
-    closed-loop QPs, the first pass solves about 75% of them and the second most of the rest (5%
-    need iterations), so most of that work was discarded.
+    Under a plain vmap the GPAD iterations and the final polish would run for every lane as long
+    as the slowest lane needs them: measured on DO-AFMPC's closed-loop QPs, the first pass solves
+    about 75% of them and the second most of the rest (5% need iterations), so most of that work
+    was discarded. The second pass runs for every lane (wasted where the first one was accepted)
+    because in groups it cost more: 11.1 against 9.2 us per QP over 2,560 recorded QPs in 64-lane
+    blocks, one core.
     Each lane's numbers come from the same per-lane operations as :func:`_solve_one`, whichever
     group it falls in, so they do not depend on the other lanes of the batch.
     """
@@ -565,8 +569,12 @@ def _solve_batch(axis_size, in_batched, H, g, C, lower, upper, warm_start, tol, 
     d, tol, s = jax.vmap(lambda *a: _start(*a, o))(H, g, C, lower, upper, warm_start, tol)
     first = jax.vmap(lambda d, y, t: _polish(d, _polish_start(d, y), t, 1))(d, s.y, tol)
     s = jax.vmap(_accept)(d, s, first)
-    rest = jax.vmap(lambda d, s, f, t: _after_first_pass(d, s, f, t, o))
-    s = _in_groups(rest, (d, s, first, tol), ~s.polished, s, o.batch_tail)
+    # The passes after the first, as _after_first_pass runs them (a lane the first pass solved
+    # keeps its point: _accept takes a polish only once).
+    others = jax.vmap(lambda d, f, t: _polish(d, f, t, o.polish_passes - 1))(d, first, tol)
+    s = jax.vmap(_accept)(d, s, others)
+    rest = jax.vmap(lambda d, s, t: _rounds(d, s._replace(rounds=jnp.ones((), jnp.int32)), t, o))
+    s = _in_groups(rest, (d, s, tol), ~s.polished, s, o.batch_tail)
     return _batched_result(H, g, C, lower, upper, d, s)
 
 
@@ -803,8 +811,8 @@ def solve_qp(
             ``"gershgorin"``, ``"frobenius"``, ``"power"``, or ``"exact"``
             (LAPACK eigvalsh, for measurements only).
         squarings: squarings in the ``"power"`` bound.
-        batch_tail: under ``vmap``, with a warm start and the polish, the lanes that the first
-            polish pass of the warm start does not solve are solved in groups of this many lanes
+        batch_tail: under ``vmap``, with a warm start and the polish, the lanes that the
+            polish passes of the warm start do not solve are solved in groups of this many lanes
             (or an eighth of the batch, if more), so the rest of the batch does not wait for them;
             without a warm start (and ``polish_every=0``), the lanes still running after 100
             iterations (0: every lane runs the whole solve for as long as the slowest one, the

@@ -361,6 +361,20 @@ def test_warm_start_from_solution(instances):
     np.testing.assert_allclose(np.asarray(warm.x), np.asarray(cold.x), atol=1e-9)
 
 
+def test_a_warm_start_naming_more_rows_than_variables_still_solves(instances):
+    """The polish gathers at most n active rows (an n x n system, not m x m: a solution's active
+    set has at most n independent rows). A warm start naming every row active (2n rows, signs at
+    random) is a dependent guess: the rows after the n-th get no multiplier, the stopping rule
+    rejects what does not solve the QP, and the answer is still DAQP's (1e-5, as for the cold
+    solves above: an unpolished lane meets the GPAD rule at tol 1e-6)."""
+    H, g, C, lo, up = instances
+    rng = np.random.default_rng(3)
+    warm = rng.choice([-1.0, 1.0], size=lo.shape) * (1 + rng.random(lo.shape))
+    sol = batched_warm(*(jnp.asarray(a) for a in instances), jnp.asarray(warm))
+    assert bool(np.all(sol.converged))
+    assert_matches_daqp(H, g, C, lo, up, sol, atol=1e-5)
+
+
 def test_warm_start_after_perturbation(instances):
     """A closed-loop-like next problem (g and the previous input moved a
     little), warm-started from the last multipliers: most lanes need no
@@ -384,7 +398,7 @@ def test_warm_start_after_perturbation(instances):
 
 def _next_problems(instances, count, seed=11, size=0.6):
     """Warm-started next problems far enough from the last ones that the lanes split into every
-    path of the batched solve: first polish pass, second pass, iterations."""
+    path of the batched solve: first polish pass, second pass, iterations in the tail."""
     H, g, C, lo, up = (np.asarray(a[:count]) for a in instances)
     rng = np.random.default_rng(seed)
     g2 = g + size * np.abs(g).mean(1, keepdims=True) * rng.normal(size=g.shape)
@@ -393,12 +407,12 @@ def _next_problems(instances, count, seed=11, size=0.6):
 
 
 def test_batched_tail_is_each_lanes_own_solve(instances):
-    """Under vmap the lanes the first polish pass leaves are solved a few at a time
+    """Under vmap the lanes the polish passes leave are solved a few at a time
     (``batch_tail``). A lane's answer does not depend on the other lanes (bit for bit, when they
     change and with them the groups it falls in), and is its unbatched solve's and the plain
     vmap's (``batch_tail=0``): the same iterations, x within 1e-12 (XLA rounds differently for
     different batch widths, so not bit for bit across widths)."""
-    data, warm = _next_problems(instances, 40, size=1.0)
+    data, warm = _next_problems(instances, 40, size=1.5)
     solve = jax.jit(
         jax.vmap(
             lambda H, g, C, lo, up, w, tail: solve_qp(H, g, C, lo, up, warm_start=w, batch_tail=tail),
@@ -407,8 +421,9 @@ def test_batched_tail_is_each_lanes_own_solve(instances):
         static_argnums=6,
     )
     plain, grouped = solve(*data, warm, 0), solve(*data, warm, 3)
-    # Groups of 5 (an eighth of 40): the lanes the first pass leaves fill more than one.
-    assert np.sum(np.asarray(plain.iterations) > 0) >= 3
+    # Groups of 5 (an eighth of 40): the lanes the polish passes leave (those that iterate) fill
+    # more than one.
+    assert np.sum(np.asarray(plain.iterations) > 0) > 5
     for field in ("iterations", "converged"):
         np.testing.assert_array_equal(np.asarray(getattr(grouped, field)), np.asarray(getattr(plain, field)))
     np.testing.assert_allclose(np.asarray(grouped.x), np.asarray(plain.x), rtol=1e-12, atol=1e-14)
