@@ -70,22 +70,20 @@ def condense(
     n_u = model.B.shape[1]
     dtype = x.dtype
     out = jnp.array(OUTPUT_INDEX)
-    # E[j] maps U to the input applied at prediction step j (held after Nc).
-    blocks = jnp.minimum(jnp.arange(np_max), n_c - 1)
-    select = jax.nn.one_hot(blocks, n_c, dtype=dtype)  # (np_max, n_c)
     # The free response and its derivative side by side, [x_j | dx_j/dU] (6, 1 + 3Nc), so each
     # step is one product: under vmap two tiny dots per step cost more than one (measured, 64-lane
     # blocks: 5.2 against 3.6 us per condensing, bit for bit the same numbers).
     offset = jnp.concatenate([model.R[:, None], jnp.tile(model.B, (1, n_c))], axis=1)
+    # Step j adds R and B E[j], B in the block of the move applied at step j (held after Nc).
+    move = jax.nn.one_hot(jnp.minimum(jnp.arange(np_max), n_c - 1), n_c, dtype=dtype)  # (np_max, n_c)
+    masks = jnp.concatenate([jnp.ones((np_max, 1), dtype), jnp.repeat(move, n_u, axis=1)], axis=1)
 
-    def step(xg, sel):
-        # R, and B in the block of this step's move.
-        mask = jnp.concatenate([jnp.ones((1,), dtype), jnp.repeat(sel, n_u)])
+    def step(xg, mask):
         xg = model.A @ xg + offset * mask[None, :]
         return xg, xg[out]
 
     xg0 = jnp.concatenate([x[:, None], jnp.zeros((x.shape[0], n_u * n_c), dtype)], axis=1)
-    _, outputs = jax.lax.scan(step, xg0, select)  # (np_max, 3, 1 + 3Nc)
+    _, outputs = jax.lax.scan(step, xg0, masks)  # (np_max, 3, 1 + 3Nc)
     y_free, dy_dU = outputs[..., 0], outputs[..., 1:]
     weights = horizon_weights(horizon, np_max, dtype)[:, None] * q  # (np_max, 3)
     err = y_free - r_future

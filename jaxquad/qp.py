@@ -307,17 +307,18 @@ def _polish_start(d: _Scaled, y) -> _PolishCarry:
 
 
 def _first_active(act: Array, n: int, dtype) -> tuple[Array, Array]:
-    """The first ``n`` active rows as a 0/1 selection ``S`` (n, m), ``S[i, j] = 1`` where row ``j``
-    is the ``i``-th active one, and the (n,) mask of the slots that hold one.
+    """The first ``k = min(n, m)`` of the ``m`` rows that ``act`` marks, as a 0/1 selection ``S``
+    (k, m), ``S[i, j] = 1`` where row ``j`` is the ``i``-th active one, and the (k,) mask of the
+    slots that hold one.
 
     An equality-constrained QP in ``n`` variables has at most ``n`` independent active rows, so
-    ``min(n, m)`` slots hold every active set that can be a solution's; a guess with more rows than that
-    is dependent, the rows after the ``n``-th get no multiplier, and the criterion judges the
+    ``k`` slots hold every active set that can be a solution's; a guess with more rows than that
+    is dependent, the rows after the ``k``-th get no multiplier, and the criterion judges the
     result like any other guess. Products with ``S`` only copy entries, so the gathered system
     is exactly ``M_AA``.
     """
     pos = jnp.cumsum(act.astype(jnp.int32)) - 1
-    slots = jnp.arange(n)
+    slots = jnp.arange(min(n, act.shape[0]))
     sel = act[None, :] & (pos[None, :] == slots[:, None])
     return sel.astype(dtype), (slots <= pos[-1]).astype(dtype)
 
@@ -346,7 +347,7 @@ def _polish(d: _Scaled, carry: _PolishCarry, tol, passes: int) -> _PolishCarry:
         bnd = jnp.where(act_up, d.up, jnp.where(act_lo, d.lo, 0))
         # M_AA y_A = q_A - b_A and y = 0 off A, on the first n active rows gathered into fixed
         # shape (n, not m: 9 of the MPC's 18 rows) as K = S M S' + diag(1 - valid).
-        sel, valid = _first_active(act, min(d.x0.shape[0], act.shape[0]), dtype)
+        sel, valid = _first_active(act, d.x0.shape[0], dtype)
         kmat = sel @ d.ms @ sel.T + jnp.diag(1 - valid)
         r = linalg.cholesky(kmat, floor)
         yp = sel.T @ linalg.solve_upper_t(r, linalg.solve_lower(r, sel @ (d.q - bnd)))
@@ -483,11 +484,21 @@ def _rounds(d: _Scaled, s: _State, tol, o: _Options) -> _State:
     return lax.while_loop(outer_cond, outer_body, s)
 
 
-def _after_first_pass(d: _Scaled, s: _State, first: _PolishCarry, tol, o: _Options) -> _State:
-    """Round 0 after its first polish pass (the other passes), then the GPAD rounds (the
-    batched rule, :func:`_solve_batch`, runs the same steps in two parts)."""
-    s = _accept(d, s, _polish(d, first, tol, o.polish_passes - 1))
+def _other_passes(d: _Scaled, s: _State, first: _PolishCarry, tol, o: _Options) -> _State:
+    """Round 0's polish passes after the first (a lane the first one solved keeps its point:
+    :func:`_accept` takes a polish only once)."""
+    return _accept(d, s, _polish(d, first, tol, o.polish_passes - 1))
+
+
+def _later_rounds(d: _Scaled, s: _State, tol, o: _Options) -> _State:
+    """The GPAD rounds after round 0."""
     return _rounds(d, s._replace(rounds=jnp.ones((), jnp.int32)), tol, o)
+
+
+def _after_first_pass(d: _Scaled, s: _State, first: _PolishCarry, tol, o: _Options) -> _State:
+    """Round 0 after its first polish pass, then the GPAD rounds (the batched rule,
+    :func:`_solve_batch`, runs the same two steps, the second in groups)."""
+    return _later_rounds(d, _other_passes(d, s, first, tol, o), tol, o)
 
 
 def _result(H, g, C, lower, upper, d: _Scaled, s: _State) -> QPSolution:
@@ -569,11 +580,8 @@ def _solve_batch(axis_size, in_batched, H, g, C, lower, upper, warm_start, tol, 
     d, tol, s = jax.vmap(lambda *a: _start(*a, o))(H, g, C, lower, upper, warm_start, tol)
     first = jax.vmap(lambda d, y, t: _polish(d, _polish_start(d, y), t, 1))(d, s.y, tol)
     s = jax.vmap(_accept)(d, s, first)
-    # The passes after the first, as _after_first_pass runs them (a lane the first pass solved
-    # keeps its point: _accept takes a polish only once).
-    others = jax.vmap(lambda d, f, t: _polish(d, f, t, o.polish_passes - 1))(d, first, tol)
-    s = jax.vmap(_accept)(d, s, others)
-    rest = jax.vmap(lambda d, s, t: _rounds(d, s._replace(rounds=jnp.ones((), jnp.int32)), t, o))
+    s = jax.vmap(lambda d, s, f, t: _other_passes(d, s, f, t, o))(d, s, first, tol)
+    rest = jax.vmap(lambda d, s, t: _later_rounds(d, s, t, o))
     s = _in_groups(rest, (d, s, tol), ~s.polished, s, o.batch_tail)
     return _batched_result(H, g, C, lower, upper, d, s)
 
