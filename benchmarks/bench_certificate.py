@@ -2,7 +2,10 @@
 
 ``mpc_certificate`` of DO-AFMPC for ``--samples`` plant inertias drawn within +-10% of the model's,
 vmapped over 64-lane blocks, the blocks in a ``lax.map`` (as ``jaxquad.sweep.chunk`` does, without
-the closed loop). Reports the time per sample (median of ``--repeats``) and the compile time.
+the closed loop), in the chunk's two cases: the controller shared by every sample (an argument, not
+batched: its feedback gains once per block) and the controller batched (one copy per sample, as when
+one of its options is sampled). Reports the time per sample of each (median of ``--repeats``) and
+the compile times.
 
     taskset -c 1 python benchmarks/bench_certificate.py [--samples 1280] [--repeats 5]
         [--dtype float32]
@@ -43,28 +46,42 @@ def main() -> None:
     rng = np.random.default_rng(0)
     inertia = np.asarray(ctrl.model_inertia) * rng.uniform(0.9, 1.1, size=(args.samples, 3))
     blocks = jax.numpy.asarray(inertia.reshape(-1, LANES, 3), dtype)
-    fn = jax.jit(lambda J: jax.lax.map(jax.vmap(lambda j: mpc_certificate(ctrl, j)), J))
-    t0 = time.perf_counter()
-    compiled = fn.lower(blocks).compile()
-    compile_s = time.perf_counter() - t0
-    median, runs = cl.time_runs(compiled, (blocks,), args.repeats)
-    cert = compiled(blocks)
+    copies = jax.tree_util.tree_map(lambda v: jax.numpy.broadcast_to(v, (*blocks.shape[:2], *v.shape)), ctrl)
+    cases = {
+        "shared": (
+            jax.jit(lambda c, J: jax.lax.map(jax.vmap(lambda j: mpc_certificate(c, j)), J)),
+            (ctrl, blocks),
+        ),
+        "per_sample": (
+            jax.jit(lambda c, J: jax.lax.map(lambda b: jax.vmap(mpc_certificate)(*b), (c, J))),
+            (copies, blocks),
+        ),
+    }
     record = {
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "machine": cl.machine_record(),
         "dtype": args.dtype,
         "samples": args.samples,
-        "us_per_sample": median / args.samples * 1e6,
-        "runs_us_per_sample": [t / args.samples * 1e6 for t in runs],
-        "compile_s": compile_s,
-        "spectral_radius_max": float(np.max(np.asarray(cert.spectral_radius))),
-        "lyapunov_ok_fraction": float(np.mean(np.asarray(cert.lyapunov_ok))),
     }
-    print(
-        f"certificate: {record['us_per_sample']:.0f} us per sample (median of {args.repeats}), compile "
-        f"{compile_s:.1f} s; max spectral radius {record['spectral_radius_max']:.4f}, Lyapunov ok "
-        f"{record['lyapunov_ok_fraction']:.3f}"
-    )
+    for name, (fn, fn_args) in cases.items():
+        t0 = time.perf_counter()
+        compiled = fn.lower(*fn_args).compile()
+        compile_s = time.perf_counter() - t0
+        median, runs = cl.time_runs(compiled, fn_args, args.repeats)
+        cert = compiled(*fn_args)
+        record[name] = {
+            "us_per_sample": median / args.samples * 1e6,
+            "runs_us_per_sample": [t / args.samples * 1e6 for t in runs],
+            "compile_s": compile_s,
+            "spectral_radius_max": float(np.max(np.asarray(cert.spectral_radius))),
+            "lyapunov_ok_fraction": float(np.mean(np.asarray(cert.lyapunov_ok))),
+        }
+        r = record[name]
+        print(
+            f"certificate, controller {name.replace('_', '-')}: {r['us_per_sample']:.0f} us per sample "
+            f"(median of {args.repeats}), compile {compile_s:.1f} s; max spectral radius "
+            f"{r['spectral_radius_max']:.4f}, Lyapunov ok {r['lyapunov_ok_fraction']:.3f}"
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(args.out, json.dumps(record, indent=2).encode())
     print(f"wrote {args.out}")

@@ -73,11 +73,22 @@ def compare(old: Path, new: Path) -> bool:
             same = False
             for c in a["controller"].unique():
                 ga, gb = a[a.controller == c], b[b.controller == c]
-                cols = [k for k in ga.columns if ga[k].dtype.kind == "f"]
-                diff = [
-                    k for k in cols if not np.array_equal(ga[k].to_numpy(), gb[k].to_numpy(), equal_nan=True)
-                ]
-                print(f"{folder.name}: {c}: {len(diff)} numeric columns differ {diff[:4]}")
+                if list(ga.columns) != list(gb.columns) or len(ga) != len(gb):
+                    print(f"{folder.name}: {c}: the columns or the rows differ")
+                    continue
+                for k in ga.columns:
+                    x, y = ga[k].to_numpy(), gb[k].to_numpy()
+                    if ga[k].dtype.kind != "f":
+                        if not np.array_equal(x, y):
+                            print(
+                                f"{folder.name}: {c}: {k} differs in {int(np.sum(x != y))} of {len(x)} rows"
+                            )
+                    elif not np.array_equal(x, y, equal_nan=True):
+                        rel = np.abs(x - y) / np.maximum(np.abs(x), np.finfo(float).tiny)
+                        print(
+                            f"{folder.name}: {c}: {k} differs in {int(np.sum(x != y))} of {len(x)} rows, "
+                            f"max abs {np.nanmax(np.abs(x - y)):.3g}, max rel {np.nanmax(rel):.3g}"
+                        )
     return same
 
 

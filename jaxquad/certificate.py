@@ -15,7 +15,8 @@ of the 9 operating points x_i of Table 2 (rates 0, yaw 0):
   fixed-horizon controller's frozen loop is certified exactly. For the
   adaptive horizon these are the loops it starts in and saturates at;
   intermediate horizons are not checked (each costs as much again; the
-  three cost about a twelfth of a 150-step closed loop in float32),
+  three cost about a tenth of a 150-step closed loop in a float32 sweep,
+  whose chunks work out a shared controller's gains once per block),
   and stable frozen loops would not prove the switched loop stable in any
   case, so this is a diagnostic, not a proof.
 

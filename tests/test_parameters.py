@@ -13,7 +13,7 @@ import pytest
 from jaxquad.controllers import do_afmpc, pid
 from jaxquad.search.worstcase import SEARCHABLE
 from jaxquad.study import CONTROLLER_OPTIONS, PLANT_AND_SCENARIO, draw_design, parse_study
-from jaxquad.study.parameters import apply_values, unit_of
+from jaxquad.study.parameters import apply_values, controller_varies, unit_of
 from jaxquad.sweep import nominal_inputs, precision
 
 V = np.array([0.031, 0.027])
@@ -168,3 +168,34 @@ def test_one_registry_serves_design_search_and_report():
     names = [*PLANT_AND_SCENARIO, *CONTROLLER_OPTIONS["mpc"], *CONTROLLER_OPTIONS["pid"]]
     page = (Path(__file__).parent.parent / "docs" / "sweeps.md").read_text()  # the study file format
     assert [n for n in names if f"`{n}`" not in page] == []  # every parameter documented
+
+
+@pytest.mark.parametrize(
+    "uncertain",
+    [
+        {"inertia_x": {"dist": "uniform", "low": 0.9, "high": 1.1, "relative": True}},
+        {"d.sigma_deg": {"dist": "uniform", "low": 10.0, "high": 20.0}},
+        {
+            "p.wn": {"dist": "uniform", "low": 2.0, "high": 4.0},
+            "x0_roll": {"dist": "normal", "mean": 0.0, "std": 0.05},
+        },
+    ],
+    ids=["plant", "mpc-option", "pid-option"],
+)
+def test_controller_varies_exactly_when_apply_values_changes_a_controller_leaf(uncertain):
+    # The chunk works out a shared controller's certificate once per block: wrong here, every
+    # sample would get the first sample's certificate. So this is checked against what apply_values
+    # actually does to each controller's leaves. A model = "sampled" controller counts as varying
+    # even when no plant parameter is sampled (its PID gains are recomputed: equal up to rounding).
+    study = parse_study({**STUDY, "sampler": {"samples": 4}, "uncertain": uncertain})
+    design = draw_design(study)
+    for controller in STUDY["controllers"]:
+        with precision("float64"):
+            base = nominal_inputs(study, controller, np.arange(4))
+            new = apply_values(base, design, controller=controller, study=study)
+        pairs = zip(jax.tree.leaves(base.controller), jax.tree.leaves(new.controller), strict=True)
+        changed = any(not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in pairs)
+        if changed:
+            assert controller_varies(study, controller), controller
+        if STUDY["controllers"][controller].get("model") != "sampled":  # exact: the fast path is used
+            assert controller_varies(study, controller) == changed, controller

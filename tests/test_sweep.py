@@ -18,6 +18,7 @@ from conftest import traced
 from typer.testing import CliRunner
 
 from jaxquad import sweep as sw
+from jaxquad.certificate import mpc_certificate
 from jaxquad.cli import app
 from jaxquad.controllers import linear_mpc, pid
 from jaxquad.dynamics import AXES
@@ -132,6 +133,14 @@ def test_sweep_equals_a_loop_of_single_simulations(tmp_path):
             )
             np.testing.assert_allclose(rows.loc[i, "control_effort"], float(m.control_effort), rtol=1e-6)
             assert rows.loc[i, "diverged"] == bool(m.diverged)
+            if controller == "do-afmpc":  # its certificate too, which the chunk works out per block
+                with sw.precision(study.precision):
+                    cert = jax.jit(mpc_certificate)(one.controller, one.plant.inertia)
+                # 1e-9: the float64 certificate's own accuracy (tests/test_certificate.py)
+                for col in ("spectral_radius", "lyapunov_min_eig", "observer_contraction"):
+                    np.testing.assert_allclose(
+                        rows.loc[i, f"cert_{col}"], float(getattr(cert, col)), rtol=1e-9
+                    )
 
 
 @pytest.mark.slow
@@ -456,6 +465,11 @@ high = 4.0
                     np.asarray(m.rmse_rad),
                     rtol=1e-6,  # the QP's tolerance: batched and unbatched kernels may round differently
                 )
+                if c == "mpc":  # each sample's certificate is its own controller's (w_scale varies)
+                    cert = jax.jit(mpc_certificate)(ctrl, pl.inertia)
+                    np.testing.assert_allclose(
+                        df.loc[(c, i), "cert_spectral_radius"], float(cert.spectral_radius), rtol=1e-9
+                    )
 
 
 def test_a_sweep_leaves_the_process_precision_as_it_found_it(tmp_path):

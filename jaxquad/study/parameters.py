@@ -511,6 +511,16 @@ def target(name: str) -> str | None:
     return name.split(".", 1)[0] if "." in name else None
 
 
+def controller_varies(study, controller: str) -> bool:
+    """Whether :func:`apply_values` may give ``controller`` values of its own per sample: one of its
+    options is sampled, or its model follows the plant (``model = "sampled"``; even at the nominal
+    plant its gains are recomputed, equal up to rounding). Otherwise every sample runs the same
+    controller, which a sweep's chunk uses (its certificate's feedback gains, once per block)."""
+    if study.controller(controller).model == "sampled":
+        return True
+    return any(target(name) == controller for name in study.uncertain_dict)
+
+
 def apply_values(inputs: LoopInputs, values: dict[str, Any], *, controller: str, study) -> LoopInputs:
     """``inputs`` (for ``controller`` of ``study``) with every parameter of ``values`` applied: those
     of the plant and scenario, and this controller's own options; then the model inertia linked to

@@ -9,6 +9,15 @@ its steps before it awaits the first, so the caller can count finished blocks. E
 the same program, so a sample's result does not depend on the chunk size or the device count,
 bit for bit (tests/test_sweep.py).
 
+The certificate of a controller that every sample shares (none of its options sampled, its model
+not following the plant: :func:`jaxquad.study.parameters.controller_varies`) takes that controller
+unbatched: its 27 feedback gains, each a condensing and a solve, then cost once per block instead
+of once per sample, and only the plant's part runs per lane (DO-AFMPC, float32, 64-lane blocks,
+one core: 240 against 1,040 us per sample, of a closed loop's 2,500). The gains round as an
+unbatched computation does, so a float32 spectral radius moves by up to 4e-3 relative against the
+batched gains (float64: 3e-12); either is float32's answer to an eigenvalue that is sensitive to
+rounding in K (both within 3e-3 of float64 on paper-inertia's 1,024 samples).
+
 Why a fixed block width: XLA's CPU kernels round differently for different batch widths (measured
 in float32: widths 8 and 16 agree bit for bit, 32 and 64 differ from them in the last bits).
 Wider blocks run faster (64 lanes: about 0.65x the throughput of one 256-wide vmap) but pad small
@@ -32,7 +41,7 @@ from jaxquad.certificate import mpc_certificate, no_certificate
 from jaxquad.controllers import MPC
 from jaxquad.simulate import simulate
 from jaxquad.study.columns import flatten
-from jaxquad.study.parameters import LoopInputs
+from jaxquad.study.parameters import LoopInputs, controller_varies
 from jaxquad.study.spec import Study
 from jaxquad.sweep.inputs import loop_inputs
 from jaxquad.sweep.runtime import precision
@@ -71,17 +80,32 @@ def chunk_devices(chunk_size: int, devices: int, lanes: int = LANES) -> int:
     return max(1, min(devices, -(-chunk_size // lanes)))
 
 
-def _one(inputs: LoopInputs, with_trajectory: bool):
-    res = simulate(inputs.controller, inputs.scenario, inputs.plant)
-    if isinstance(inputs.controller, MPC):
-        cert = mpc_certificate(inputs.controller, inputs.plant.inertia)
+def _block(inputs: LoopInputs, with_trajectory: bool, shared_controller: bool):
+    """One block's results. The certificate of a controller that every sample shares is worked out
+    from the block's first lane's copy, unbatched: its feedback gains (27 condensings and solves)
+    then cost once per block instead of once per sample; only the plant's part is per lane."""
+    res = jax.vmap(simulate)(inputs.controller, inputs.scenario, inputs.plant)
+    ctrl = inputs.controller
+    if isinstance(ctrl, MPC):
+        if shared_controller:
+            ctrl = jax.tree_util.tree_map(lambda v: v[0], ctrl)
+        cert = jax.vmap(mpc_certificate, in_axes=(None if shared_controller else 0, 0))(
+            ctrl, inputs.plant.inertia
+        )
     else:
-        cert = no_certificate(inputs.plant.inertia.dtype)
+        cert = jax.vmap(lambda j: no_certificate(j.dtype))(inputs.plant.inertia)
     return res.metrics, cert, (res.trajectory if with_trajectory else None)
 
 
-@functools.partial(jax.jit, static_argnames=("with_trajectory", "devices", "lanes"))
-def chunk_program(inputs: LoopInputs, *, with_trajectory: bool = False, devices: int = 1, lanes: int = LANES):
+@functools.partial(jax.jit, static_argnames=("with_trajectory", "devices", "lanes", "shared_controller"))
+def chunk_program(
+    inputs: LoopInputs,
+    *,
+    with_trajectory: bool = False,
+    devices: int = 1,
+    lanes: int = LANES,
+    shared_controller: bool = False,
+):
     """``(metrics, certificate, trajectory or None)`` of every sample of ``inputs`` (leading axis a
     multiple of ``lanes * devices``), as ``lax.map`` over blocks of ``lanes`` sharded over the first
     ``devices`` local devices. Compiled once per controller structure (MPC, AFMPC and DO-AFMPC share
@@ -89,7 +113,7 @@ def chunk_program(inputs: LoopInputs, *, with_trajectory: bool = False, devices:
 
     def blocks(batch):
         shaped = jax.tree_util.tree_map(lambda v: v.reshape((-1, lanes, *v.shape[1:])), batch)
-        out = jax.lax.map(jax.vmap(lambda one: _one(one, with_trajectory)), shaped)
+        out = jax.lax.map(lambda block: _block(block, with_trajectory, shared_controller), shaped)
         return jax.tree_util.tree_map(lambda v: v.reshape((-1, *v.shape[2:])), out)
 
     if devices == 1:
@@ -121,13 +145,16 @@ def run_chunk(task: ChunkTask, devices: int = 1, on_block=None) -> pd.DataFrame:
     pad = padded(task.samples, -(-n // step) * step)
     rows = {k: v[pad] for k, v in task.rows.items()}
     samples = np.asarray(task.samples)[pad]
+    shared = not controller_varies(study, task.controller)
     # Full float32 products on GPUs too (their default may be TF32); no effect on CPU.
     with precision(study.precision), jax.default_matmul_precision("highest"):
         running = []
         for start in range(0, len(pad), step):
             part = slice(start, start + step)
             inputs = loop_inputs(study, task.controller, {k: v[part] for k, v in rows.items()}, samples[part])
-            running.append(chunk_program(inputs, devices=devices, lanes=task.lanes)[:2])
+            running.append(
+                chunk_program(inputs, devices=devices, lanes=task.lanes, shared_controller=shared)[:2]
+            )
         done = []
         for i, out in enumerate(running):
             done.append(flatten(*jax.device_get(out)))

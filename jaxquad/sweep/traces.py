@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 
 from jaxquad.dynamics import AXES
+from jaxquad.study.parameters import controller_varies
 from jaxquad.study.spec import Study
 from jaxquad.sweep.chunk import chunk_program, padded, padded_size
 from jaxquad.sweep.inputs import design_rows, loop_inputs
@@ -31,7 +32,10 @@ def traces(
             picked = worst_samples(results, c, count)
             samples = picked[padded(picked, padded_size(max(chunk_size, len(picked)), 1, lanes))]
             inputs = loop_inputs(study, c, design_rows(design, samples), samples)
-            _, _, traj = chunk_program(inputs, with_trajectory=True, devices=1, lanes=lanes)
+            shared = not controller_varies(study, c)
+            _, _, traj = chunk_program(
+                inputs, with_trajectory=True, devices=1, lanes=lanes, shared_controller=shared
+            )
             for j, s in enumerate(picked):
                 t, x, r = (np.asarray(v[j]) for v in (traj.t, traj.x, traj.reference))
                 u = np.vstack([np.asarray(traj.control.u[j]), np.full((1, 3), np.nan)])
