@@ -182,7 +182,7 @@ def test_one_registry_serves_design_search_and_report():
     ],
     ids=["plant", "mpc-option", "pid-option"],
 )
-def test_controller_varies_exactly_when_apply_values_changes_a_controller_leaf(uncertain):
+def test_controller_varies_matches_what_apply_values_does_to_its_leaves(uncertain):
     # The chunk works out a shared controller's certificate once per block: wrong here, every
     # sample would get the first sample's certificate. So this is checked against what apply_values
     # actually does to each controller's leaves. A model = "sampled" controller counts as varying
