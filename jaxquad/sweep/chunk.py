@@ -109,7 +109,9 @@ def chunk_program(
     """``(metrics, certificate, trajectory or None)`` of every sample of ``inputs`` (leading axis a
     multiple of ``lanes * devices``), as ``lax.map`` over blocks of ``lanes`` sharded over the first
     ``devices`` local devices. Compiled once per controller structure (MPC, AFMPC and DO-AFMPC share
-    one), chunk shape and settings."""
+    one), chunk shape and settings. ``shared_controller``: every lane's certificate takes the
+    block's first controller (module docstring); a study whose MPC controllers differ in it
+    compiles both programs."""
 
     def blocks(batch):
         shaped = jax.tree_util.tree_map(lambda v: v.reshape((-1, lanes, *v.shape[1:])), batch)
