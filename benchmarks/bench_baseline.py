@@ -7,8 +7,11 @@ the same trajectory as ``jaxquad.simulate``. Its time per step includes the solv
 loop (once per loop, as a user pays it), amortised over the loop's steps.
 
 In the same run: jaxquad's unbatched jitted loop and its vmapped batch (float32 and float64, one
-device and sharded over all), compile time excluded. The ratios ``baseline us/step / jaxquad
-us/step`` go to reports/bench-baseline.json, against each solver and against the faster one.
+device and sharded over all), compile time excluded; and the unbatched loop again in a process of
+its own with XLA's sequential schedule, as ``jaxquad simulate`` runs it
+(:func:`jaxquad.sweep.runtime.use_sequential_schedule`: the flag is per process). The ratios
+``baseline us/step / jaxquad us/step`` go to reports/bench-baseline.json, against each solver and
+against the faster one.
 
     python benchmarks/bench_baseline.py [--steps 150] [--repeats 5] [--batch 10000] [--devices 1 2]
 """
@@ -18,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -55,6 +59,25 @@ def bench_baseline(solver: str, steps: int, repeats: int, controller: str = "do-
     }
 
 
+SEQUENTIAL = """
+import json, sys
+sys.path.insert(0, {here!r})
+from jaxquad.sweep.runtime import use_sequential_schedule
+sequential = use_sequential_schedule()  # before JAX's first operation
+import numpy as np
+import bench_closed_loop as cl
+cases = [cl.bench_case("do-afmpc", dtype, None, {steps}, {repeats}) for dtype in (np.float32, np.float64)]
+print(json.dumps([dict(c, xla_schedule="sequential" if sequential else "default") for c in cases]))
+"""
+
+
+def sequential_cases(steps: int, repeats: int) -> list[dict]:
+    """The unbatched loops in a new process with XLA's sequential schedule (``jaxquad simulate``'s)."""
+    code = SEQUENTIAL.format(here=str(Path(__file__).resolve().parent), steps=steps, repeats=repeats)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=150)
@@ -83,13 +106,15 @@ def main() -> None:
                 cases.append(
                     cl.bench_case("do-afmpc", dtype, args.batch, args.steps, args.repeats, devices=devices)
                 )
+    cases = [dict(c, xla_schedule="default") for c in cases] + sequential_cases(args.steps, args.repeats)
     for c in cases:
         c["speedup"] = {b["solver"]: b["us_per_step"] / c["us_per_step"] for b in baselines}
         c["speedup_vs_fastest_baseline"] = best["us_per_step"] / c["us_per_step"]
         kind = "1 loop, unbatched" if not c["batched"] else f"vmap x{c['batch']}, {c['devices']} dev"
+        kind += ", sequential" if c["xla_schedule"] == "sequential" else ""
         ratios = "  ".join(f"x{v:9.1f} vs {k}" for k, v in c["speedup"].items())
         print(
-            f"jaxquad do-afmpc {c['dtype']:<8} {kind:<22} {c['us_per_step']:9.3f} us/step   {ratios}",
+            f"jaxquad do-afmpc {c['dtype']:<8} {kind:<30} {c['us_per_step']:9.3f} us/step   {ratios}",
             flush=True,
         )
     record = {

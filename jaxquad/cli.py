@@ -291,8 +291,10 @@ def simulate(
             raise _bad("--plot", f"folder {str(plot.parent)!r} does not exist")
 
     from jaxquad.report.figures import save_figure_atomically, trajectory_figure
+    from jaxquad.sweep.runtime import use_sequential_schedule
     from jaxquad.sweep.single import run_single
 
+    use_sequential_schedule()  # one loop: before JAX's first operation
     given = {
         "horizon_update": horizon_update,
         "input_weight": input_weight,

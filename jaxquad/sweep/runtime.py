@@ -1,9 +1,10 @@
-"""Where and how a sweep runs on this machine: precision, devices, the compilation cache.
+"""Where and how a sweep runs on this machine: precision, devices, XLA's schedule, the compilation cache.
 
 Library code never changes JAX's configuration for the process behind the caller's back: a study's
-precision is the context :func:`precision`, restored on exit. The two process-wide choices,
-:func:`use_cpu_devices` and :func:`use_compilation_cache`, are opt-in calls that the command line
-makes (and a Python caller may make) before JAX's first operation.
+precision is the context :func:`precision`, restored on exit. The process-wide choices,
+:func:`use_cpu_devices`, :func:`use_sequential_schedule` (for one closed loop at a time) and
+:func:`use_compilation_cache`, are opt-in calls that the command line makes (and a Python caller
+may make) before JAX's first operation.
 """
 
 from __future__ import annotations
@@ -42,6 +43,37 @@ def use_cpu_devices() -> int:
         except RuntimeError:  # backends already initialised: keep what there is
             pass
     return jax.local_device_count()
+
+
+#: The XLA flag of :func:`use_sequential_schedule`.
+SCHEDULE_FLAG = "xla_cpu_enable_concurrency_optimized_scheduler"
+
+
+def use_sequential_schedule() -> bool:
+    """Ask XLA's CPU compiler for its sequential, memory-ordered instruction schedule rather than
+    its default, which orders a program to expose concurrency. For one closed loop at a time.
+
+    XLA's CPU runtime runs the independent kernels of a concurrency-ordered program on several
+    threads; a single closed loop's kernels are tiny, and handing them between threads costs more
+    than it saves. Measured (docs/performance.md, DO-AFMPC, float32, 2 cores): one unbatched loop
+    52 against 89 us per step, 2,000 loops on one device 20.5 against 24.1; on two devices the
+    same within the noise in float32, about 10% slower in float64. So ``jaxquad simulate`` asks
+    for it and the sweep does not. Results are the same bit for bit (tests/test_runtime.py): the
+    schedule orders the same operations and changes none of them.
+
+    It is the process's ``XLA_FLAGS``, which XLA reads when JAX's backends start: so only before
+    JAX's first operation, and an ``XLA_FLAGS`` that already names the flag is left to decide.
+    Returns whether the sequential schedule is in force for programs compiled from now on.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if SCHEDULE_FLAG in flags:  # the caller's own choice
+        return f"--{SCHEDULE_FLAG}=false" in flags.split()
+    from jax._src import xla_bridge  # (no public test of whether the backends have started)
+
+    if xla_bridge.backends_are_initialized():
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} --{SCHEDULE_FLAG}=false".strip()
+    return True
 
 
 def use_compilation_cache() -> Path | None:
