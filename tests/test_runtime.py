@@ -55,18 +55,41 @@ def test_the_sequential_schedule_is_asked_of_xla_before_jax_starts_and_leaves_a_
     assert out.strip() == expected
 
 
-def test_jaxquad_simulate_asks_for_the_sequential_schedule_and_a_sweep_does_not():
+TINY = """
+name = "tiny"
+[sampler]
+method = "random"
+samples = 4
+seed = 1
+[scenario]
+reference = "tracking"
+steps = 5
+[controllers.pid]
+type = "pid"
+[uncertain.inertia_x]
+dist = "uniform"
+low = 0.9
+high = 1.1
+relative = true
+"""
+
+
+def test_jaxquad_simulate_asks_for_the_sequential_schedule_and_a_sweep_does_not(tmp_path):
+    (tmp_path / "tiny.toml").write_text(TINY)
+    sweep = ["sweep", str(tmp_path / "tiny.toml"), "--out", str(tmp_path / "run"), "--no-report"]
     code = """
         import os
         from typer.testing import CliRunner
         from jaxquad.cli import app
-        assert CliRunner().invoke(app, ["sweep", "--help"]).exit_code == 0
-        print(os.environ.get("XLA_FLAGS"))
-        assert CliRunner().invoke(app, ["simulate", "--controller", "pid", "--steps", "2"]).exit_code == 0
+        assert CliRunner().invoke(app, ARGS).exit_code == 0
         print(os.environ.get("XLA_FLAGS"))
     """
-    out = python(code, None, capture_output=True, check=True).stdout.split()
-    assert out == ["None", f"--{SCHEDULE_FLAG}=false"]
+    for args, flags in (
+        (sweep, "None"),
+        (["simulate", "--controller", "pid", "--steps", "2"], f"--{SCHEDULE_FLAG}=false"),
+    ):
+        out = python(code.replace("ARGS", repr(args)), None, capture_output=True, check=True).stdout
+        assert out.strip() == flags, args
 
 
 LOOP = """
