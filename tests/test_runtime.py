@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -16,12 +17,14 @@ from jaxquad.simulate import plant, simulate
 from jaxquad.sweep.runtime import SCHEDULE_FLAG
 
 
-def python(code: str, flags: str | None = None, **kw) -> subprocess.CompletedProcess:
-    """``code`` in a new Python with ``XLA_FLAGS`` set to ``flags`` (None: unset)."""
+def python(code: str, *args: str, flags: str | None = None) -> str:
+    """What ``code`` prints, run with ``args`` in a new Python with ``XLA_FLAGS`` set to ``flags``
+    (None: unset)."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     if flags is not None:
         env["XLA_FLAGS"] = flags
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, text=True, **kw)
+    cmd = [sys.executable, "-c", textwrap.dedent(code), *args]
+    return subprocess.run(cmd, env=env, text=True, capture_output=True, check=True).stdout.strip()
 
 
 CASE = """
@@ -51,45 +54,22 @@ CASE = """
 def test_the_sequential_schedule_is_asked_of_xla_before_jax_starts_and_leaves_a_callers_flag(
     flags, when, expected
 ):
-    out = python(CASE.replace("sys.argv[1]", repr(when)), flags, capture_output=True, check=True).stdout
-    assert out.strip() == expected
-
-
-TINY = """
-name = "tiny"
-[sampler]
-method = "random"
-samples = 4
-seed = 1
-[scenario]
-reference = "tracking"
-steps = 5
-[controllers.pid]
-type = "pid"
-[uncertain.inertia_x]
-dist = "uniform"
-low = 0.9
-high = 1.1
-relative = true
-"""
+    assert python(CASE, when, flags=flags) == expected
 
 
 def test_jaxquad_simulate_asks_for_the_sequential_schedule_and_a_sweep_does_not(tmp_path):
-    (tmp_path / "tiny.toml").write_text(TINY)
-    sweep = ["sweep", str(tmp_path / "tiny.toml"), "--out", str(tmp_path / "run"), "--no-report"]
+    study = Path(__file__).resolve().parents[1] / "studies" / "paper-inertia.toml"
+    sweep = ["sweep", str(study), "--samples", "4", "--controllers", "pid"]
+    sweep += ["--out", str(tmp_path / "run"), "--no-readings", "--no-report"]
     code = """
-        import os
+        import os, sys
         from typer.testing import CliRunner
         from jaxquad.cli import app
-        assert CliRunner().invoke(app, ARGS).exit_code == 0
+        assert CliRunner().invoke(app, sys.argv[1:]).exit_code == 0
         print(os.environ.get("XLA_FLAGS"))
     """
-    for args, flags in (
-        (sweep, "None"),
-        (["simulate", "--controller", "pid", "--steps", "2"], f"--{SCHEDULE_FLAG}=false"),
-    ):
-        out = python(code.replace("ARGS", repr(args)), None, capture_output=True, check=True).stdout
-        assert out.strip() == flags, args
+    assert python(code, *sweep) == "None"
+    assert python(code, "simulate", "--controller", "pid", "--steps", "2") == f"--{SCHEDULE_FLAG}=false"
 
 
 LOOP = """
@@ -115,8 +95,7 @@ def test_the_sequential_schedule_changes_the_program_and_no_number(tmp_path):
     # A DO-AFMPC loop in float32 (rounding shows there first), compiled here with XLA's default
     # schedule and in a new process with the sequential one: another program, the same numbers.
     out = tmp_path / "sequential.npz"
-    code = LOOP.replace("sys.argv[1]", repr(str(out)))
-    digest = python(code, None, capture_output=True, check=True).stdout.strip()
+    digest = python(LOOP, str(out))
     assert SCHEDULE_FLAG not in os.environ.get("XLA_FLAGS", "")  # this process: XLA's default
     f32 = np.float32
     args = (do_afmpc(dtype=f32), paper_scenario("tracking", steps=30, dtype=f32), plant(dtype=f32))
