@@ -7,9 +7,10 @@ the same trajectory as ``jaxquad.simulate``. Its time per step includes the solv
 loop (once per loop, as a user pays it), amortised over the loop's steps.
 
 In the same run: jaxquad's unbatched jitted loop and its vmapped batch (float32 and float64, one
-device and sharded over all), compile time excluded; and the unbatched loop again in a process of
-its own with XLA's sequential schedule, as ``jaxquad simulate`` runs it
-(:func:`jaxquad.sweep.runtime.use_sequential_schedule`: the flag is per process). The ratios
+device and sharded over all), compile time excluded; and the unbatched loop again in processes of
+their own, with XLA's sequential schedule as ``jaxquad simulate`` runs it
+(:func:`jaxquad.sweep.runtime.use_sequential_schedule`) and with the single-loop compiler
+(:func:`jaxquad.sweep.runtime.use_single_loop_compiler`): XLA's flags are per process. The ratios
 ``baseline us/step / jaxquad us/step`` go to reports/bench-baseline.json, against each solver and
 against the faster one.
 
@@ -59,21 +60,25 @@ def bench_baseline(solver: str, steps: int, repeats: int, controller: str = "do-
     }
 
 
-SEQUENTIAL = """
+#: XLA's flags of a case (``xla_flags`` in the JSON) -> the jaxquad.sweep.runtime call that sets them.
+FLAG_SETS = {"sequential": "use_sequential_schedule", "single-loop": "use_single_loop_compiler"}
+
+UNBATCHED = """
 import json, sys
 sys.path.insert(0, {here!r})
-from jaxquad.sweep.runtime import use_sequential_schedule
-sequential = use_sequential_schedule()  # before JAX's first operation
+from jaxquad.sweep import runtime
+in_force = getattr(runtime, {call!r})()  # before JAX's first operation
 import numpy as np
 import bench_closed_loop as cl
 cases = [cl.bench_case("do-afmpc", dtype, None, {steps}, {repeats}) for dtype in (np.float32, np.float64)]
-print(json.dumps([dict(c, xla_schedule="sequential" if sequential else "default") for c in cases]))
+print(json.dumps([dict(c, xla_flags={name!r} if in_force else "default") for c in cases]))
 """
 
 
-def sequential_cases(steps: int, repeats: int) -> list[dict]:
-    """The unbatched loops in a new process with XLA's sequential schedule (``jaxquad simulate``'s)."""
-    code = SEQUENTIAL.format(here=str(Path(__file__).resolve().parent), steps=steps, repeats=repeats)
+def unbatched_cases(name: str, steps: int, repeats: int) -> list[dict]:
+    """The unbatched loops in a new process with the XLA flags ``name`` of :data:`FLAG_SETS`."""
+    here = str(Path(__file__).resolve().parent)
+    code = UNBATCHED.format(here=here, call=FLAG_SETS[name], name=name, steps=steps, repeats=repeats)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -106,12 +111,14 @@ def main() -> None:
                 cases.append(
                     cl.bench_case("do-afmpc", dtype, args.batch, args.steps, args.repeats, devices=devices)
                 )
-    cases = [dict(c, xla_schedule="default") for c in cases] + sequential_cases(args.steps, args.repeats)
+    cases = [dict(c, xla_flags="default") for c in cases]
+    for name in FLAG_SETS:
+        cases += unbatched_cases(name, args.steps, args.repeats)
     for c in cases:
         c["speedup"] = {b["solver"]: b["us_per_step"] / c["us_per_step"] for b in baselines}
         c["speedup_vs_fastest_baseline"] = best["us_per_step"] / c["us_per_step"]
         kind = "1 loop, unbatched" if not c["batched"] else f"vmap x{c['batch']}, {c['devices']} dev"
-        kind += ", sequential" if c["xla_schedule"] == "sequential" else ""
+        kind += "" if c["xla_flags"] == "default" else f", {c['xla_flags']}"
         ratios = "  ".join(f"x{v:9.1f} vs {k}" for k, v in c["speedup"].items())
         print(
             f"jaxquad do-afmpc {c['dtype']:<8} {kind:<30} {c['us_per_step']:9.3f} us/step   {ratios}",

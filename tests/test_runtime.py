@@ -1,4 +1,4 @@
-"""The process-wide choices of jaxquad.sweep.runtime that live outside JAX's config: XLA's schedule."""
+"""The process-wide choices of jaxquad.sweep.runtime that live outside JAX's config: XLA's flags."""
 
 import hashlib
 import os
@@ -14,7 +14,7 @@ import pytest
 from jaxquad.controllers import do_afmpc
 from jaxquad.scenario import paper_scenario
 from jaxquad.simulate import plant, simulate
-from jaxquad.sweep.runtime import SCHEDULE_FLAG
+from jaxquad.sweep.runtime import SCHEDULE_FLAG, SINGLE_LOOP_FLAGS
 
 
 def python(code: str, *args: str, flags: str | None = None) -> str:
@@ -30,11 +30,11 @@ def python(code: str, *args: str, flags: str | None = None) -> str:
 CASE = """
     import os, sys
     import jaxquad.cli  # all that the command line imports: none of it starts JAX's backends
-    from jaxquad.sweep.runtime import use_sequential_schedule
+    from jaxquad.sweep import runtime
     if sys.argv[1] == "started":
         import jax.numpy as jnp
         jnp.zeros(1).block_until_ready()
-    print(use_sequential_schedule(), repr(os.environ.get("XLA_FLAGS")))
+    print(getattr(runtime, sys.argv[2])(), repr(os.environ.get("XLA_FLAGS")))
 """
 
 
@@ -54,7 +54,30 @@ CASE = """
 def test_the_sequential_schedule_is_asked_of_xla_before_jax_starts_and_leaves_a_callers_flag(
     flags, when, expected
 ):
-    assert python(CASE, when, flags=flags) == expected
+    assert python(CASE, when, "use_sequential_schedule", flags=flags) == expected
+
+
+SINGLE = " ".join(f"--{k}={v}" for k, v in SINGLE_LOOP_FLAGS.items())
+YNN = "xla_cpu_experimental_ynn_fusion_type"
+
+
+@pytest.mark.parametrize(
+    ("flags", "when", "expected"),
+    [
+        (None, "before", f"True '{SINGLE}'"),
+        # A flag the caller names stays theirs (and then not every setting is in force); the
+        # others are added.
+        (f"--{YNN}=LIBRARY_FUSION_TYPE_DOT", "before",
+         f"False '--{YNN}=LIBRARY_FUSION_TYPE_DOT "
+         + " ".join(f"--{k}={v}" for k, v in SINGLE_LOOP_FLAGS.items() if k != YNN) + "'"),
+        (SINGLE, "before", f"True '{SINGLE}'"),  # already in force: nothing added twice
+        (None, "started", "False None"),
+    ],
+)  # fmt: skip
+def test_the_single_loop_compiler_is_asked_of_xla_before_jax_starts_and_leaves_a_callers_flags(
+    flags, when, expected
+):
+    assert python(CASE, when, "use_single_loop_compiler", flags=flags) == expected
 
 
 def test_jaxquad_simulate_asks_for_the_sequential_schedule_and_a_sweep_does_not(tmp_path):
@@ -106,3 +129,56 @@ def test_the_sequential_schedule_changes_the_program_and_no_number(tmp_path):
     assert len(here) == len(there.files) > 10
     for i, v in enumerate(here):
         np.testing.assert_array_equal(there[f"arr_{i}"], v)
+
+
+SINGLE_LOOP = """
+    import sys
+    import jax, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    from jaxquad.sweep.runtime import use_single_loop_compiler
+    if sys.argv[2] == "single":
+        assert use_single_loop_compiler()
+    from jaxquad.controllers import do_afmpc
+    from jaxquad.scenario import paper_scenario
+    from jaxquad.simulate import plant, simulate
+    out = {}
+    for dt in (np.float32, np.float64):
+        args = (do_afmpc(dtype=dt), paper_scenario("tracking", steps=60, dtype=dt), plant(dtype=dt))
+        program = jax.jit(simulate).lower(*args).compile()
+        text = program.as_text()
+        out[f"ynn_{dt.__name__}"] = np.array(text.count("__ynn_fusion"))
+        out[f"hoisted_{dt.__name__}"] = np.array(text.count("xla_cpu_small_call"))
+        result = program(*args)
+        out[f"rmse_{dt.__name__}"] = np.asarray(result.metrics.rmse_rad)
+        for i, v in enumerate(jax.tree_util.tree_leaves(result)):
+            out[f"{dt.__name__}_{i}"] = np.asarray(v)
+    np.savez(sys.argv[1], **out)
+"""
+
+
+@pytest.mark.slow
+def test_the_single_loop_compiler_builds_another_program_that_rounds_differently_only(tmp_path):
+    # DO-AFMPC, 60 steps, compiled in two new processes: with XLA's default flags and with the
+    # single-loop compiler. Its programs have no YNNPACK fusion left and more loops hoisted into one
+    # function each, and compute the same numbers up to rounding.
+    default, single = tmp_path / "default.npz", tmp_path / "single.npz"
+    python(SINGLE_LOOP, str(default), "default")
+    python(SINGLE_LOOP, str(single), "single")
+    a, b = np.load(default), np.load(single)
+    for dt in ("float32", "float64"):
+        assert a[f"ynn_{dt}"] > 0 and b[f"ynn_{dt}"] == 0
+        assert b[f"hoisted_{dt}"] > a[f"hoisted_{dt}"]
+    leaves = sorted(k for k in a.files if k.startswith("float64_"))
+    assert len(leaves) > 10 and sorted(k for k in b.files if k.startswith("float64_")) == leaves
+    for k in leaves:
+        # float64: rounding of order 1e-16 per operation, amplified by 60 closed-loop steps; measured
+        # up to 1.3e-10 over 150 steps (docs/performance.md). Integer leaves (counters, the step
+        # of divergence) equal.
+        if a[k].dtype.kind == "f":
+            np.testing.assert_allclose(b[k], a[k], rtol=1e-8, atol=1e-9, err_msg=k)
+        else:
+            np.testing.assert_array_equal(b[k], a[k], err_msg=k)
+    # float32: the RMSEs within 1e-4 rad (measured: 1.8e-5 over 150 steps); and the same metrics
+    # in float64 to 1e-12 rad (measured 3.4e-13).
+    np.testing.assert_allclose(b["rmse_float32"], a["rmse_float32"], atol=1e-4)
+    np.testing.assert_allclose(b["rmse_float64"], a["rmse_float64"], rtol=0, atol=1e-12)

@@ -11,7 +11,13 @@ from jaxquad.sweep.chunk import LANES, ChunkTask, run_chunk
 from jaxquad.sweep.cluster import ClusterError
 from jaxquad.sweep.engine import resume_sweep, run_sweep
 from jaxquad.sweep.inputs import loop_inputs, nominal_inputs
-from jaxquad.sweep.runtime import precision, use_compilation_cache, use_cpu_devices, use_sequential_schedule
+from jaxquad.sweep.runtime import (
+    precision,
+    use_compilation_cache,
+    use_cpu_devices,
+    use_sequential_schedule,
+    use_single_loop_compiler,
+)
 from jaxquad.sweep.storage import ResumeError, RunFolderWarning
 
 __all__ = [
@@ -29,4 +35,5 @@ __all__ = [
     "use_compilation_cache",
     "use_cpu_devices",
     "use_sequential_schedule",
+    "use_single_loop_compiler",
 ]

@@ -1,10 +1,10 @@
-"""Where and how a sweep runs on this machine: precision, devices, XLA's schedule, the compilation cache.
+"""Where and how a sweep runs on this machine: precision, devices, XLA's settings, the compilation cache.
 
 Library code never changes JAX's configuration for the process behind the caller's back: a study's
 precision is the context :func:`precision`, restored on exit. The process-wide choices,
-:func:`use_cpu_devices`, :func:`use_sequential_schedule` (for one closed loop at a time) and
-:func:`use_compilation_cache`, are opt-in calls that the command line makes (and a Python caller
-may make) before JAX's first operation.
+:func:`use_cpu_devices`, :func:`use_sequential_schedule` and :func:`use_single_loop_compiler` (both
+for one closed loop at a time) and :func:`use_compilation_cache`, are opt-in calls that the command
+line makes (and a Python caller may make) before JAX's first operation.
 """
 
 from __future__ import annotations
@@ -48,6 +48,35 @@ def use_cpu_devices() -> int:
 #: The XLA flag of :func:`use_sequential_schedule`.
 SCHEDULE_FLAG = "xla_cpu_enable_concurrency_optimized_scheduler"
 
+#: XLA's CPU settings of :func:`use_single_loop_compiler`, flag -> value (docs/performance.md).
+SINGLE_LOOP_FLAGS = {
+    # The sequential schedule (use_sequential_schedule).
+    SCHEDULE_FLAG: "false",
+    # No YNNPACK library fusions: XLA hands small dots and reductions to that library, whose fixed
+    # cost per call is large next to a 6 x 6 product, and a library call keeps its loop from
+    # becoming one function (the next flag).
+    "xla_cpu_experimental_ynn_fusion_type": "",
+    # Compile every loop as one function, not as one runtime task per operation per iteration.
+    # XLA does this for loops that access fewer bytes than the threshold (default 1 KiB, which a
+    # 20-step condensing already exceeds); 1 GiB leaves no loop of one closed loop out.
+    "xla_backend_extra_options": "xla_cpu_small_while_loop_byte_threshold=1073741824",
+}
+
+
+def _ask_xla(wanted: dict[str, str]) -> bool:
+    """Add the flags ``wanted`` to the process's ``XLA_FLAGS`` where it does not name them already,
+    if JAX's backends have not started (XLA reads its flags once, when they start). Returns whether
+    every flag is in force with the wanted value for programs compiled from now on."""
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    named = {f.lstrip("-").split("=", 1)[0] for f in flags}
+    missing = [f"--{k}={v}" for k, v in wanted.items() if k not in named]
+    from jax._src import xla_bridge  # (no public test of whether the backends have started)
+
+    if missing and not xla_bridge.backends_are_initialized():
+        flags += missing
+        os.environ["XLA_FLAGS"] = " ".join(flags)
+    return all(f"--{k}={v}" in flags for k, v in wanted.items())
+
 
 def use_sequential_schedule() -> bool:
     """Ask XLA's CPU compiler for its sequential, memory-ordered instruction schedule rather than
@@ -59,21 +88,36 @@ def use_sequential_schedule() -> bool:
     52 against 89 us per step, 2,000 loops on one device 20.5 against 24.1; on two devices the
     same within the noise in float32, about 10% slower in float64. So ``jaxquad simulate`` asks
     for it and the sweep does not. Results are the same bit for bit (tests/test_runtime.py): the
-    schedule orders the same operations and changes none of them.
+    schedule orders the same operations and changes none of them. For single loops in a long-running
+    program, :func:`use_single_loop_compiler` goes further.
 
     It is the process's ``XLA_FLAGS``, which XLA reads when JAX's backends start: so only before
     JAX's first operation, and an ``XLA_FLAGS`` that already names the flag is left to decide.
     Returns whether the sequential schedule is in force for programs compiled from now on.
     """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if SCHEDULE_FLAG in flags:  # the caller's own choice
-        return f"--{SCHEDULE_FLAG}=false" in flags.split()
-    from jax._src import xla_bridge  # (no public test of whether the backends have started)
+    return _ask_xla({SCHEDULE_FLAG: "false"})
 
-    if xla_bridge.backends_are_initialized():
-        return False
-    os.environ["XLA_FLAGS"] = f"{flags} --{SCHEDULE_FLAG}=false".strip()
-    return True
+
+def use_single_loop_compiler() -> bool:
+    """Ask XLA's CPU compiler to build each loop of a program as one function
+    (:data:`SINGLE_LOOP_FLAGS`): the sequential schedule, no YNNPACK library fusions, and every
+    loop hoisted into one compiled function instead of one runtime task per operation and
+    iteration. For a program that runs one closed loop at a time, many times.
+
+    An unbatched DO-AFMPC loop is then one function of the whole simulation: measured
+    (docs/performance.md, 2 cores) about 20 us per simulated step against 52 with the sequential
+    schedule alone (float32; float64 21 against 50-72), for about 1 s more compile time per
+    program. The numbers round differently, not differently computed: float64 results agree with
+    XLA's default to 1e-9 and float32 RMSEs to about 2e-5 rad (tests/test_runtime.py). A batched
+    sweep gains nothing from it (its kernels are already large), so only a caller who asks gets it;
+    ``jaxquad simulate``, whose one short run is mostly compile time, keeps the sequential schedule
+    alone.
+
+    Like :func:`use_sequential_schedule`: only before JAX's first operation; a flag that the
+    process's ``XLA_FLAGS`` already names is left as it is. Returns whether every one of these
+    settings is in force for programs compiled from now on.
+    """
+    return _ask_xla(SINGLE_LOOP_FLAGS)
 
 
 def use_compilation_cache() -> Path | None:
