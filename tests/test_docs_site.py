@@ -35,7 +35,7 @@ FENCE = re.compile(r"^```([^\n`]*)\n(.*?)^```[ \t]*$", re.S | re.M)
 EXPECTED = {
     "README.md": 3,
     "docs/getting-started.md": 3,
-    "docs/simulate.md": 1,
+    "docs/simulate.md": 2,
     "docs/sweeps.md": 2,
     "docs/statistics.md": 1,
     "docs/model.md": 2,
@@ -219,7 +219,27 @@ def check_simulate(folder: Path, stdout: str) -> None:
     assert rmse(stdout) == pytest.approx(rmse(shown), rel=1e-2)
 
 
-CHECKS = {"jaxquad simulate --controller do-afmpc --scenario hover-disturbance": check_simulate}
+def check_single_loops(folder: Path, stdout: str) -> None:
+    # docs/simulate.md's Python snippet: the single-loop compiler was in force, and its loop gives the
+    # RMSEs of the same loop compiled here with XLA's default flags, to float32's rounding (measured
+    # 1.8e-5 rad apart: tests/test_runtime.py).
+    import jax
+
+    from jaxquad.controllers import do_afmpc
+    from jaxquad.scenario import paper_scenario
+    from jaxquad.simulate import plant, simulate
+
+    first, printed = stdout.splitlines()[:2]
+    assert first == "True"
+    here = jax.jit(simulate)(do_afmpc(), paper_scenario("tracking"), plant()).metrics.rmse_rad
+    assert [float(v) for v in printed.strip("[]").split()] == pytest.approx(list(map(float, here)), abs=1e-4)
+
+
+SINGLE_LOOPS = next(t for p, _, lang, t in BLOCKS if p == "docs/simulate.md" and lang == "python")
+CHECKS = {
+    "jaxquad simulate --controller do-afmpc --scenario hover-disturbance": check_simulate,
+    SINGLE_LOOPS.strip(): check_single_loops,
+}
 
 
 #: Blocks that name one of these run after the main job, on its worker (xdist_group): they read its run
