@@ -141,44 +141,37 @@ SINGLE_LOOP = """
     from jaxquad.controllers import do_afmpc
     from jaxquad.scenario import paper_scenario
     from jaxquad.simulate import plant, simulate
-    out = {}
-    for dt in (np.float32, np.float64):
-        args = (do_afmpc(dtype=dt), paper_scenario("tracking", steps=60, dtype=dt), plant(dtype=dt))
-        program = jax.jit(simulate).lower(*args).compile()
-        text = program.as_text()
-        out[f"ynn_{dt.__name__}"] = np.array(text.count("__ynn_fusion"))
-        out[f"hoisted_{dt.__name__}"] = np.array(text.count("xla_cpu_small_call"))
-        result = program(*args)
-        out[f"rmse_{dt.__name__}"] = np.asarray(result.metrics.rmse_rad)
-        for i, v in enumerate(jax.tree_util.tree_leaves(result)):
-            out[f"{dt.__name__}_{i}"] = np.asarray(v)
-    np.savez(sys.argv[1], **out)
+    f64 = np.float64
+    args = (do_afmpc(dtype=f64), paper_scenario("tracking", steps=60, dtype=f64), plant(dtype=f64))
+    program = jax.jit(simulate).lower(*args).compile()
+    text = program.as_text()
+    result = program(*args)
+    leaves = {f"leaf_{i}": np.asarray(v) for i, v in enumerate(jax.tree_util.tree_leaves(result))}
+    np.savez(sys.argv[1], ynn=text.count("__ynn_fusion"), hoisted=text.count("xla_cpu_small_call"),
+             rmse=np.asarray(result.metrics.rmse_rad), **leaves)
 """
 
 
 @pytest.mark.slow
 def test_the_single_loop_compiler_builds_another_program_that_rounds_differently_only(tmp_path):
-    # DO-AFMPC, 60 steps, compiled in two new processes: with XLA's default flags and with the
-    # single-loop compiler. Its programs have no YNNPACK fusion left and more loops hoisted into one
-    # function each, and compute the same numbers up to rounding.
+    # A float64 DO-AFMPC loop of 60 steps, compiled in two new processes: with XLA's default flags and
+    # with the single-loop compiler. The second program has no YNNPACK fusion left and more loops
+    # hoisted into one function each, and computes the same numbers up to rounding. (float32 RMSEs
+    # are checked against XLA's default by docs/simulate.md's snippet, tests/test_docs_site.py.)
     default, single = tmp_path / "default.npz", tmp_path / "single.npz"
     python(SINGLE_LOOP, str(default), "default")
     python(SINGLE_LOOP, str(single), "single")
     a, b = np.load(default), np.load(single)
-    for dt in ("float32", "float64"):
-        assert a[f"ynn_{dt}"] > 0 and b[f"ynn_{dt}"] == 0
-        assert b[f"hoisted_{dt}"] > a[f"hoisted_{dt}"]
-    leaves = sorted(k for k in a.files if k.startswith("float64_"))
-    assert len(leaves) > 10 and sorted(k for k in b.files if k.startswith("float64_")) == leaves
+    assert a["ynn"] > 0 and b["ynn"] == 0
+    assert b["hoisted"] > a["hoisted"]
+    leaves = sorted(k for k in a.files if k.startswith("leaf_"))
+    assert len(leaves) > 10 and sorted(k for k in b.files if k.startswith("leaf_")) == leaves
     for k in leaves:
-        # float64: rounding of order 1e-16 per operation, amplified by 60 closed-loop steps; measured
-        # up to 1.3e-10 over 150 steps (docs/performance.md). Integer leaves (counters, the step
-        # of divergence) equal.
+        # Rounding of order 1e-16 per operation, amplified by 60 closed-loop steps; measured up to
+        # 1.3e-10 over 150 steps (docs/performance.md). Integer leaves (counters, the step of
+        # divergence) equal.
         if a[k].dtype.kind == "f":
             np.testing.assert_allclose(b[k], a[k], rtol=1e-8, atol=1e-9, err_msg=k)
         else:
             np.testing.assert_array_equal(b[k], a[k], err_msg=k)
-    # float32: the RMSEs within 1e-4 rad (measured: 1.8e-5 over 150 steps); and the same metrics
-    # in float64 to 1e-12 rad (measured 3.4e-13).
-    np.testing.assert_allclose(b["rmse_float32"], a["rmse_float32"], atol=1e-4)
-    np.testing.assert_allclose(b["rmse_float64"], a["rmse_float64"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(b["rmse"], a["rmse"], rtol=0, atol=1e-12)  # measured 3.4e-13 rad

@@ -105,10 +105,11 @@ def use_single_loop_compiler() -> bool:
     iteration. For a program that runs one closed loop at a time, many times.
 
     An unbatched DO-AFMPC loop is then one function of the whole simulation: measured
-    (docs/performance.md, 2 cores) about 20 us per simulated step against 52 with the sequential
-    schedule alone (float32; float64 21 against 50-72), for about 1 s more compile time per
+    (docs/performance.md, 2 cores) about 20 us per simulated step against 57 with the sequential
+    schedule alone (float32; float64 21-29 against 57), for about 1 s more compile time per
     program. The numbers round differently, not differently computed: float64 results agree with
-    XLA's default to 1e-9 and float32 RMSEs to about 2e-5 rad (tests/test_runtime.py). A batched
+    XLA's default to 1e-9 (tests/test_runtime.py) and float32 RMSEs to about 2e-5 rad (the snippet
+    of docs/simulate.md, tests/test_docs_site.py). A batched
     sweep gains nothing from it (its kernels are already large), so only a caller who asks gets it;
     ``jaxquad simulate``, whose one short run is mostly compile time, keeps the sequential schedule
     alone.
