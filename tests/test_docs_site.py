@@ -221,8 +221,8 @@ def check_simulate(folder: Path, stdout: str) -> None:
 
 def check_single_loops(folder: Path, stdout: str) -> None:
     # docs/simulate.md's Python snippet: the single-loop compiler was in force, and its loop gives the
-    # RMSEs of the same loop compiled here with XLA's default flags, to float32's rounding (measured
-    # 1.8e-5 rad apart: tests/test_runtime.py).
+    # RMSEs of the same loop compiled here with XLA's default flags, to float32's rounding (over the
+    # four controllers' loops, measured up to 1.8e-5 rad apart: docs/performance.md).
     import jax
 
     from jaxquad.controllers import do_afmpc

@@ -109,10 +109,9 @@ def use_single_loop_compiler() -> bool:
     schedule alone (float32; float64 21-29 against 57), for about 1 s more compile time per
     program. The numbers round differently, not differently computed: float64 results agree with
     XLA's default to 1e-9 (tests/test_runtime.py) and float32 RMSEs to about 2e-5 rad (the snippet
-    of docs/simulate.md, tests/test_docs_site.py). A batched
-    sweep gains nothing from it (its kernels are already large), so only a caller who asks gets it;
-    ``jaxquad simulate``, whose one short run is mostly compile time, keeps the sequential schedule
-    alone.
+    of docs/simulate.md, tests/test_docs_site.py). A batched sweep gains nothing from it (its
+    kernels are already large), so only a caller who asks gets it; ``jaxquad simulate``, whose one
+    short run is mostly compile time, keeps the sequential schedule alone.
 
     Like :func:`use_sequential_schedule`: only before JAX's first operation; a flag that the
     process's ``XLA_FLAGS`` already names is left as it is. Returns whether every one of these
