@@ -1,19 +1,14 @@
 """The process-wide choices of jaxquad.sweep.runtime that live outside JAX's config: XLA's flags."""
 
-import hashlib
 import os
 import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 
-from jaxquad.controllers import do_afmpc
-from jaxquad.scenario import paper_scenario
-from jaxquad.simulate import plant, simulate
 from jaxquad.sweep.runtime import SCHEDULE_FLAG, SINGLE_LOOP_FLAGS
 
 
@@ -96,77 +91,65 @@ def test_jaxquad_simulate_asks_for_the_sequential_schedule_and_a_sweep_does_not(
 
 
 LOOP = """
-    import hashlib, sys
+    import hashlib, os, sys
     import jax, numpy as np
     jax.config.update("jax_enable_x64", True)
-    from jaxquad.sweep.runtime import use_sequential_schedule
-    assert use_sequential_schedule()
+    from jaxquad.sweep import runtime
+    out, call, dtype, steps = sys.argv[1], sys.argv[2], np.dtype(sys.argv[3]).type, int(sys.argv[4])
+    if call == "default":
+        assert "XLA_FLAGS" not in os.environ  # XLA's defaults
+    else:
+        assert getattr(runtime, call)()
     from jaxquad.controllers import do_afmpc
     from jaxquad.scenario import paper_scenario
     from jaxquad.simulate import plant, simulate
-    f32 = np.float32
-    args = (do_afmpc(dtype=f32), paper_scenario("tracking", steps=30, dtype=f32), plant(dtype=f32))
-    program = jax.jit(simulate).lower(*args).compile()
-    leaves = jax.tree_util.tree_leaves(program(*args))
-    np.savez(sys.argv[1], *[np.asarray(v) for v in leaves])
-    print(hashlib.sha256(program.as_text().encode()).hexdigest())
-"""
-
-
-@pytest.mark.slow
-def test_the_sequential_schedule_changes_the_program_and_no_number(tmp_path):
-    # A DO-AFMPC loop in float32 (rounding shows there first), compiled here with XLA's default
-    # schedule and in a new process with the sequential one: another program, the same numbers.
-    out = tmp_path / "sequential.npz"
-    digest = python(LOOP, str(out))
-    assert SCHEDULE_FLAG not in os.environ.get("XLA_FLAGS", "")  # this process: XLA's default
-    f32 = np.float32
-    args = (do_afmpc(dtype=f32), paper_scenario("tracking", steps=30, dtype=f32), plant(dtype=f32))
-    program = jax.jit(simulate).lower(*args).compile()
-    assert hashlib.sha256(program.as_text().encode()).hexdigest() != digest
-    here = [np.asarray(v) for v in jax.tree_util.tree_leaves(program(*args))]
-    there = np.load(out)
-    assert len(here) == len(there.files) > 10
-    for i, v in enumerate(here):
-        np.testing.assert_array_equal(there[f"arr_{i}"], v)
-
-
-SINGLE_LOOP = """
-    import sys
-    import jax, numpy as np
-    jax.config.update("jax_enable_x64", True)
-    from jaxquad.sweep.runtime import use_single_loop_compiler
-    if sys.argv[2] == "single":
-        assert use_single_loop_compiler()
-    from jaxquad.controllers import do_afmpc
-    from jaxquad.scenario import paper_scenario
-    from jaxquad.simulate import plant, simulate
-    f64 = np.float64
-    args = (do_afmpc(dtype=f64), paper_scenario("tracking", steps=60, dtype=f64), plant(dtype=f64))
+    args = (do_afmpc(dtype=dtype), paper_scenario("tracking", steps=steps, dtype=dtype), plant(dtype=dtype))
     program = jax.jit(simulate).lower(*args).compile()
     text = program.as_text()
     result = program(*args)
     leaves = {f"leaf_{i}": np.asarray(v) for i, v in enumerate(jax.tree_util.tree_leaves(result))}
-    np.savez(sys.argv[1], ynn=text.count("__ynn_fusion"), hoisted=text.count("xla_cpu_small_call"),
-             rmse=np.asarray(result.metrics.rmse_rad), **leaves)
+    np.savez(out, digest=hashlib.sha256(text.encode()).hexdigest(), ynn=text.count("__ynn_fusion"),
+             hoisted=text.count("xla_cpu_small_call"), rmse=np.asarray(result.metrics.rmse_rad), **leaves)
 """
+
+
+def compiled_loop(folder: Path, call: str, dtype: str, steps: int):
+    """A DO-AFMPC tracking loop compiled and run in a new process, after ``jaxquad.sweep.runtime``'s
+    ``call`` ("default": none, XLA's default flags): its program's hash and counts, and its results."""
+    out = folder / f"{call}-{dtype}-{steps}.npz"
+    python(LOOP, str(out), call, dtype, str(steps))
+    return np.load(out)
+
+
+def leaves(run) -> list[str]:
+    return sorted((k for k in run.files if k.startswith("leaf_")), key=lambda k: int(k[5:]))
+
+
+@pytest.mark.slow
+def test_the_sequential_schedule_changes_the_program_and_no_number(tmp_path):
+    # A DO-AFMPC loop in float32 (rounding shows there first), compiled with XLA's default schedule
+    # and with the sequential one: another program, the same numbers.
+    a = compiled_loop(tmp_path, "default", "float32", 30)
+    b = compiled_loop(tmp_path, "use_sequential_schedule", "float32", 30)
+    assert SCHEDULE_FLAG not in os.environ.get("XLA_FLAGS", "")  # this process: XLA's default
+    assert str(a["digest"]) != str(b["digest"])
+    assert len(leaves(a)) == len(leaves(b)) > 10
+    for k in leaves(a):
+        np.testing.assert_array_equal(b[k], a[k])
 
 
 @pytest.mark.slow
 def test_the_single_loop_compiler_builds_another_program_that_rounds_differently_only(tmp_path):
-    # A float64 DO-AFMPC loop of 60 steps, compiled in two new processes: with XLA's default flags and
-    # with the single-loop compiler. The second program has no YNNPACK fusion left and more loops
-    # hoisted into one function each, and computes the same numbers up to rounding. (float32 RMSEs
-    # are checked against XLA's default by docs/simulate.md's snippet, tests/test_docs_site.py.)
-    default, single = tmp_path / "default.npz", tmp_path / "single.npz"
-    python(SINGLE_LOOP, str(default), "default")
-    python(SINGLE_LOOP, str(single), "single")
-    a, b = np.load(default), np.load(single)
+    # A float64 DO-AFMPC loop of 60 steps, compiled with XLA's default flags and with the single-loop
+    # compiler. The second program has no YNNPACK fusion left and more loops hoisted into one
+    # function each, and computes the same numbers up to rounding. (float32 RMSEs are checked
+    # against XLA's default by docs/simulate.md's snippet, tests/test_docs_site.py.)
+    a = compiled_loop(tmp_path, "default", "float64", 60)
+    b = compiled_loop(tmp_path, "use_single_loop_compiler", "float64", 60)
     assert a["ynn"] > 0 and b["ynn"] == 0
     assert b["hoisted"] > a["hoisted"]
-    leaves = sorted(k for k in a.files if k.startswith("leaf_"))
-    assert len(leaves) > 10 and sorted(k for k in b.files if k.startswith("leaf_")) == leaves
-    for k in leaves:
+    assert len(leaves(a)) > 10 and leaves(b) == leaves(a)
+    for k in leaves(a):
         # Rounding of order 1e-16 per operation, amplified by 60 closed-loop steps; measured up to
         # 1.3e-10 over 150 steps (docs/performance.md). Integer leaves (counters, the step of
         # divergence) equal.
