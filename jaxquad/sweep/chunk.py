@@ -97,7 +97,20 @@ def _block(inputs: LoopInputs, with_trajectory: bool, shared_controller: bool):
     return res.metrics, cert, (res.trajectory if with_trajectory else None)
 
 
-@functools.partial(jax.jit, static_argnames=("with_trajectory", "devices", "lanes", "shared_controller"))
+#: XLA's options for the chunk program. Given per program, not per process, so that every process
+#: that runs chunks (this one, a cluster worker, a caller of the Python API) compiles the same
+#: program and gets the same numbers. XLA's CPU loop emitters instead of its newer MLIR fusion
+#: emitters: the chunk program of the MPC family compiles in about a quarter less time and runs as
+#: fast (docs/performance.md); kernels with sin and cos round differently in the last bit. A CPU
+#: setting: other backends ignore it.
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("with_trajectory", "devices", "lanes", "shared_controller"),
+    compiler_options=COMPILER_OPTIONS,
+)
 def chunk_program(
     inputs: LoopInputs,
     *,
