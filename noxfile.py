@@ -44,6 +44,7 @@ QUICK = {
     "bench_memory.py": ["--samples", "1000", "--consolidate", "1000", "10000", "--chunk-size", "256"],
     "bench_sweep.py": ["--samples", "1000", "--devices", "1", "--cluster", "2", "--repeats", "1"],
     "bench_gradient.py": ["--batch", "32", "--repeats", "2"],
+    "bench_first_run.py": ["--repeats", "1"],
 }
 
 

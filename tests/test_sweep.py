@@ -487,6 +487,35 @@ def test_a_sweep_leaves_the_process_precision_as_it_found_it(tmp_path):
         jax.config.update("jax_enable_x64", before)
 
 
+def test_the_chunk_program_compiles_with_its_options_which_round_float64_in_the_last_bits(tmp_path):
+    """chunk_program compiles with COMPILER_OPTIONS (XLA's CPU loop emitters, per program): its
+    compiled program is not the one XLA's defaults give, and the float64 numbers are those of the
+    defaults' program but for the last bits, which 25 steps of closed loop amplify to at most ~5e-13
+    rad of RMSE (measured, DO-AFMPC; docs/performance.md). PID, one 8-lane block: a cheap program
+    that has the plant's kernels, whose float32 rounding the options change."""
+    from jaxquad.sweep.chunk import COMPILER_OPTIONS, chunk_program
+    from jaxquad.sweep.inputs import design_rows
+
+    assert COMPILER_OPTIONS == {"xla_cpu_use_fusion_emitters": False}
+    study = load_study(write_study(tmp_path, samples=8, precision="float64"))
+    design = draw_design(study)
+    samples = np.arange(8)
+    statics = ("with_trajectory", "devices", "lanes", "shared_controller")
+    defaults = jax.jit(chunk_program.__wrapped__, static_argnames=statics)
+    with sw.precision("float64"):
+        inputs = sw.loop_inputs(study, "pid", design_rows(design, samples), samples)
+        ours = chunk_program.trace(inputs, lanes=8).lower().compile()
+        theirs = defaults.trace(inputs, lanes=8).lower().compile()
+        assert ours.as_text() != theirs.as_text()
+        a, b = jax.tree_util.tree_leaves(ours(inputs)), jax.tree_util.tree_leaves(theirs(inputs))
+    for x, y in zip(a, b, strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12, equal_nan=True)
+        else:
+            assert np.array_equal(x, y)
+
+
 def test_a_chunk_reports_each_block_and_equals_the_chunk_in_one_call(tmp_path):
     """run_chunk runs a chunk a block at a time (what the progress bar counts): the blocks' samples
     are reported as each finishes, and the rows equal one call of the whole padded chunk (lax.map

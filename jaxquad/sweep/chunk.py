@@ -100,9 +100,12 @@ def _block(inputs: LoopInputs, with_trajectory: bool, shared_controller: bool):
 #: XLA's options for the chunk program. Given per program, not per process, so that every process
 #: that runs chunks (this one, a cluster worker, a caller of the Python API) compiles the same
 #: program and gets the same numbers. XLA's CPU loop emitters instead of its newer MLIR fusion
-#: emitters: the chunk program of the MPC family compiles in about a quarter less time and runs as
-#: fast (docs/performance.md); kernels with sin and cos round differently in the last bit. A CPU
-#: setting: other backends ignore it.
+#: emitters: the MPC family's program compiles in about a quarter less time and runs as fast
+#: (docs/performance.md). Some kernels round differently in the last bit (the plant's, in
+#: float32), which a closed loop amplifies as it does any rounding change (another ``lanes`` too):
+#: float64 metrics move in their last digits (RMSEs by 5e-13 rad at most, measured), float32 mean
+#: RMSEs by up to 1.3 of their standard errors on paper-inertia, the paper's verdicts the same. A
+#: CPU setting: other backends ignore it.
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
