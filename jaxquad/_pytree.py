@@ -8,6 +8,7 @@ declared with :func:`static_field`, in which case it is part of the treedef
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, TypeVar
 
 import jax
@@ -32,3 +33,26 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
 def replace(obj: T, **changes: Any) -> T:
     """``dataclasses.replace`` re-exported for pytree dataclasses."""
     return dataclasses.replace(obj, **changes)
+
+
+def batched_like(tree: T, like: Any) -> T:
+    """``tree`` itself, but under ``vmap`` batched wherever ``like`` is, leaf by leaf.
+
+    For the initial carry of a loop: ``vmap`` of a ``scan``, ``fori_loop`` or ``while_loop`` whose
+    carry starts as a constant (``jnp.zeros(...)``, a counter) but is batched after one trip batches
+    the loop's body twice, the first time in vain, and a closed loop's nested loops multiply that
+    into seconds of tracing. Each leaf is selected with itself (``where(p, v, v)``) on a predicate
+    that depends on ``like``: the values are the same, and XLA removes nearly all of these selects
+    (DO-AFMPC's chunk program keeps 3 of them and 7 tests of a first element, against 453 kernels).
+    """
+    import jax.numpy as jnp
+
+    def first(a):
+        a = jnp.ravel(a)[0]
+        return jnp.isnan(a) if jnp.issubdtype(a.dtype, jnp.inexact) else a != 0
+
+    leaves = [a for a in jax.tree_util.tree_leaves(like) if jnp.size(a)]
+    if not leaves:
+        return tree
+    pred = functools.reduce(jnp.logical_or, map(first, leaves))
+    return jax.tree_util.tree_map(lambda v: jnp.where(pred, v, v), tree)

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 from jax import Array, lax
 
 from jaxquad import linalg
-from jaxquad._pytree import pytree_dataclass
+from jaxquad._pytree import batched_like, pytree_dataclass
 from jaxquad.controllers.mpc import MPC
 from jaxquad.fuzzy import PAPER_OPERATING_POINTS_DEG, linearise, model_at, operating_state
 from jaxquad.observer import observer_gain
@@ -134,7 +134,7 @@ def lyapunov(A: Array) -> Array:
         return P + linalg.matmul(A.T, linalg.matmul(P, A)), linalg.matmul(A, A)
 
     doublings = _DOUBLINGS.get(jnp.dtype(A.dtype).name, 30)
-    P, _ = lax.fori_loop(0, doublings, double, (jnp.eye(A.shape[0], dtype=A.dtype), A))
+    P, _ = lax.fori_loop(0, doublings, double, batched_like((jnp.eye(A.shape[0], dtype=A.dtype), A), A))
     return P
 
 

@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jaxquad._pytree import batched_like
+
 Array = jax.Array
 
 
@@ -43,13 +45,14 @@ def cholesky(a: Array, floor: Array | float = 0.0) -> Array:
         d = jnp.sqrt(jnp.maximum(v[j], floor))
         return r.at[:, j].set(jnp.where(idx >= j, v / d, 0))
 
-    return lax.fori_loop(0, n, column, jnp.zeros_like(a))
+    return lax.fori_loop(0, n, column, batched_like(jnp.zeros_like(a), a))
 
 
 def solve_lower(r: Array, b: Array) -> Array:
     """Solve ``R w = b`` for lower triangular ``R``; ``b`` is (n,) or (n, k)."""
     n = r.shape[-1]
-    return lax.fori_loop(0, n, lambda j, w: w.at[j].set((b[j] - r[j] @ w) / r[j, j]), jnp.zeros_like(b))
+    w0 = batched_like(jnp.zeros_like(b), (r, b))
+    return lax.fori_loop(0, n, lambda j, w: w.at[j].set((b[j] - r[j] @ w) / r[j, j]), w0)
 
 
 def solve_upper_t(r: Array, w: Array) -> Array:
@@ -60,7 +63,7 @@ def solve_upper_t(r: Array, w: Array) -> Array:
         j = n - 1 - i
         return x.at[j].set((w[j] - r[:, j] @ x) / r[j, j])
 
-    return lax.fori_loop(0, n, row, jnp.zeros_like(w))
+    return lax.fori_loop(0, n, row, batched_like(jnp.zeros_like(w), (r, w)))
 
 
 def matmul(a: Array, b: Array) -> Array:

@@ -103,7 +103,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxquad import linalg
-from jaxquad._pytree import pytree_dataclass
+from jaxquad._pytree import batched_like, pytree_dataclass
 
 Array = jax.Array
 
@@ -303,7 +303,8 @@ class _PolishCarry(NamedTuple):
 
 def _polish_start(d: _Scaled, y) -> _PolishCarry:
     """The active-set guess of ``y``: rows with non-zero multipliers, side from the sign."""
-    return _PolishCarry((y > 0) & jnp.isfinite(d.up), (y < 0) & jnp.isfinite(d.lo), y, jnp.zeros((), bool))
+    accepted = batched_like(jnp.zeros((), bool), y)  # (a constant carry: see _pytree.batched_like)
+    return _PolishCarry((y > 0) & jnp.isfinite(d.up), (y < 0) & jnp.isfinite(d.lo), y, accepted)
 
 
 def _first_active(act: Array, n: int, dtype) -> tuple[Array, Array]:
@@ -401,6 +402,7 @@ def _start(H, g, C, lower, upper, warm_start, tol, o: _Options):
     zero_i = jnp.zeros((), jnp.int32)
     done0 = _criterion(d, y0, z0, tol)
     state0 = _State(zero_i, zero_i, y0, y0, z0, z0, jnp.ones((), dtype), done0, jnp.zeros((), bool))
+    state0 = batched_like(state0, y0)  # the loops' counters batched from the start (_pytree)
     return d, tol, state0
 
 
@@ -492,7 +494,7 @@ def _other_passes(d: _Scaled, s: _State, first: _PolishCarry, tol, o: _Options) 
 
 def _later_rounds(d: _Scaled, s: _State, tol, o: _Options) -> _State:
     """The GPAD rounds after round 0."""
-    return _rounds(d, s._replace(rounds=jnp.ones((), jnp.int32)), tol, o)
+    return _rounds(d, s._replace(rounds=batched_like(jnp.ones((), jnp.int32), s.y)), tol, o)
 
 
 def _after_first_pass(d: _Scaled, s: _State, first: _PolishCarry, tol, o: _Options) -> _State:

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jaxquad._pytree import pytree_dataclass, static_field
+from jaxquad._pytree import batched_like, pytree_dataclass, static_field
 from jaxquad.controllers.base import Controller
 from jaxquad.dynamics import rk4_step
 from jaxquad.metrics import Metrics, compute_metrics
@@ -164,6 +164,7 @@ def simulate(
 
     alive0 = ~_is_diverged(x0, scenario.reference(jnp.zeros_like(dt)), plant)
     carry0 = (x0, controller.init(scenario.measure(x0, 0)), alive0)
+    carry0 = batched_like(carry0, x0)  # constants of init batched from the start (_pytree)
     _, (xs, outs, ds, alive, probed) = jax.lax.scan(body, carry0, jnp.arange(steps))
     t = jnp.arange(steps + 1, dtype=dt.dtype) * dt
     traj = Trajectory(

@@ -77,3 +77,76 @@ def test_sensor_noise_depends_on_the_key_only_and_is_off_by_default():
     x = jnp.ones(6)
     k = jax.random.fold_in(noisy.noise_key, 3)
     np.testing.assert_allclose(noisy.measure(x, 3), x + 0.01 * jax.random.normal(k, (6,)), rtol=1e-12)
+
+
+def _batch_rule_calls(fn, *args) -> int:
+    """How often tracing ``fn(*args)`` batches the QP (its batched rule, qp._solve_batch, is called
+    while vmap batches the closed loop's body)."""
+    from jaxquad import qp
+
+    calls = []
+    original = qp._solve_batch
+
+    def counted(*a, **k):
+        calls.append(1)
+        return original(*a, **k)
+
+    qp._solver.cache_clear()  # the rule is bound when a solver is built
+    try:
+        qp._solve_batch = counted
+        jax.make_jaxpr(fn)(*args)
+    finally:
+        qp._solve_batch = original
+        qp._solver.cache_clear()
+    return len(calls)
+
+
+def test_vmap_of_the_closed_loop_batches_its_body_once():
+    """A loop carry that starts as a constant (the controller's initial warm start, a counter) makes
+    vmap's rule for the loop batch its body twice, the first time in vain: seconds of tracing for
+    DO-AFMPC's loop, inside which every QP loop did the same. simulate and the QP start their carries
+    batched (_pytree.batched_like), so the body is batched once; the numbers are the same (the
+    chunk tests and benchmarks/compare_studies.py check them bit for bit)."""
+    ctrl = do_afmpc(dtype=jnp.float32)
+    scen = paper_scenario("tracking", steps=3, dtype=jnp.float32)
+    batch = jax.tree_util.tree_map(lambda v: jnp.stack([v, v]), (ctrl, scen, plant(dtype=jnp.float32)))
+    assert _batch_rule_calls(jax.vmap(simulate), *batch) == 1
+
+
+def test_batched_like_changes_no_value_and_batches_a_loop_body_once():
+    """The helper itself: the tree it returns equals its input, leaf by leaf and dtype by dtype, and
+    under vmap a fori_loop started from it batches its body once (a custom_vmap rule in the body
+    counts), where one started from the constant batches it twice."""
+    from jaxquad._pytree import batched_like
+
+    tree = (jnp.zeros((3, 2)), jnp.ones((), jnp.int32), jnp.zeros((), bool))
+    out = batched_like(tree, jnp.arange(4.0))
+    for a, b in zip(tree, out, strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+
+    calls = []
+
+    @jax.custom_batching.custom_vmap
+    def double(v):
+        return 2 * v
+
+    def rule(axis_size, in_batched, v):
+        calls.append(1)
+        return 2 * v, in_batched[0]
+
+    double.def_vmap(rule)
+
+    def loop(x, start):
+        return jax.lax.fori_loop(0, 3, lambda i, c: c + double(x), start(x))
+
+    for start, expected in (
+        (lambda x: jnp.zeros_like(x), 2),
+        (lambda x: batched_like(jnp.zeros_like(x), x), 1),
+    ):
+        calls.clear()
+        jax.make_jaxpr(jax.vmap(lambda x, start=start: loop(x, start)))(jnp.ones((5, 2)))
+        assert len(calls) == expected
+    x = jnp.arange(10.0).reshape(5, 2)
+    np.testing.assert_array_equal(
+        jax.vmap(lambda x: loop(x, lambda v: batched_like(jnp.zeros_like(v), v)))(x), 6 * x
+    )
