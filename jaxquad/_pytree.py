@@ -12,6 +12,7 @@ import functools
 from typing import Any, TypeVar
 
 import jax
+import jax.numpy as jnp
 
 T = TypeVar("T")
 
@@ -45,7 +46,6 @@ def batched_like(tree: T, like: Any) -> T:
     that depends on ``like``: the values are the same, and XLA removes nearly all of these selects
     (DO-AFMPC's chunk program keeps 3 of them and 7 tests of a first element, against 453 kernels).
     """
-    import jax.numpy as jnp
 
     def first(a):
         a = jnp.ravel(a)[0]

@@ -582,7 +582,8 @@ def _solve_batch(axis_size, in_batched, H, g, C, lower, upper, warm_start, tol, 
     d, tol, s = jax.vmap(lambda *a: _start(*a, o))(H, g, C, lower, upper, warm_start, tol)
     # All of round 0's passes in one loop: per lane the same operations as the first pass and
     # _other_passes of the unbatched solve (a pass that is not the first accepted changes nothing
-    # that _accept takes), in one copy of the pass code instead of two (1.4 s less compile time).
+    # that _accept takes), in one copy of the pass code instead of two (0.8-1.4 s less compile
+    # time on one core).
     polish = jax.vmap(lambda d, y, t: _polish(d, _polish_start(d, y), t, o.polish_passes))(d, s.y, tol)
     s = jax.vmap(_accept)(d, s, polish)
     rest = jax.vmap(lambda d, s, t: _later_rounds(d, s, t, o))

@@ -105,7 +105,7 @@ def _block(inputs: LoopInputs, with_trajectory: bool, shared_controller: bool):
 #: float32), which a closed loop amplifies as it does any rounding change (another ``lanes`` too):
 #: float64 metrics move in their last digits (RMSEs by 5e-13 rad at most, measured), float32 mean
 #: RMSEs by up to 1.3 of their standard errors on paper-inertia, the paper's verdicts the same. A
-#: CPU setting: other backends ignore it.
+#: field of XLA's debug options that only its CPU compiler reads.
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
