@@ -81,7 +81,9 @@ def test_sensor_noise_depends_on_the_key_only_and_is_off_by_default():
 
 def _batch_rule_calls(fn, *args) -> int:
     """How often tracing ``fn(*args)`` batches the QP (its batched rule, qp._solve_batch, is called
-    while vmap batches the closed loop's body)."""
+    while vmap batches the closed loop's body). The solver is built anew, and the caller's QP options
+    must be ones no other test traces: JAX would otherwise reuse ``solve_qp``'s traced program, which
+    holds the rule it was built with."""
     from jaxquad import qp
 
     calls = []
@@ -107,7 +109,7 @@ def test_vmap_of_the_closed_loop_batches_its_body_once():
     DO-AFMPC's loop, inside which every QP loop did the same. simulate and the QP start their carries
     batched (_pytree.batched_like), so the body is batched once; the numbers are the same (the
     chunk tests and benchmarks/compare_studies.py check them bit for bit)."""
-    ctrl = do_afmpc(dtype=jnp.float32)
+    ctrl = do_afmpc(dtype=jnp.float32, qp_max_iter=1237)  # options of this test only
     scen = paper_scenario("tracking", steps=3, dtype=jnp.float32)
     batch = jax.tree_util.tree_map(lambda v: jnp.stack([v, v]), (ctrl, scen, plant(dtype=jnp.float32)))
     assert _batch_rule_calls(jax.vmap(simulate), *batch) == 1
