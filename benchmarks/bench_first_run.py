@@ -42,9 +42,10 @@ def first_run(tree: Path | None) -> dict:
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         if out.returncode:
             sys.exit(f"the first run failed:\n{out.stderr[-3000:]}")
-        report = (Path(tmp) / "run" / "report.html").is_file()
+        if not (Path(tmp) / "run" / "report.html").is_file():  # the job includes its report
+            sys.exit(f"the first run wrote no report:\n{out.stderr[-3000:]}")
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return {"wall_s": wall, "cpu_s": cpu, "report": report}
+    return {"wall_s": wall, "cpu_s": cpu}
 
 
 def main() -> None:
