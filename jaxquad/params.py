@@ -13,9 +13,12 @@ from __future__ import annotations
 
 from typing import Literal
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
+from jaxquad._arrays import device_array
 from jaxquad._pytree import pytree_dataclass, replace
 
 Frame = Literal["x", "plus"]
@@ -28,7 +31,7 @@ LIMITS = ("paper", "motor-x", "motor-plus")
 
 def default_dtype():
     """float64 when ``jax_enable_x64`` is on, else float32."""
-    return jnp.asarray(1.0).dtype
+    return np.dtype(jax.dtypes.canonicalize_dtype(np.float64))
 
 
 @pytree_dataclass
@@ -58,7 +61,7 @@ class QuadParams:
 def nominal_params(dtype=None) -> QuadParams:
     """The paper's Table 1 quadrotor."""
     dtype = dtype or default_dtype()
-    f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    f = lambda v: device_array(v, dtype)  # noqa: E731
     return QuadParams(
         inertia=f(NOMINAL_INERTIA),
         mass=f(1.545),
@@ -92,8 +95,8 @@ def paper_limits(dtype=None) -> InputLimits:
     """Section 6's limits, the default (note 7)."""
     dtype = dtype or default_dtype()
     return InputLimits(
-        u_max=jnp.asarray([1.182, 1.182, 0.131], dtype),
-        du_max=jnp.asarray([0.709, 0.709, 0.709], dtype),
+        u_max=device_array([1.182, 1.182, 0.131], dtype),
+        du_max=device_array([0.709, 0.709, 0.709], dtype),
     )
 
 

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jaxquad._arrays import array_module, device_array
 from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.params import default_dtype
 
@@ -56,8 +57,9 @@ class Sinusoid:
 
 def constant(value=0.0, dtype=None) -> Sinusoid:
     dtype = dtype or default_dtype()
-    v = jnp.broadcast_to(jnp.asarray(value, dtype), (3,))
-    z = jnp.zeros(3, dtype)
+    xp = array_module(value)
+    v = device_array(xp.broadcast_to(xp.asarray(value, dtype), (3,)))
+    z = device_array(np.zeros(3, dtype))
     return Sinusoid(offset=v, amplitude=z, omega=z, phase=z)
 
 
@@ -101,11 +103,11 @@ def paper_reference(dt=PAPER_DT, dtype=None) -> Sinusoid:
     dtype = dtype or default_dtype()
     w1, w2 = 0.2 / dt, 0.05 * np.pi / dt
     return Sinusoid(
-        offset=jnp.zeros(3, dtype),
-        amplitude=jnp.ones(3, dtype),
-        omega=jnp.asarray([w1, w2, w1], dtype),
+        offset=device_array(np.zeros(3), dtype),
+        amplitude=device_array(np.ones(3), dtype),
+        omega=device_array([w1, w2, w1], dtype),
         # cos(a) = sin(a + pi/2): r1 = cos(0.2k - 0.1) = sin(w1 t - 0.1 + pi/2).
-        phase=jnp.asarray([np.pi / 2 - 0.1, 0.0, np.pi / 2 - 0.1], dtype),
+        phase=device_array([np.pi / 2 - 0.1, 0.0, np.pi / 2 - 0.1], dtype),
     )
 
 
@@ -117,12 +119,13 @@ def sine_disturbance(
 ) -> Sinusoid:
     """d(t) = amplitude sin(2 pi f t + phase) on each axis (scalars or (3,))."""
     dtype = dtype or default_dtype()
-    b = lambda v: jnp.broadcast_to(jnp.asarray(v, dtype), (3,))  # noqa: E731
+    xp = array_module(amplitude, frequency_hz, phase)
+    b = lambda v: xp.broadcast_to(xp.asarray(v, dtype), (3,))  # noqa: E731
     return Sinusoid(
-        offset=jnp.zeros(3, dtype),
-        amplitude=b(amplitude),
-        omega=2 * jnp.pi * b(frequency_hz),
-        phase=b(phase),
+        offset=device_array(np.zeros(3, dtype)),
+        amplitude=device_array(b(amplitude)),
+        omega=device_array(2 * np.pi * b(frequency_hz)),
+        phase=device_array(b(phase)),
     )
 
 
@@ -156,9 +159,9 @@ def paper_scenario(
     return Scenario(
         reference=reference,
         disturbance=sine_disturbance(amplitude, dtype=dtype),
-        x0=jnp.zeros(6, dtype),
-        dt=jnp.asarray(dt, dtype),
-        noise_std=jnp.zeros(6, dtype),
+        x0=device_array(np.zeros(6, dtype)),
+        dt=device_array(dt, dtype),
+        noise_std=device_array(np.zeros(6, dtype)),
         noise_key=jax.random.PRNGKey(0),
         steps=steps,
     )

@@ -199,3 +199,65 @@ def test_controller_varies_matches_what_apply_values_does_to_its_leaves(uncertai
             assert controller_varies(study, controller), controller
         if STUDY["controllers"][controller].get("model") != "sampled":  # exact: the fast path is used
             assert controller_varies(study, controller) == changed, controller
+
+
+HOST_STUDY = {
+    "sampler": {"samples": 13},
+    "scenario": {"reference": "tracking", "steps": 10, "disturbance": {"amplitude": 0.05}},
+    "controllers": {
+        "d": {"type": "do-afmpc"},
+        "ds": {"type": "do-afmpc", "model": "sampled"},
+        "p": {"type": "pid", "zeta": 0.8},
+        "ps": {"type": "pid", "model": "sampled"},
+    },
+    "uncertain": {
+        "inertia_x": {"dist": "uniform", "low": 0.8, "high": 1.2, "relative": True},
+        "disturbance_frequency_hz": {"dist": "uniform", "low": 0.01, "high": 0.5},
+        "x0_pitch": {"dist": "uniform", "low": -0.3, "high": 0.3},
+        "d.sigma_deg": {"dist": "uniform", "low": 10.0, "high": 30.0},
+        "d.q_scale": {"dist": "uniform", "low": 0.5, "high": 2.0},
+        "p.wn": {"dist": "uniform", "low": 2.0, "high": 6.0},
+        "p.kd_scale": {"dist": "uniform", "low": 0.5, "high": 2.0},
+    },
+}
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_loop_inputs_are_built_on_the_host_bit_for_bit_as_jax_numpy_would(dtype, monkeypatch):
+    # jaxquad._arrays: concrete values are formed with numpy, so that a chunk's inputs compile
+    # nothing. 13 samples: a shape no other test builds, so jax.numpy would have to compile here.
+    import jaxquad._arrays
+    import jaxquad.study.parameters
+    from jaxquad.sweep import loop_inputs
+
+    study = parse_study({**HOST_STUDY, "precision": dtype})
+    design, samples = draw_design(study), np.arange(13)
+    compiles = []
+
+    def listener(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(event)
+
+    def build(controllers=("d", "ds", "p", "ps")):
+        with precision(dtype):
+            return {c: loop_inputs(study, c, design, samples) for c in controllers}
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        host = build(("d", "ds", "p"))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles == []
+    # (A PID whose model follows the plant divides in jax.numpy: XLA's float32 division is not numpy's.)
+    host |= build(("ps",))
+    # The same inputs through jax.numpy, as under a trace:
+    monkeypatch.setattr(jaxquad._arrays, "concrete", lambda *values: False)
+    monkeypatch.setattr(jaxquad.study.parameters, "concrete", lambda *values: False)
+    for c, inputs in build().items():
+        for path, a, b in zip(
+            *zip(*jax.tree_util.tree_leaves_with_path(host[c]), strict=True),
+            jax.tree.leaves(inputs),
+            strict=True,
+        ):
+            assert isinstance(a, jax.Array) and a.dtype == b.dtype, (c, path)
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"{c} {path}")

@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jaxquad._arrays import device_array
 from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.controllers.base import PREVIOUS_INPUTS, ControlOutput, check_reading, initial_input
 from jaxquad.controllers.horizon import adapt_horizon
@@ -350,15 +351,13 @@ def _mpc(
     dtype=None,
 ) -> MPC:
     dtype = dtype or default_dtype()
-    reading = lambda name, value, allowed: jnp.asarray(check_reading(name, value, allowed))  # noqa: E731
-    f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
-    i = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
+    f = lambda v: device_array(v, dtype)  # noqa: E731
+    i = lambda v: device_array(v, np.int32)  # noqa: E731
+    b = lambda v: device_array(v, bool)  # noqa: E731
     return MPC(
         model_inertia=f(inertia),
         centers_deg=f(centers_deg),
-        rules_active=jnp.ones(len(centers_deg), bool)
-        if rules_active is None
-        else jnp.asarray(rules_active, bool),
+        rules_active=b(np.ones(len(centers_deg), bool) if rules_active is None else rules_active),
         sigma_deg=f(sigma_deg),
         q=f(q),
         w=f(w),
@@ -370,13 +369,13 @@ def _mpc(
         alpha=i(alpha),
         dt=f(dt),
         qp_tol=f(qp_tol),
-        adapt_before_solve=reading("horizon_update", horizon_update, HORIZON_UPDATES),
+        adapt_before_solve=b(check_reading("horizon_update", horizon_update, HORIZON_UPDATES)),
         # True is the default of check_reading; these two readings' defaults say "not applied" / "applied".
-        weight_applied=~reading("input_weight", input_weight, INPUT_WEIGHTS),
-        constrain_applied=reading("constraints", constraints, CONSTRAINTS),
-        previous_input_zero=reading("previous_input", previous_input, PREVIOUS_INPUTS),
-        adaptive=jnp.asarray(adaptive, bool),
-        observer=jnp.asarray(observer, bool),
+        weight_applied=b(not check_reading("input_weight", input_weight, INPUT_WEIGHTS)),
+        constrain_applied=b(check_reading("constraints", constraints, CONSTRAINTS)),
+        previous_input_zero=b(check_reading("previous_input", previous_input, PREVIOUS_INPUTS)),
+        adaptive=b(adaptive),
+        observer=b(observer),
         np_max=np_max,
         n_c=n_c,
         qp_max_iter=qp_max_iter,

@@ -20,8 +20,10 @@ its command is saturated.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
+from jaxquad._arrays import array_module, device_array
 from jaxquad._pytree import pytree_dataclass
 from jaxquad.controllers.base import (
     PREVIOUS_INPUTS,
@@ -65,8 +67,8 @@ class PID:
 
     def validate(self) -> None:
         for name in ("kp", "ki", "kd"):
-            v = jnp.asarray(getattr(self, name))
-            if v.shape != (3,) or bool(jnp.any(v < 0)):
+            v = np.asarray(getattr(self, name))
+            if v.shape != (3,) or bool(np.any(v < 0)):
                 raise ValueError(f"PID {name} must be 3 non-negative gains, got {v}")
 
     def init(self, x0: Array) -> PIDState:
@@ -105,12 +107,15 @@ def pid(
     """PID with the documented pole-placement defaults for ``inertia``; ``previous_input`` is the
     reading of u(-1) (:data:`jaxquad.controllers.base.PREVIOUS_INPUTS`)."""
     dtype = dtype or default_dtype()
-    kp, ki, kd = pole_placement(jnp.asarray(inertia, dtype), wn, zeta)
+    # numpy for concrete options (jaxquad._arrays): products, and a division by 4, which is exact,
+    # so the gains are those of jax.numpy bit for bit.
+    xp = array_module(inertia, wn, zeta)
+    kp, ki, kd = pole_placement(xp.asarray(inertia, dtype), wn, zeta)
     return PID(
-        kp=kp,
-        ki=ki,
-        kd=kd,
+        kp=device_array(kp),
+        ki=device_array(ki),
+        kd=device_array(kd),
         limits=limits if limits is not None else paper_limits(dtype),
-        dt=jnp.asarray(dt, dtype),
-        previous_input_zero=jnp.asarray(check_reading("previous_input", previous_input, PREVIOUS_INPUTS)),
+        dt=device_array(dt, dtype),
+        previous_input_zero=device_array(check_reading("previous_input", previous_input, PREVIOUS_INPUTS)),
     )

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad._arrays import device_array
 from jaxquad._pytree import replace
 from jaxquad.controllers import CONTROLLER_NAMES, make_controller
 from jaxquad.controllers.base import PREVIOUS_INPUTS
@@ -114,9 +115,9 @@ def build_controller(spec: ControllerSpec, *, dtype=None, limits=None, dt: float
         opts["limits"] = limits
     ctrl = make_controller(spec.type, dt=dt, dtype=dtype, **opts)
     if "adaptive" in after:
-        ctrl = replace(ctrl, adaptive=jnp.asarray(after.pop("adaptive"), bool))
+        ctrl = replace(ctrl, adaptive=device_array(after.pop("adaptive"), bool))
     if after:  # fixed PID gains replace the pole-placement ones
-        ctrl = replace(ctrl, **{k: jnp.asarray(v, ctrl.kp.dtype) for k, v in after.items()})
+        ctrl = replace(ctrl, **{k: device_array(v, ctrl.kp.dtype) for k, v in after.items()})
     ctrl.validate()
     return ctrl
 

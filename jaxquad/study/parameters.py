@@ -34,6 +34,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad._arrays import array_module, concrete, device_array
 from jaxquad._pytree import pytree_dataclass, replace
 from jaxquad.controllers import MPC, PID
 from jaxquad.controllers.pid import DEFAULT_WN, DEFAULT_ZETA, pole_placement
@@ -126,6 +127,10 @@ class Parameter:
 
 def _columns(leaf, columns: tuple[int, ...], values):
     """``leaf`` (n, k) with ``columns`` set to ``values`` (n,), rounded once to the leaf's dtype."""
+    if concrete(leaf, values):  # on the host, compiling nothing (jaxquad._arrays)
+        out = np.array(leaf)
+        out[:, list(columns)] = np.asarray(values, out.dtype)[:, None]
+        return device_array(out)
     v = jnp.asarray(values, leaf.dtype)
     return leaf.at[:, jnp.asarray(columns)].set(jnp.broadcast_to(v[:, None], (v.shape[0], len(columns))))
 
@@ -188,7 +193,8 @@ def _signal(
 
     def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
         sig = getattr(inputs.scenario, which)
-        leaf = jnp.asarray(values, getattr(sig, field).dtype).reshape(getattr(sig, field).shape)
+        old = getattr(sig, field)
+        leaf = device_array(array_module(values).asarray(values, old.dtype).reshape(old.shape))
         return replace(inputs, scenario=replace(inputs.scenario, **{which: replace(sig, **{field: leaf})}))
 
     return Parameter(name, "scenario", unit, doc, bounds, apply, _constant(nominal))
@@ -256,9 +262,10 @@ def _set_leaf(field: str, per_axis: bool = False):
     def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
         ctrl = inputs.controller
         leaf = getattr(ctrl, field)
-        v = jnp.asarray(values, leaf.dtype)
-        v = jnp.broadcast_to(v[:, None], leaf.shape) if per_axis else v.reshape(leaf.shape)
-        return replace(inputs, controller=replace(ctrl, **{field: v}))
+        xp = array_module(leaf, values)
+        v = xp.asarray(values, leaf.dtype)
+        v = xp.broadcast_to(v[:, None], leaf.shape) if per_axis else v.reshape(leaf.shape)
+        return replace(inputs, controller=replace(ctrl, **{field: device_array(v)}))
 
     return apply
 
@@ -268,8 +275,9 @@ def _scale_leaves(field: str):
 
     def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
         leaf = getattr(inputs.controller, field)
-        factor = jnp.asarray(values, leaf.dtype)[:, None]
-        return replace(inputs, controller=replace(inputs.controller, **{field: leaf * factor}))
+        xp = array_module(leaf, values)
+        new = xp.asarray(leaf) * xp.asarray(values, leaf.dtype)[:, None]
+        return replace(inputs, controller=replace(inputs.controller, **{field: device_array(new)}))
 
     return apply
 
@@ -289,8 +297,9 @@ def _replace_poles(option: str):
         gains = {}
         for k, a, b in zip(GAINS, new, old, strict=True):
             leaf = getattr(ctrl, k)
-            factor = jnp.broadcast_to(jnp.asarray(a / b, leaf.dtype), (n,))  # (a gain free of the option: 1)
-            gains[k] = leaf * factor[:, None]
+            xp = array_module(leaf, values)
+            factor = xp.broadcast_to(xp.asarray(a / b, leaf.dtype), (n,))  # (a gain free of the option: 1)
+            gains[k] = device_array(xp.asarray(leaf) * factor[:, None])
         return replace(inputs, controller=replace(ctrl, **gains))
 
     return apply
@@ -433,8 +442,9 @@ def user_option(name: str) -> Parameter:
         leaves = float_leaves(inputs.controller)
         field, scaled = user_field(name, leaves)
         leaf = leaves[field]
-        v = jnp.asarray(values, leaf.dtype).reshape((-1,) + (1,) * (leaf.ndim - 1))
-        new = leaf * v if scaled else jnp.broadcast_to(v, leaf.shape)
+        xp = array_module(leaf, values)
+        v = xp.asarray(values, leaf.dtype).reshape((-1,) + (1,) * (leaf.ndim - 1))
+        new = device_array(xp.asarray(leaf) * v if scaled else xp.broadcast_to(v, leaf.shape))
         return replace(inputs, controller=with_leaves(inputs.controller, **{field: new}))
 
     def nominal(scenario, spec, controller) -> float | None:
@@ -467,10 +477,12 @@ def link_model(inputs: LoopInputs, nominal_inertia) -> LoopInputs:
     """
     ctrl, inertia = inputs.controller, inputs.plant.inertia
     if isinstance(ctrl, MPC):
-        return replace(
-            inputs, controller=replace(ctrl, model_inertia=inertia.astype(ctrl.model_inertia.dtype))
-        )
+        xp = array_module(inertia)
+        model = device_array(xp.asarray(inertia).astype(ctrl.model_inertia.dtype))
+        return replace(inputs, controller=replace(ctrl, model_inertia=model))
     if isinstance(ctrl, PID):
+        # In jax.numpy even for concrete values: XLA's float32 division is not numpy's (it can
+        # differ in the last bit), and these ratios are formed in the leaves' precision.
         new = pole_placement(inertia, 1.0, 1.0)
         old = pole_placement(jnp.asarray(nominal_inertia, inertia.dtype), 1.0, 1.0)
         gains = {k: getattr(ctrl, k) * (a / b) for k, a, b in zip(GAINS, new, old, strict=True)}

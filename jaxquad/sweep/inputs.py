@@ -2,7 +2,7 @@
 broadcast over the batch, with each sample's design values applied by the parameter registry.
 
 Sample i's sensor-noise key is ``fold_in(PRNGKey(seed), i)``, so it depends on the sample's
-number only, never on chunking. Build inputs under the study's precision
+number only, never on chunking (zeros in a study without noise, whose loops draw none). Build inputs under the study's precision
 (:func:`jaxquad.sweep.runtime.precision`): float64 leaves need ``jax_enable_x64``.
 """
 
@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad._arrays import device_array
 from jaxquad.params import NOMINAL_INERTIA, make_limits
 from jaxquad.scenario import Scenario, Sinusoid, constant, paper_reference
 from jaxquad.simulate import DEFAULT_YAW_ERROR_BOUND, Plant
@@ -45,21 +46,38 @@ def noise_keys(seed: int, samples: np.ndarray):
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(samples, jnp.uint32))
 
 
+def _batch(tree, n: int):
+    """Each leaf of ``tree`` repeated ``n`` times along a new first axis."""
+
+    def repeat(v):
+        if isinstance(v, np.ndarray) or (isinstance(v, jax.Array) and not v.weak_type):
+            return device_array(np.broadcast_to(v, (n, *v.shape)))
+        return jnp.broadcast_to(v, (n, *jnp.shape(v)))  # a Python number keeps its weak type
+
+    return jax.tree_util.tree_map(repeat, tree)
+
+
+def _no_keys(n: int):
+    """Zeros in the shape of ``n`` PRNG keys (their shape depends on JAX's PRNG)."""
+    key = jax.eval_shape(jax.random.PRNGKey, 0)
+    return device_array(np.zeros((n, *key.shape), key.dtype))
+
+
 def nominal_inputs(study: Study, controller: str, samples: np.ndarray) -> LoopInputs:
     """The nominal closed loop of ``controller``, one per entry of ``samples`` (their numbers give
-    the noise keys). Values are formed in float64 and rounded once to the study's precision."""
+    the noise keys). Values are formed in float64 and rounded once to the study's precision, on the
+    host (:mod:`jaxquad._arrays`: a chunk's inputs compile nothing)."""
     dtype = dtype_of(study)
     sc = study.scenario
     n = len(samples)
-    f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    f = lambda v: device_array(v, dtype)  # noqa: E731
     rows = lambda v: np.tile(np.asarray(v, float), (n, 1))  # noqa: E731
-    batch = lambda tree: jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n, *v.shape)), tree)  # noqa: E731
     if sc.reference_signal is not None:
         ref = build_signal(sc.reference_signal, dtype)
     else:
         ref = paper_reference(sc.dt, dtype) if sc.reference == "tracking" else constant(0.0, dtype)
     if sc.disturbance_signal is not None:
-        disturbance = batch(build_signal(sc.disturbance_signal, dtype))
+        disturbance = _batch(build_signal(sc.disturbance_signal, dtype), n)
     else:
         disturbance = Sinusoid(
             offset=f(np.zeros((n, 3))),
@@ -67,13 +85,15 @@ def nominal_inputs(study: Study, controller: str, samples: np.ndarray) -> LoopIn
             omega=f(rows([2 * np.pi * sc.disturbance_frequency_hz] * 3)),
             phase=f(rows([sc.disturbance_phase] * 3)),
         )
+    # A loop without noise draws none, so its keys are never read: zeros of a key's shape save
+    # compiling the PRNG (0.2-0.3 s) where no sample is noisy.
     scenario = Scenario(
-        reference=batch(ref),
+        reference=_batch(ref, n),
         disturbance=disturbance,
         x0=f(rows(sc.x0)),
         dt=f(np.full(n, sc.dt)),
         noise_std=f(rows(sc.noise_std)),
-        noise_key=noise_keys(study.sampler.seed, samples),
+        noise_key=noise_keys(study.sampler.seed, samples) if noisy(study) else _no_keys(n),
         steps=sc.steps,
         noisy=noisy(study),
     )
@@ -81,12 +101,11 @@ def nominal_inputs(study: Study, controller: str, samples: np.ndarray) -> LoopIn
         inertia=f(rows(NOMINAL_INERTIA)),
         attitude_bound=f(np.full(n, sc.attitude_bound)),
         yaw_error_bound=f(np.full(n, DEFAULT_YAW_ERROR_BOUND)),
-        disturbance_held=jnp.full(n, sc.disturbance_step == "held"),
+        disturbance_held=device_array(np.full(n, sc.disturbance_step == "held")),
         substeps=sc.substeps,
     )
-    one = nominal_controller(study, controller)
-    ctrl = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n, *jnp.shape(v))), one)
-    return LoopInputs(controller=ctrl, scenario=scenario, plant=plant)
+    controller_batch = _batch(nominal_controller(study, controller), n)
+    return LoopInputs(controller=controller_batch, scenario=scenario, plant=plant)
 
 
 def loop_inputs(

@@ -1,0 +1,40 @@
+"""Device arrays of concrete values, built on the host.
+
+Every ``jax.numpy`` operation outside ``jit``, ``jnp.asarray(value, dtype)`` included, runs a small
+XLA computation that is compiled the first time it meets a new shape and dtype (15-60 ms each on 2
+cores). A sweep builds its controllers and each chunk's inputs eagerly: the main job's first run
+compiled 50 of them, 1.6 s, in its first seconds, while the second core had nothing to do.
+Concrete values are therefore formed with numpy and copied with ``jax.device_put``, which compiles
+nothing. numpy and XLA round conversions, additions and multiplications alike (IEEE, to nearest),
+so these arrays are the same bit for bit; XLA's float32 division on CPU is not always correctly
+rounded, so a division in a leaf's own precision stays in ``jax.numpy``. Under a trace (tuning's
+gradients, the worst-case search) the values are tracers, and the same code runs in ``jax.numpy``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def concrete(*values: Any) -> bool:
+    """Whether no leaf of ``values`` is traced (by ``jit``, ``grad`` or ``vmap``)."""
+    return not any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(values))
+
+
+def array_module(*values: Any):
+    """numpy where ``values`` are concrete, else ``jax.numpy`` (module docstring)."""
+    return np if concrete(*values) else jnp
+
+
+def device_array(value: Any, dtype: Any = None) -> jax.Array:
+    """``value`` as a device array of ``dtype`` (None: its own), rounded once, compiling nothing
+    where it is concrete; a traced value goes through ``jnp.asarray``."""
+    if not concrete(value):
+        return jnp.asarray(value, dtype)
+    if isinstance(value, jax.Array) and (dtype is None or value.dtype == np.dtype(dtype)):
+        return value
+    return jax.device_put(np.asarray(value, dtype))
