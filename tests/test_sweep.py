@@ -264,13 +264,19 @@ def test_two_cpu_devices_give_the_results_of_one_bit_for_bit(tmp_path):
     path = write_study(tmp_path, samples=70)
     # This process's single-device sweep first: the subprocess's takes the program from the cache.
     here = sweep(path, tmp_path / "here", chunk_size=70)
+    # The inputs go to the devices from the host: no program of JAX's compiled to split them.
     code = textwrap.dedent(f"""
         import jax
         from jaxquad.sweep import run_sweep, use_cpu_devices
         assert use_cpu_devices() == 2
+        compiled = []
+        jax.monitoring.register_event_duration_secs_listener(
+            lambda event, s, **kw: compiled.append(kw.get("fun_name", ""))
+            if event == "/jax/core/compile/backend_compile_duration" else None)
         for devices, out in ((2, "two"), (1, "one")):
             run_sweep({str(path)!r}, out={str(tmp_path)!r} + "/" + out, chunk_size=70,
                       devices=devices, progress=False)
+        assert not [n for n in compiled if "slice" in n], compiled
     """)
     env = {**os.environ, "JAX_NUM_CPU_DEVICES": "2"}  # two devices whatever the machine's cores
     subprocess.run([sys.executable, "-c", code], check=True, timeout=600, env=env)

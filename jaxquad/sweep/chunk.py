@@ -149,6 +149,15 @@ def padded(samples: np.ndarray, size: int) -> np.ndarray:
     return np.concatenate([np.arange(n), np.full(size - n, n - 1)])
 
 
+def _on_host(tree):
+    """``tree`` with its leaves as numpy arrays, but for weak-typed ones (whose type the program
+    depends on). jit splits a device array over the devices with a compiled slicing program, one
+    per leaf shape (60-100 ms each to compile on 2 cores, 7 in the main job), and a host array by
+    copying each device's part. The same values, the same program."""
+    host = lambda v: np.asarray(v) if isinstance(v, jax.Array) and not v.weak_type else v  # noqa: E731
+    return jax.tree_util.tree_map(host, tree)
+
+
 def run_chunk(task: ChunkTask, devices: int = 1, on_block=None) -> pd.DataFrame:
     """The results rows of one chunk, sharded over ``devices`` local devices.
 
@@ -170,6 +179,8 @@ def run_chunk(task: ChunkTask, devices: int = 1, on_block=None) -> pd.DataFrame:
         for start in range(0, len(pad), step):
             part = slice(start, start + step)
             inputs = loop_inputs(study, task.controller, {k: v[part] for k, v in rows.items()}, samples[part])
+            if devices > 1:
+                inputs = _on_host(inputs)
             running.append(
                 chunk_program(inputs, devices=devices, lanes=task.lanes, shared_controller=shared)[:2]
             )

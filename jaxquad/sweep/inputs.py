@@ -2,8 +2,9 @@
 broadcast over the batch, with each sample's design values applied by the parameter registry.
 
 Sample i's sensor-noise key is ``fold_in(PRNGKey(seed), i)``, so it depends on the sample's
-number only, never on chunking (zeros in a study without noise, whose loops draw none). Build inputs under the study's precision
-(:func:`jaxquad.sweep.runtime.precision`): float64 leaves need ``jax_enable_x64``.
+number only, never on chunking (zeros in a study without noise, whose loops draw none). Build
+inputs under the study's precision (:func:`jaxquad.sweep.runtime.precision`): float64 leaves need
+``jax_enable_x64``.
 """
 
 from __future__ import annotations
