@@ -45,6 +45,7 @@ QUICK = {
     "bench_sweep.py": ["--samples", "1000", "--devices", "1", "--cluster", "2", "--repeats", "1"],
     "bench_gradient.py": ["--batch", "32", "--repeats", "2"],
     "bench_first_run.py": ["--repeats", "1"],
+    "bench_compile.py": ["--repeats", "1"],
 }
 
 

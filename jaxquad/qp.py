@@ -324,8 +324,9 @@ def _first_active(act: Array, n: int, dtype) -> tuple[Array, Array]:
     return sel.astype(dtype), (slots <= pos[-1]).astype(dtype)
 
 
-def _polish(d: _Scaled, carry: _PolishCarry, tol, passes: int) -> _PolishCarry:
-    """Active-set polish: ``passes`` more passes from ``carry``.
+def _polish(d: _Scaled, carry: _PolishCarry, tol, passes: int, until_accepted: bool = False) -> _PolishCarry:
+    """Active-set polish: ``passes`` more passes from ``carry`` (``until_accepted``: none after
+    the first accepted one, which the passes after it would not change).
 
     Each pass solves the equality-constrained QP on the current guess of the
     active set A (rows at their bound, side from the sign), then, as in a
@@ -366,7 +367,12 @@ def _polish(d: _Scaled, carry: _PolishCarry, tol, passes: int) -> _PolishCarry:
             accepted | ok,
         )
 
-    return lax.fori_loop(0, passes, one_pass, carry)
+    if not until_accepted:
+        return lax.fori_loop(0, passes, one_pass, carry)
+    i0 = batched_like(jnp.zeros((), jnp.int32), carry.best)
+    return lax.while_loop(
+        lambda c: (c[0] < passes) & ~c[1].accepted, lambda c: (c[0] + 1, one_pass(c[0], c[1])), (i0, carry)
+    )[1]
 
 
 class _Options(NamedTuple):
@@ -456,51 +462,47 @@ def _iterate(d: _Scaled, s: _State, tol, o: _Options, stop) -> _State:
     return s
 
 
-def _final_polish(d: _Scaled, s: _State, tol, o: _Options) -> _State:
+def _final_polish(d: _Scaled, s: _State, tol, o: _Options, until_accepted: bool = False) -> _State:
     """The polish that ends a round: also of lanes that met the GPAD criterion, whose polished
     point is exact where the active set is right. (The cond only saves work unbatched; under
     vmap both branches run.)"""
     carry = lax.cond(
         s.polished,
         lambda y: _PolishCarry(y > 0, y < 0, y, jnp.zeros((), bool)),
-        lambda y: _polish(d, _polish_start(d, y), tol, o.polish_passes),
+        lambda y: _polish(d, _polish_start(d, y), tol, o.polish_passes, until_accepted),
         s.y,
     )
     return _accept(d, s, carry)
 
 
-def _rounds(d: _Scaled, s: _State, tol, o: _Options) -> _State:
-    """GPAD iterations in rounds, each ended by a polish attempt, until converged or max_iter."""
+def _rounds(
+    d: _Scaled, s: _State, tol, o: _Options, first: int | None = None, until_accepted: bool = False
+) -> _State:
+    """GPAD iterations in rounds, each ended by a polish attempt, until converged or max_iter.
+    Round 0 runs ``first`` iterations (0: a polish of the starting point alone), the others
+    ``polish_every`` (or all up to ``max_iter``)."""
     chunk = o.polish_every if (o.polish and 0 < o.polish_every < o.max_iter) else o.max_iter
+    first = chunk if first is None else first
 
     def outer_cond(s: _State):
         # Round 0 always runs, so that lanes done at entry are polished too.
         return ((s.k < o.max_iter) & ~s.done) | (s.rounds == 0)
 
     def outer_body(s: _State) -> _State:
-        s = _iterate(d, s, tol, o, jnp.minimum(s.k + chunk, o.max_iter))
+        # Where round 0 is like the others (the batched rule's rounds, a cold start) no select: the
+        # program is the one it was before round 0 could differ.
+        budget = first if first == chunk else jnp.where(s.rounds == 0, first, chunk)
+        s = _iterate(d, s, tol, o, jnp.minimum(s.k + budget, o.max_iter))
         if o.polish:
-            s = _final_polish(d, s, tol, o)
+            s = _final_polish(d, s, tol, o, until_accepted)
         return s._replace(rounds=s.rounds + 1)
 
     return lax.while_loop(outer_cond, outer_body, s)
 
 
-def _other_passes(d: _Scaled, s: _State, first: _PolishCarry, tol, o: _Options) -> _State:
-    """Round 0's polish passes after the first (a lane the first one solved keeps its point:
-    :func:`_accept` takes a polish only once)."""
-    return _accept(d, s, _polish(d, first, tol, o.polish_passes - 1))
-
-
 def _later_rounds(d: _Scaled, s: _State, tol, o: _Options) -> _State:
     """The GPAD rounds after round 0."""
     return _rounds(d, s._replace(rounds=batched_like(jnp.ones((), jnp.int32), s.y)), tol, o)
-
-
-def _after_first_pass(d: _Scaled, s: _State, first: _PolishCarry, tol, o: _Options) -> _State:
-    """Round 0 after its first polish pass, then the GPAD rounds (the batched rule,
-    :func:`_solve_batch`, runs the same two steps, the second in groups)."""
-    return _later_rounds(d, _other_passes(d, s, first, tol, o), tol, o)
 
 
 def _result(H, g, C, lower, upper, d: _Scaled, s: _State) -> QPSolution:
@@ -536,15 +538,12 @@ _COLD_SHARED_ITERATIONS = 100
 
 def _solve_one(H, g, C, lower, upper, warm_start, tol, o: _Options) -> QPSolution:
     """One QP. With a warm start and the polish, round 0 is a polish of the warm start alone (no
-    iterations); its first pass usually solves the QP, and the rest is skipped (unbatched: under
-    vmap both branches of the cond run, which is why the batched rule below exists)."""
+    iterations), which usually solves the QP: its passes stop at the first accepted one, and the
+    later rounds do not run (unbatched: under vmap every lane would run as long as the slowest,
+    which is why the batched rule below exists). Round 0 is the rounds' own polish code, not a
+    copy of it: one copy less to compile."""
     d, tol, s = _start(H, g, C, lower, upper, warm_start, tol, o)
-    if o.polish and warm_start is not None:
-        first = _polish(d, _polish_start(d, s.y), tol, 1)
-        s = _accept(d, s, first)
-        s = lax.cond(s.polished, lambda: s, lambda: _after_first_pass(d, s, first, tol, o))
-    else:
-        s = _rounds(d, s, tol, o)
+    s = _rounds(d, s, tol, o, first=0 if o.polish and warm_start is not None else None, until_accepted=True)
     return _result(H, g, C, lower, upper, d, s)
 
 
@@ -580,10 +579,11 @@ def _solve_batch(axis_size, in_batched, H, g, C, lower, upper, warm_start, tol, 
         axis_size, in_batched, H, g, C, lower, upper, warm_start, tol
     )
     d, tol, s = jax.vmap(lambda *a: _start(*a, o))(H, g, C, lower, upper, warm_start, tol)
-    # All of round 0's passes in one loop: per lane the same operations as the first pass and
-    # _other_passes of the unbatched solve (a pass that is not the first accepted changes nothing
-    # that _accept takes), in one copy of the pass code instead of two (0.8-1.4 s less compile
-    # time on one core).
+    # All of round 0's passes for every lane: per lane the same operations as round 0 of the
+    # unbatched solve, which stops after the first accepted pass (a pass after it changes nothing
+    # that _accept takes); a fixed count of passes in one loop, since under vmap a loop would run
+    # until the last lane's acceptance anyway, and one copy of the pass code (0.8-1.4 s less compile
+    # time on one core than a first pass and then the others).
     polish = jax.vmap(lambda d, y, t: _polish(d, _polish_start(d, y), t, o.polish_passes))(d, s.y, tol)
     s = jax.vmap(_accept)(d, s, polish)
     rest = jax.vmap(lambda d, s, t: _later_rounds(d, s, t, o))

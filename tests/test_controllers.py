@@ -200,8 +200,10 @@ def test_unconstrained_long_horizon_mpc_equals_discrete_lqr(rng):
 
 
 def test_observer_removes_a_constant_matched_disturbance():
+    # STEPS, as in the tests above, so it reuses their program: DO-AFMPC's steady RMSE is at most
+    # 5.2e-5 rad there (2.5e-5 at 100 steps), AFMPC's 0.014-0.074 rad either way.
     scenario = replace(
-        paper_scenario("hover-disturbance", steps=100), disturbance=constant([0.05, -0.04, 0.02])
+        paper_scenario("hover-disturbance", steps=STEPS), disturbance=constant([0.05, -0.04, 0.02])
     )
     p = plant(NOMINAL)
     with_obs = run(do_afmpc(), scenario, p).metrics.rmse_steady_rad

@@ -351,6 +351,33 @@ def test_no_recompile_on_new_values(instances):
     assert solve_qp._cache_size() == n
 
 
+def test_each_solve_traces_as_few_copies_of_the_polish_pass_as_it_needs(instances, monkeypatch):
+    """Compile time follows the copies of the code. The unbatched solve with a warm start runs
+    round 0's polish with the rounds' own polish code, so it traces ``_polish`` once (three times
+    before: round 0's first pass, its other passes, the rounds' polish); the batched rule twice
+    (round 0 for every lane, the rounds in groups), and ``custom_vmap`` traces the unbatched solve
+    once more for its signature; without a warm start once. (Each ``max_iter`` is one no other
+    test uses, so each call traces.)"""
+    import jaxquad.qp as qp
+
+    calls = []
+    polish = qp._polish
+    monkeypatch.setattr(qp, "_polish", lambda *a, **k: calls.append(1) or polish(*a, **k))
+    H, g, C, lo, up = (jnp.asarray(a[0]) for a in instances)
+    warm = jnp.zeros(C.shape[0])
+    jax.make_jaxpr(lambda: solve_qp(H, g, C, lo, up, warm_start=warm, max_iter=1237))()
+    assert len(calls) == 1
+    calls.clear()
+    data = [jnp.asarray(a) for a in instances]
+    jax.make_jaxpr(
+        jax.vmap(lambda H, g, C, lo, up, w: solve_qp(H, g, C, lo, up, warm_start=w, max_iter=1238))
+    )(*data, jnp.zeros(data[4].shape))
+    assert len(calls) == 1 + 2
+    calls.clear()
+    jax.make_jaxpr(lambda: solve_qp(H, g, C, lo, up, max_iter=1239))()
+    assert len(calls) == 1
+
+
 def test_warm_start_from_solution(instances):
     """The solution's own multipliers: polish accepted before any iteration."""
     data = [jnp.asarray(a) for a in instances]

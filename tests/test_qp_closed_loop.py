@@ -14,10 +14,17 @@ from jaxquad.simulate import plant, simulate
 NOMINAL = np.array([0.029, 0.029, 0.055])
 
 
+@jax.jit
+def _probed(ctrl, scenario, p):
+    return simulate(ctrl, scenario, p, probe=ctrl.qp_problem)
+
+
 def recorded_problems(ctrl, dtype):
     """The QP of every step of three closed loops that reach their limits.
 
-    The three scenarios share one pytree structure, so this compiles once.
+    The three scenarios share one pytree structure, and MPC, AFMPC and DO-AFMPC differ in leaves
+    only (tests/test_controllers.py), so this compiles once per dtype: the probe is the traced
+    controller's own method, not a static argument that would differ per controller.
     """
     cases = [
         (paper_scenario("tracking", steps=40, dtype=dtype), NOMINAL),
@@ -34,10 +41,9 @@ def recorded_problems(ctrl, dtype):
             NOMINAL * 1.1,
         ),
     ]
-    sim = jax.jit(simulate, static_argnames="probe")
     out = []
     for scenario, inertia in cases:
-        res = sim(ctrl, scenario, plant(inertia, dtype=dtype), probe=ctrl.qp_problem)
+        res = _probed(ctrl, scenario, plant(inertia, dtype=dtype))
         out.append((res.probe, res.trajectory))
     return out
 
