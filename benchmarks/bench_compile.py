@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import time
@@ -78,11 +77,14 @@ def child(name: str) -> None:
 
 
 def compile_once(name: str, tree: Path | None) -> dict:
-    env = {**os.environ, "JAXQUAD_COMPILE_CACHE": "0"}
-    if tree is not None:
-        env["PYTHONPATH"] = os.pathsep.join([str(tree), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    from bench_first_run import tree_env
+
     out = subprocess.run(
-        [sys.executable, __file__, "--child", name], env=env, cwd=tree or ROOT, capture_output=True, text=True
+        [sys.executable, __file__, "--child", name],
+        env=tree_env(tree),
+        cwd=tree or ROOT,
+        capture_output=True,
+        text=True,
     )
     if out.returncode:
         sys.exit(f"compiling {name} failed:\n{out.stderr[-3000:]}")
@@ -100,6 +102,8 @@ def main() -> None:
     if args.child:
         child(args.child)
         return
+    from bench_first_run import medians
+
     from jaxquad.sweep.storage import write_atomic
 
     trees = {"this": None} | ({"compare": args.compare.resolve()} if args.compare else {})
@@ -113,14 +117,7 @@ def main() -> None:
                 print(line, flush=True)
     results: dict = {}
     for (program, name), rs in runs.items():
-        results.setdefault(program, {})[name] = {
-            "tree": str(trees[name] or ROOT),
-            "wall_s": statistics.median(r["wall_s"] for r in rs),
-            "cpu_s": statistics.median(r["cpu_s"] for r in rs),
-            "wall_s_runs": [r["wall_s"] for r in rs],
-            "cpu_s_runs": [r["cpu_s"] for r in rs],
-        }
-        m = results[program][name]
+        m = results.setdefault(program, {})[name] = medians(trees[name], rs)
         print(f"{program} {name}: median {m['wall_s']:.2f} s wall, {m['cpu_s']:.2f} s CPU")
     record = {
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

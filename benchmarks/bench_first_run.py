@@ -27,11 +27,29 @@ from jaxquad.sweep.storage import write_atomic
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def first_run(tree: Path | None) -> dict:
-    """Wall and CPU seconds of one first run (``tree``: the source tree to import jaxquad from)."""
+def tree_env(tree: Path | None) -> dict:
+    """The environment of a fresh process that imports jaxquad from ``tree`` (None: this one), with
+    the compilation cache off."""
     env = {**os.environ, "JAXQUAD_COMPILE_CACHE": "0"}
     if tree is not None:
         env["PYTHONPATH"] = os.pathsep.join([str(tree), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    return env
+
+
+def medians(tree: Path | None, runs: list[dict]) -> dict:
+    """The medians of one tree's runs (each ``{"wall_s", "cpu_s"}``), with the runs themselves."""
+    return {
+        "tree": str(tree or ROOT),
+        "wall_s": statistics.median(r["wall_s"] for r in runs),
+        "cpu_s": statistics.median(r["cpu_s"] for r in runs),
+        "wall_s_runs": [r["wall_s"] for r in runs],
+        "cpu_s_runs": [r["cpu_s"] for r in runs],
+    }
+
+
+def first_run(tree: Path | None) -> dict:
+    """Wall and CPU seconds of one first run (``tree``: the source tree to import jaxquad from)."""
+    env = tree_env(tree)
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "jaxquad.cli", "sweep", str(ROOT / "studies" / "paper-inertia.toml")]
         cmd += ["--out", str(Path(tmp) / "run"), "--no-progress"]
@@ -63,13 +81,7 @@ def main() -> None:
             print(f"run {i + 1} {name}: {r['wall_s']:.1f} s wall, {r['cpu_s']:.1f} s CPU", flush=True)
     results = {}
     for name, rs in runs.items():
-        results[name] = {
-            "tree": str(trees[name] or ROOT),
-            "wall_s": statistics.median(r["wall_s"] for r in rs),
-            "cpu_s": statistics.median(r["cpu_s"] for r in rs),
-            "wall_s_runs": [r["wall_s"] for r in rs],
-            "cpu_s_runs": [r["cpu_s"] for r in rs],
-        }
+        results[name] = medians(trees[name], rs)
         print(
             f"{name}: median {results[name]['wall_s']:.1f} s wall, {results[name]['cpu_s']:.1f} s CPU "
             f"(of {args.repeats}; target <= 30 s)"
