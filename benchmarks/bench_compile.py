@@ -11,7 +11,10 @@ alternating with this one run by run, so that both see the same machine; medians
 
 - ``qp``: ``jit(solve_qp)`` of one MPC-shaped QP (9 variables, 18 rows) with a warm start, float64;
 - ``qp-batched``: the same under ``vmap``, 64 lanes, float32 (the sweep's batched rule);
-- ``simulate``: ``jit(simulate)`` of one DO-AFMPC loop, the tracking scenario, 150 steps, float32.
+- ``simulate``: ``jit(simulate)`` of one DO-AFMPC loop, the tracking scenario, 150 steps, float32;
+- ``single-loop``: the same loop as ``jaxquad simulate`` compiles it (``jaxquad.sweep.single``'s
+  program, with the chunk program's compiler options; in a tree from before it had them, its plain
+  ``jit(simulate)``).
 
     python benchmarks/bench_compile.py [--repeats 3] [--compare ../old-tree]
 """
@@ -27,7 +30,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-PROGRAMS = ("qp", "qp-batched", "simulate")
+PROGRAMS = ("qp", "qp-batched", "simulate", "single-loop")
 
 
 def lowered(name: str):
@@ -41,14 +44,21 @@ def lowered(name: str):
     from jaxquad.scenario import paper_scenario
     from jaxquad.simulate import plant, simulate
 
-    if name == "simulate":
+    if name in ("simulate", "single-loop"):
+        from jaxquad.sweep import single
+
         dt = jnp.float32
         args = (
             do_afmpc(dtype=dt),
             paper_scenario("tracking", steps=150, disturbance_amplitude=0.05, dtype=dt),
             plant(np.array([0.029, 0.029, 0.055]), dtype=dt),
         )
-        return jax.jit(simulate).lower(*args)
+        loop = (
+            jax.jit(simulate)
+            if name == "simulate"
+            else getattr(single, "single_loop", None) or single._simulate
+        )
+        return loop.lower(*args)
     jax.config.update("jax_enable_x64", True)
     dt, lanes = (jnp.float64, ()) if name == "qp" else (jnp.float32, (64,))
     rng = np.random.default_rng(0)

@@ -10,6 +10,10 @@ from jaxquad.certificate import mpc_certificate
 from jaxquad.controllers import afmpc, do_afmpc, linear_mpc
 from jaxquad.fuzzy import PAPER_OPERATING_POINTS_DEG, fuzzy_model, linearise, model_at, operating_state
 
+# One worker runs the module: the cases of a precision share one program, compiled once, not on
+# both workers at once.
+pytestmark = pytest.mark.xdist_group("certificate")
+
 NOMINAL = np.array([0.029, 0.029, 0.055])
 
 

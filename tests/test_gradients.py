@@ -21,7 +21,9 @@ from jaxquad.controllers import make_controller
 from jaxquad.scenario import paper_scenario
 from jaxquad.simulate import plant, simulate
 
-pytestmark = pytest.mark.slow
+# One worker runs the module: the DO-AFMPC cases share their programs, compiled once, not on both
+# workers at once.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("gradients")]
 STEPS = 30
 
 

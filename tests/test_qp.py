@@ -22,7 +22,11 @@ from jaxquad.qp import QPSolution, box_and_rate_constraints, solve_qp
 
 ATOL_COND = {jnp.float64: 1e-5, jnp.float32: 1e-4}
 
-# One compiled program per dtype and calling convention, shared by the tests.
+# One worker runs the module: its module fixtures and programs are built once, not once per worker.
+pytestmark = pytest.mark.xdist_group("qp")
+
+# One compiled program per dtype, calling convention and lane count, shared by the tests: a test
+# whose lane count is incidental solves the module's whole families (2,000 or 1,000 lanes).
 batched = jax.jit(jax.vmap(solve_qp))
 batched_warm = jax.jit(jax.vmap(lambda H, g, C, lo, up, w: solve_qp(H, g, C, lo, up, warm_start=w)))
 
@@ -309,7 +313,7 @@ def test_honest_when_not_converged():
 
 
 def test_vmap_equals_loop(instances):
-    data = [jnp.asarray(a[:8]) for a in instances]
+    data = [jnp.asarray(a) for a in instances]
     vm = batched(*data)
     for b in range(8):
         one = solve_qp(*(a[b] for a in data))
@@ -429,8 +433,8 @@ def _next_problems(instances, count, seed=11, size=0.6):
     H, g, C, lo, up = (np.asarray(a[:count]) for a in instances)
     rng = np.random.default_rng(seed)
     g2 = g + size * np.abs(g).mean(1, keepdims=True) * rng.normal(size=g.shape)
-    first = batched(*(jnp.asarray(a) for a in (H, g, C, lo, up)))
-    return [jnp.asarray(a) for a in (H, g2, C, lo, up)], first.multipliers
+    first = batched(*(jnp.asarray(a) for a in instances)).multipliers[:count]  # (the family's program)
+    return [jnp.asarray(a) for a in (H, g2, C, lo, up)], first
 
 
 def test_batched_tail_is_each_lanes_own_solve(instances):
@@ -505,7 +509,8 @@ def test_batched_tail_gradients_are_the_plain_vmaps(instances, conditioned, star
         data, warm = _next_problems(instances, 16)
     else:
         data, warm = [jnp.asarray(a[:16]) for a in conditioned], None
-        assert np.any(np.asarray(batched(*data).iterations) > 100)  # the tail has lanes to do
+        # The tail has lanes to do (a lane's iterations are its own: the family's program says).
+        assert np.any(np.asarray(batched(*(jnp.asarray(a) for a in conditioned)).iterations[:16]) > 100)
 
     def loss(g, H, C, lo, up, w, tail):
         return jnp.sum(solve_qp(H, g, C, lo, up, warm_start=w, batch_tail=tail).x ** 2)

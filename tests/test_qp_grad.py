@@ -13,6 +13,9 @@ import pytest
 
 from jaxquad.qp import box_and_rate_constraints, solve_qp
 
+# One worker runs the module: the cases share their programs, compiled once, not on both workers at once.
+pytestmark = pytest.mark.xdist_group("qp-grad")
+
 N_C = 3
 N = 3 * N_C
 OPTS = {"tol": 1e-12, "max_iter": 3000}

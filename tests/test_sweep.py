@@ -499,8 +499,9 @@ def test_the_chunk_program_compiles_with_its_options_which_round_float64_in_the_
     defaults' program but for the last bits, which 25 steps of closed loop amplify to at most ~5e-13
     rad of RMSE (measured, DO-AFMPC; docs/performance.md). PID, one 8-lane block: a cheap program
     that has the plant's kernels, whose float32 rounding the options change."""
-    from jaxquad.sweep.chunk import COMPILER_OPTIONS, chunk_program
+    from jaxquad.sweep.chunk import chunk_program
     from jaxquad.sweep.inputs import design_rows
+    from jaxquad.sweep.runtime import COMPILER_OPTIONS
 
     assert COMPILER_OPTIONS == {"xla_cpu_use_fusion_emitters": False}
     study = load_study(write_study(tmp_path, samples=8, precision="float64"))
@@ -520,6 +521,31 @@ def test_the_chunk_program_compiles_with_its_options_which_round_float64_in_the_
             np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12, equal_nan=True)
         else:
             assert np.array_equal(x, y)
+
+
+def test_a_single_run_and_timing_compile_with_the_chunks_options(tmp_path):
+    """The one loop of ``jaxquad simulate`` and of ``[timing]`` is ``simulate`` compiled with
+    COMPILER_OPTIONS (XLA's loop emitters), as the chunk program is: not the program XLA's defaults
+    give, float64 numbers those of the defaults' program but for the last bits (PID, 15 steps: a
+    cheap loop that has the plant's kernels); ``[timing]`` times that program."""
+    from jaxquad.sweep import single, timing
+    from jaxquad.sweep.inputs import nominal_inputs
+
+    study = load_study(write_study(tmp_path, samples=4, precision="float64"))
+    with sw.precision("float64"):
+        one = jax.tree_util.tree_map(lambda v: v[0], nominal_inputs(study, "pid", np.zeros(1, np.int64)))
+        args = (one.controller, paper_scenario("tracking", steps=15, dtype=np.float64), one.plant)
+        ours = single.single_loop.trace(*args).lower().compile()
+        theirs = jax.jit(simulate).trace(*args).lower().compile()
+        assert ours.as_text() != theirs.as_text()
+        a, b = jax.tree_util.tree_leaves(ours(*args)), jax.tree_util.tree_leaves(theirs(*args))
+    for x, y in zip(a, b, strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12, equal_nan=True)
+        else:
+            assert np.array_equal(x, y)
+    assert timing.single_loop is single.single_loop
 
 
 def test_a_chunk_reports_each_block_and_equals_the_chunk_in_one_call(tmp_path):

@@ -44,7 +44,7 @@ from jaxquad.study.columns import flatten
 from jaxquad.study.parameters import LoopInputs, controller_varies
 from jaxquad.study.spec import Study
 from jaxquad.sweep.inputs import loop_inputs
-from jaxquad.sweep.runtime import precision
+from jaxquad.sweep.runtime import COMPILER_OPTIONS, precision
 
 #: Samples per vmapped block, the default (module docstring).
 LANES = 64
@@ -95,18 +95,6 @@ def _block(inputs: LoopInputs, with_trajectory: bool, shared_controller: bool):
     else:
         cert = jax.vmap(lambda j: no_certificate(j.dtype))(inputs.plant.inertia)
     return res.metrics, cert, (res.trajectory if with_trajectory else None)
-
-
-#: XLA's options for the chunk program. Given per program, not per process, so that every process
-#: that runs chunks (this one, a cluster worker, a caller of the Python API) compiles the same
-#: program and gets the same numbers. XLA's CPU loop emitters instead of its newer MLIR fusion
-#: emitters: the MPC family's program compiles in about a quarter less time and runs as fast
-#: (docs/performance.md). Some kernels round differently in the last bit (the plant's, in
-#: float32), which a closed loop amplifies as it does any rounding change (another ``lanes`` too):
-#: float64 metrics move in their last digits (RMSEs by 5e-13 rad at most, measured), float32 mean
-#: RMSEs by up to 1.3 of their standard errors on paper-inertia, the paper's verdicts the same. A
-#: field of XLA's debug options that only its CPU compiler reads.
-COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
 @functools.partial(

@@ -4,7 +4,8 @@ Library code never changes JAX's configuration for the process behind the caller
 precision is the context :func:`precision`, restored on exit. The process-wide choices,
 :func:`use_cpu_devices`, :func:`use_sequential_schedule` and :func:`use_single_loop_compiler` (both
 for one closed loop at a time) and :func:`use_compilation_cache`, are opt-in calls that the command
-line makes (and a Python caller may make) before JAX's first operation.
+line makes (and a Python caller may make) before JAX's first operation. :data:`COMPILER_OPTIONS`
+are XLA's options for the programs jaxquad compiles itself, given per program.
 """
 
 from __future__ import annotations
@@ -44,6 +45,20 @@ def use_cpu_devices() -> int:
             pass
     return jax.local_device_count()
 
+
+#: XLA's options for the programs jaxquad compiles itself: the sweep's chunk program and the single
+#: loop of ``jaxquad simulate`` and of a study's ``[timing]``. Given per program
+#: (``jax.jit(..., compiler_options=...)``), not per process, so that every process that runs them
+#: (this one, a cluster worker, a caller of the Python API) compiles the same program and gets the
+#: same numbers, and JAX's compilation cache keys on them. XLA's CPU loop emitters instead of its
+#: newer MLIR fusion emitters: the MPC family's chunk program compiles in about a quarter less time
+#: and runs as fast, DO-AFMPC's single loop in about 45% less and runs as fast
+#: (docs/performance.md). Some kernels round differently in the last bit (the plant's, in float32),
+#: which a closed loop amplifies as it does any rounding change (another ``lanes`` too): float64
+#: metrics move in their last digits (RMSEs by 5e-13 rad at most, measured), float32 mean RMSEs by
+#: up to 1.3 of their standard errors on paper-inertia, the paper's verdicts the same. A field of
+#: XLA's debug options that only its CPU compiler reads.
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 #: The XLA flag of :func:`use_sequential_schedule`.
 SCHEDULE_FLAG = "xla_cpu_enable_concurrency_optimized_scheduler"

@@ -20,10 +20,13 @@ from jaxquad.scenario import PAPER_DT, paper_scenario
 from jaxquad.simulate import plant, simulate
 from jaxquad.study.controllers import build_controller, named_controller
 from jaxquad.study.errors import OptionError, options
+from jaxquad.sweep.runtime import COMPILER_OPTIONS
 from jaxquad.sweep.runtime import precision as precision_of
 from jaxquad.trajectory import Trajectory
 
-_simulate = jax.jit(simulate)
+#: The one closed loop jaxquad compiles (``jaxquad simulate``, a study's ``[timing]``): ``simulate``
+#: with the chunk program's options, XLA's loop emitters, which compile it in about half the time.
+single_loop = jax.jit(simulate, compiler_options=COMPILER_OPTIONS)
 #: The readings only the MPC family has (PID has previous_input too).
 MPC_READINGS = ("horizon_update", "input_weight", "constraints")
 
@@ -124,7 +127,7 @@ def run_single(
             ctrl = make_controller(controller, limits=lim, dtype=dtype, **readings)
         scen = paper_scenario(scenario, disturbance_amplitude=disturbance, steps=steps, dtype=dtype)
         true = scale_inertia(nominal_params(dtype), inertia_scale)
-        result = _simulate(ctrl, scen, plant(true.inertia, disturbance_step=disturbance_step, dtype=dtype))
+        result = single_loop(ctrl, scen, plant(true.inertia, disturbance_step=disturbance_step, dtype=dtype))
     metrics = {f.name: _py(getattr(result.metrics, f.name)) for f in dataclasses.fields(result.metrics)}
     metrics["rmse_deg"] = [None if v is None else math.degrees(v) for v in metrics["rmse_rad"]]
     amp = float(np.max(np.asarray(scen.disturbance.amplitude)))
