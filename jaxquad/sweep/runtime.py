@@ -52,7 +52,7 @@ def use_cpu_devices() -> int:
 #: (this one, a cluster worker, a caller of the Python API) compiles the same program and gets the
 #: same numbers, and JAX's compilation cache keys on them. XLA's CPU loop emitters instead of its
 #: newer MLIR fusion emitters: the MPC family's chunk program compiles in about a quarter less time
-#: and runs as fast, DO-AFMPC's single loop in about 45% less and runs as fast
+#: and runs as fast, DO-AFMPC's single loop in about a third less and runs as fast
 #: (docs/performance.md). Some kernels round differently in the last bit (the plant's, in float32),
 #: which a closed loop amplifies as it does any rounding change (another ``lanes`` too): float64
 #: metrics move in their last digits (RMSEs by 5e-13 rad at most, measured), float32 mean RMSEs by

@@ -25,7 +25,7 @@ from jaxquad.sweep.runtime import precision as precision_of
 from jaxquad.trajectory import Trajectory
 
 #: The one closed loop jaxquad compiles (``jaxquad simulate``, a study's ``[timing]``): ``simulate``
-#: with the chunk program's options, XLA's loop emitters, which compile it in about half the time.
+#: with the chunk program's options, XLA's loop emitters, which compile it in a third less time.
 single_loop = jax.jit(simulate, compiler_options=COMPILER_OPTIONS)
 #: The readings only the MPC family has (PID has previous_input too).
 MPC_READINGS = ("horizon_update", "input_weight", "constraints")
