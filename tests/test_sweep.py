@@ -493,6 +493,16 @@ def test_a_sweep_leaves_the_process_precision_as_it_found_it(tmp_path):
         jax.config.update("jax_enable_x64", before)
 
 
+def assert_equal_but_the_last_bits(a, b):
+    """Two programs' output leaves: floats equal to float64's last bits (rtol 1e-9), the rest exactly."""
+    for x, y in zip(a, b, strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12, equal_nan=True)
+        else:
+            assert np.array_equal(x, y)
+
+
 def test_the_chunk_program_compiles_with_its_options_which_round_float64_in_the_last_bits(tmp_path):
     """chunk_program compiles with COMPILER_OPTIONS (XLA's CPU loop emitters, per program): its
     compiled program is not the one XLA's defaults give, and the float64 numbers are those of the
@@ -515,12 +525,7 @@ def test_the_chunk_program_compiles_with_its_options_which_round_float64_in_the_
         theirs = defaults.trace(inputs, lanes=8).lower().compile()
         assert ours.as_text() != theirs.as_text()
         a, b = jax.tree_util.tree_leaves(ours(inputs)), jax.tree_util.tree_leaves(theirs(inputs))
-    for x, y in zip(a, b, strict=True):
-        x, y = np.asarray(x), np.asarray(y)
-        if np.issubdtype(x.dtype, np.floating):
-            np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12, equal_nan=True)
-        else:
-            assert np.array_equal(x, y)
+    assert_equal_but_the_last_bits(a, b)
 
 
 def test_a_single_run_and_timing_compile_with_the_chunks_options(tmp_path):
@@ -539,12 +544,7 @@ def test_a_single_run_and_timing_compile_with_the_chunks_options(tmp_path):
         theirs = jax.jit(simulate).trace(*args).lower().compile()
         assert ours.as_text() != theirs.as_text()
         a, b = jax.tree_util.tree_leaves(ours(*args)), jax.tree_util.tree_leaves(theirs(*args))
-    for x, y in zip(a, b, strict=True):
-        x, y = np.asarray(x), np.asarray(y)
-        if np.issubdtype(x.dtype, np.floating):
-            np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12, equal_nan=True)
-        else:
-            assert np.array_equal(x, y)
+    assert_equal_but_the_last_bits(a, b)
     assert timing.single_loop is single.single_loop
 
 
