@@ -16,8 +16,11 @@ samples does not earn back.
 :func:`matmul` is the exception that pays: a 6 x 6 product written as six broadcast multiply-adds
 is one elementwise fusion, where a ``vmap``-ed ``@`` is a batched dot of tiny matrices. Measured
 on the certificate's squarings alone (64-lane blocks, float32, one core): 1.7 against 12.8 us per
-24-squaring spectral radius. For matrix-vector products (the Cholesky's ``r @ r[j]``) the dot
-stays: the broadcast and the multiply-and-sum forms measured 1.5-2x slower there.
+24-squaring spectral radius; in the QP's setup (``jaxquad.qp._prepare``), for the three products
+with 9 terms per entry, 3.0 against 5.2 us per QP. It does not pay everywhere: where each entry sums
+18 terms or more (the setup's 9 x 9 ``B' B``, the condensed H's 60) or for the 9 x 9 squarings of
+the Lipschitz bound, the dot measured faster. For matrix-vector products (the Cholesky's ``r @ r[j]``)
+the dot stays: the broadcast and the multiply-and-sum forms measured 1.5-2x slower there.
 """
 
 from __future__ import annotations

@@ -257,8 +257,9 @@ def _prepare(H, g, C, lower, upper, *, scaling: bool, lipschitz: str, squarings:
     rinv = linalg.solve_lower(linalg.cholesky(H), jnp.eye(n, dtype=dtype))  # R^{-1}, H = R R'
     x0 = -(rinv.T @ (rinv @ g))
     # B = C R^{-T} gives M = B B' (PSD by construction, better conditioned
-    # than forming H^{-1} and then C H^{-1} C').
-    bt = rinv @ C.T  # (n, m) = B'
+    # than forming H^{-1} and then C H^{-1} C'). The products with 9 terms per entry are
+    # linalg.matmul's broadcast multiply-adds, the rest dots (which is faster: linalg's docstring).
+    bt = linalg.matmul(rinv, C.T)  # (n, m) = B'
     dm = jnp.sum(bt * bt, axis=0)  # diag(M)
     if scaling:
         ok = dm > eps * jnp.max(dm)
@@ -266,7 +267,7 @@ def _prepare(H, g, C, lower, upper, *, scaling: bool, lipschitz: str, squarings:
     else:
         dscale = jnp.ones((m,), dtype)
     bt = bt * dscale[None, :]
-    ms = bt.T @ bt
+    ms = linalg.matmul(bt.T, bt)
     n_mat = bt @ bt.T  # (n x n), same non-zero spectrum as ms
     lip = _lipschitz_bound(ms, n_mat, lipschitz, squarings)
     lip = jnp.maximum(lip, jnp.sqrt(jnp.finfo(dtype).tiny))  # C = 0
@@ -280,7 +281,7 @@ def _prepare(H, g, C, lower, upper, *, scaling: bool, lipschitz: str, squarings:
         inv_d=1 / dscale,
         inv_d_bounded=jnp.where(jnp.isfinite(lower) | jnp.isfinite(upper), 1 / dscale, 0),
         x0=x0,
-        hinv_ct=rinv.T @ bt,
+        hinv_ct=linalg.matmul(rinv.T, bt),
     )
 
 
