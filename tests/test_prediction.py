@@ -58,8 +58,9 @@ def toeplitz_cost(A, B, R, x, r, horizon):
 def test_condense_equals_block_toeplitz_prediction_matrices(rng):
     # The recursion and the powers of A sum the same terms in other orders: float64 rounding, on
     # entries of H of order 1-10.
+    one = jax.jit(cost)
     for lane in zip(*problems(rng, 4), strict=True):
-        H, g = cost(*(jnp.asarray(a) for a in lane))
+        H, g = one(*(jnp.asarray(a) for a in lane))
         H_ref, g_ref = toeplitz_cost(*lane)
         np.testing.assert_allclose(H, H_ref, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(g, g_ref, rtol=1e-12, atol=1e-12)
@@ -86,7 +87,8 @@ def _scan_bodies(jaxpr, bodies):
 def test_vmap_uses_the_lanes_last_recursion_and_equals_a_loop(rng, dtype, rtol):
     args = [jnp.asarray(a, dtype) for a in problems(rng)[:5]] + [jnp.asarray(problems(rng)[5])]
     batched = jax.jit(jax.vmap(lambda *a: cost(*a, dtype=dtype)))(*args)
-    looped = [cost(*(a[i] for a in args), dtype=dtype) for i in range(LANES)]
+    one = jax.jit(lambda *a: cost(*a, dtype=dtype))
+    looped = [one(*(a[i] for a in args)) for i in range(LANES)]
     # Only the order of each step's six-term sums differs (float32: a few ulps of H's entries).
     scale = max(float(jnp.max(jnp.abs(h))) for h, _ in looped)
     for i, (H, g) in enumerate(looped):
@@ -95,17 +97,18 @@ def test_vmap_uses_the_lanes_last_recursion_and_equals_a_loop(rng, dtype, rtol):
     # The batching rule is the one at work: the prediction's scan has no dot left in it (a plain vmap
     # has a batched dot there), while the per-sample recursion keeps its product.
     vmapped = jax.make_jaxpr(jax.vmap(lambda *a: cost(*a, dtype=dtype)))(*args).jaxpr
-    one = jax.make_jaxpr(lambda *a: cost(*a, dtype=dtype))(*(a[0] for a in args)).jaxpr
+    single = jax.make_jaxpr(lambda *a: cost(*a, dtype=dtype))(*(a[0] for a in args)).jaxpr
     assert [_primitives(b, []).count("dot_general") for b in _scan_bodies(vmapped, [])] == [0]
-    assert [_primitives(b, []).count("dot_general") for b in _scan_bodies(one, [])] == [1]
+    assert [_primitives(b, []).count("dot_general") for b in _scan_bodies(single, [])] == [1]
 
 
 def test_vmap_with_a_shared_model_equals_a_loop(rng):
     # A controller's model shared by every lane (in_axes None), the states batched.
     A, B, R, x, r, horizon = (jnp.asarray(a) for a in problems(rng))
-    batched = jax.vmap(cost, in_axes=(None, None, None, 0, 0, 0))(A[0], B[0], R[0], x, r, horizon)
+    batched = jax.jit(jax.vmap(cost, in_axes=(None, None, None, 0, 0, 0)))(A[0], B[0], R[0], x, r, horizon)
+    one = jax.jit(cost)
     for i in range(LANES):
-        H, g = cost(A[0], B[0], R[0], x[i], r[i], horizon[i])
+        H, g = one(A[0], B[0], R[0], x[i], r[i], horizon[i])
         np.testing.assert_allclose(batched[0][i], H, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(batched[1][i], g, rtol=1e-13, atol=1e-13)
 
@@ -127,13 +130,18 @@ def test_derivatives_under_vmap_are_the_per_sample_recursions(rng):
 
         return jnp.sum(jax.lax.scan(body, x, None, length=3)[1])
 
-    jac = jax.vmap(jax.jacfwd(g_of))(x, A)
-    grad = jax.vmap(jax.grad(h_sum))(A, x)
-    grad_of_vmap = jax.grad(lambda A: jnp.sum(jax.vmap(loop_sum)(A, x)))(A)
+    jac = jax.jit(jax.vmap(jax.jacfwd(g_of)))(x, A)
+    grad = jax.jit(jax.vmap(jax.grad(h_sum)))(A, x)
+    grad_of_vmap = jax.jit(jax.grad(lambda A: jnp.sum(jax.vmap(loop_sum)(A, x))))(A)
+    # The loop's references, each compiled once (eager, every lane would dispatch its operations one
+    # by one).
+    jac_one, grad_one, loop_grad_one = (
+        jax.jit(f) for f in (jax.jacfwd(g_of), jax.grad(h_sum), jax.grad(loop_sum))
+    )
     for i in range(LANES):
-        np.testing.assert_allclose(jac[i], jax.jacfwd(g_of)(x[i], A[i]), rtol=1e-13, atol=1e-13)
-        np.testing.assert_allclose(grad[i], jax.grad(h_sum)(A[i], x[i]), rtol=1e-13, atol=1e-12)
-        np.testing.assert_allclose(grad_of_vmap[i], jax.grad(loop_sum)(A[i], x[i]), rtol=1e-13, atol=1e-11)
+        np.testing.assert_allclose(jac[i], jac_one(x[i], A[i]), rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(grad[i], grad_one(A[i], x[i]), rtol=1e-13, atol=1e-12)
+        np.testing.assert_allclose(grad_of_vmap[i], loop_grad_one(A[i], x[i]), rtol=1e-13, atol=1e-11)
     # ... and they are right: central differences of g along one state, which g is affine in.
     e = jnp.zeros(6).at[2].set(1e-3)
     fd = (g_of(x[0] + e, A[0]) - g_of(x[0] - e, A[0])) / 2e-3
