@@ -56,3 +56,12 @@ def batched_like(tree: T, like: Any) -> T:
         return tree
     pred = functools.reduce(jnp.logical_or, map(first, leaves))
     return jax.tree_util.tree_map(lambda v: jnp.where(pred, v, v), tree)
+
+
+def all_batched(axis_size: int, in_batched, *args: Any) -> list:
+    """The arguments of a ``custom_vmap`` rule, each with the batch axis first (broadcast where the
+    rule's ``in_batched`` says it has none)."""
+    return [
+        a if batched else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
+        for a, batched in zip(args, in_batched, strict=True)
+    ]

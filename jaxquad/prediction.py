@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from jaxquad._pytree import pytree_dataclass
+from jaxquad._pytree import all_batched, pytree_dataclass
 from jaxquad.dynamics import OUTPUT_INDEX
 from jaxquad.fuzzy import LinearModel
 
@@ -131,12 +131,7 @@ def _predict_lanes_last(axis_size, in_batched, A, B, R, x, *, np_max: int, n_c: 
     """The batching rule of :func:`_predict`: the same recursion with the lanes last (module
     docstring). Each step's product is ``sum_k A[:, k] xg[k]`` in order of k, one broadcast
     multiply-add per k over (6, 1 + 3Nc, L): XLA fuses them into one elementwise kernel."""
-    A, B, R, x = (
-        a if batched else jnp.broadcast_to(a, (axis_size, *a.shape))
-        for a, batched in zip((A, B, R, x), in_batched, strict=True)
-    )
-    last = lambda a: jnp.moveaxis(a, 0, -1)  # noqa: E731
-    A, B, R, x = last(A), last(B), last(R), last(x)
+    A, B, R, x = (jnp.moveaxis(a, 0, -1) for a in all_batched(axis_size, in_batched, A, B, R, x))
     offset, masks, start = _recursion_inputs(B, R, x, np_max, n_c, lane_axes=(axis_size,))
 
     def step(xg, mask):

@@ -103,7 +103,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxquad import linalg
-from jaxquad._pytree import batched_like, pytree_dataclass
+from jaxquad._pytree import all_batched, batched_like, pytree_dataclass
 
 Array = jax.Array
 
@@ -258,7 +258,7 @@ def _prepare(H, g, C, lower, upper, *, scaling: bool, lipschitz: str, squarings:
     x0 = -(rinv.T @ (rinv @ g))
     # B = C R^{-T} gives M = B B' (PSD by construction, better conditioned
     # than forming H^{-1} and then C H^{-1} C'). The products with 9 terms per entry are
-    # linalg.matmul's broadcast multiply-adds, the rest dots (which is faster: linalg's docstring).
+    # linalg.matmul's broadcast multiply-adds; the rest stay dots, faster there (linalg's docstring).
     bt = linalg.matmul(rinv, C.T)  # (n, m) = B'
     dm = jnp.sum(bt * bt, axis=0)  # diag(M)
     if scaling:
@@ -548,14 +548,6 @@ def _solve_one(H, g, C, lower, upper, warm_start, tol, o: _Options) -> QPSolutio
     return _result(H, g, C, lower, upper, d, s)
 
 
-def _all_batched(axis_size, in_batched, *args):
-    """The arguments of a ``custom_vmap`` rule, each with the batch axis (broadcast where not)."""
-    return [
-        a if batched else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
-        for a, batched in zip(args, in_batched, strict=True)
-    ]
-
-
 def _batched_result(H, g, C, lower, upper, d: _Scaled, s: _State):
     """A ``custom_vmap`` rule's return: every lane's :class:`QPSolution`, all of it batched."""
     sol = jax.vmap(_result)(H, g, C, lower, upper, d, s)
@@ -576,7 +568,7 @@ def _solve_batch(axis_size, in_batched, H, g, C, lower, upper, warm_start, tol, 
     Each lane's numbers come from the same per-lane operations as :func:`_solve_one`, whichever
     group it falls in, so they do not depend on the other lanes of the batch.
     """
-    H, g, C, lower, upper, warm_start, tol = _all_batched(
+    H, g, C, lower, upper, warm_start, tol = all_batched(
         axis_size, in_batched, H, g, C, lower, upper, warm_start, tol
     )
     d, tol, s = jax.vmap(lambda *a: _start(*a, o))(H, g, C, lower, upper, warm_start, tol)
@@ -602,7 +594,7 @@ def _solve_cold_batch(axis_size, in_batched, H, g, C, lower, upper, tol, o: _Opt
     """The batched cold start: every lane's setup and first ``_cold_shared(o)`` GPAD
     iterations, then the lanes still running, in groups, up to ``max_iter``; then every lane's
     polish. The same per-lane operations as :func:`_solve_one` without a warm start."""
-    H, g, C, lower, upper, tol = _all_batched(axis_size, in_batched, H, g, C, lower, upper, tol)
+    H, g, C, lower, upper, tol = all_batched(axis_size, in_batched, H, g, C, lower, upper, tol)
     d, tol, s = jax.vmap(lambda *a: _start(*a[:5], None, a[5], o))(H, g, C, lower, upper, tol)
     s = jax.vmap(lambda d, s, t: _iterate(d, s, t, o, _cold_shared(o)))(d, s, tol)
     rest = jax.vmap(lambda d, s, t: _iterate(d, s, t, o, o.max_iter))
