@@ -170,6 +170,11 @@ def box_and_rate_constraints(n_inputs: int, n_moves: int, dtype: Any = None) -> 
 # --------------------------------------------------------------------------
 
 
+#: The stopping rule's round-off floor, in units of the dtype's eps (see :func:`_start` and
+#: :func:`_criterion`).
+_TOL_FLOOR = 64
+
+
 def _lipschitz_bound(ms: Array, n_mat: Array, method: str, squarings: int) -> Array:
     """Guaranteed upper bound on ``lambda_max(ms)`` (``ms``, ``n_mat`` PSD).
 
@@ -233,6 +238,7 @@ class _Scaled(NamedTuple):
     dscale: Array  # (m,) row scaling
     inv_d: Array  # (m,) 1 / dscale
     inv_d_bounded: Array  # (m,) 1 / dscale on rows with a finite bound, else 0
+    floor: Array  # scalar, the stopping rule's round-off floor (see _criterion)
     x0: Array  # (n,) unconstrained minimiser
     hinv_ct: Array  # (n, m) H^{-1} C_s'
 
@@ -271,15 +277,18 @@ def _prepare(H, g, C, lower, upper, *, scaling: bool, lipschitz: str, squarings:
     n_mat = bt @ bt.T  # (n x n), same non-zero spectrum as ms
     lip = _lipschitz_bound(ms, n_mat, lipschitz, squarings)
     lip = jnp.maximum(lip, jnp.sqrt(jnp.finfo(dtype).tiny))  # C = 0
+    q = dscale * (C @ x0)
+    inv_d_bounded = jnp.where(jnp.isfinite(lower) | jnp.isfinite(upper), 1 / dscale, 0)
     return _Scaled(
         ms=ms,
-        q=dscale * (C @ x0),
+        q=q,
         lo=dscale * lower,  # +-inf stay +-inf: dscale is positive and finite
         up=dscale * upper,
         lip=lip,
         dscale=dscale,
         inv_d=1 / dscale,
-        inv_d_bounded=jnp.where(jnp.isfinite(lower) | jnp.isfinite(upper), 1 / dscale, 0),
+        inv_d_bounded=inv_d_bounded,
+        floor=_TOL_FLOOR * eps * (1 + jnp.max(jnp.abs(q) * inv_d_bounded)),
         x0=x0,
         hinv_ct=linalg.matmul(rinv.T, bt),
     )
@@ -289,8 +298,12 @@ def _criterion(d: _Scaled, y, z, tol):
     """The stopping rule (see :func:`solve_qp`), on scaled quantities."""
     res = _fixed_point_residual(y, z, d.lo, d.up, d.lip, d.inv_d)
     # Rows without any finite bound do not constrain anything; their |Cx|
-    # must not inflate the scale.
-    return res <= tol * (1 + jnp.max(jnp.abs(z) * d.inv_d_bounded))
+    # must not inflate the scale. The floor: z = C x(y) = q - M y is a difference, so it carries
+    # a rounding error of about eps (|q| + |M y|), not eps |z|. Where the unconstrained minimiser
+    # lies far outside the bounds (|q| >> |z|, large multipliers) a float32 residual cannot get
+    # below that: measured on paper-disturbance's saturated steps, the exact active set's point
+    # had residuals of 1.05-2.5 times tol (1 + max |z|), and 20,000 iterations got no lower.
+    return res <= jnp.maximum(tol * (1 + jnp.max(jnp.abs(z) * d.inv_d_bounded)), d.floor)
 
 
 class _PolishCarry(NamedTuple):
@@ -398,7 +411,7 @@ def _start(H, g, C, lower, upper, warm_start, tol, o: _Options):
     # Below ~64 eps the fixed-point residual of ill-conditioned instances sits
     # on its round-off floor (measured in float32: it stagnates at 2e-6 to
     # 3e-5 relative), so a smaller tolerance would only burn max_iter.
-    tol = jnp.maximum(jnp.asarray(tol, dtype), 64 * jnp.finfo(dtype).eps)
+    tol = jnp.maximum(jnp.asarray(tol, dtype), _TOL_FLOOR * jnp.finfo(dtype).eps)
     d = _prepare(H, g, C, lower, upper, scaling=o.scaling, lipschitz=o.lipschitz, squarings=o.squarings)
     if warm_start is None:
         y0 = jnp.zeros((m,), dtype)
@@ -782,12 +795,18 @@ def solve_qp(
     Stopping rule: at each check the iterate ``y`` (with ``z = C x(y)``) has
     the fixed-point residual ``r = clip(z + L y, lower, upper) - z`` (computed
     on scaled rows, measured in constraint units), and the loop stops when
-    ``||r||_inf <= tol * (1 + max |C x|)``, the max over rows with a finite
-    bound. ``||r||_inf`` bounds the primal residual, and a row with
-    ``y_i != 0`` has either ``C x`` within ``||r||_inf`` of its active bound or
-    a multiplier below ``||r||_inf / L`` (epsilon-complementarity);
-    stationarity holds by construction (``x = x(y)``). It stops at
-    ``max_iter`` otherwise. ``tol`` is floored at ``64 eps`` of the dtype.
+    ``||r||_inf <= max(tol * (1 + max |C x|), 64 eps (1 + max |C x0|))``,
+    the maxima over rows with a finite bound, ``x0 = -H^{-1} g`` the
+    unconstrained minimiser and ``eps`` the dtype's. ``||r||_inf`` bounds the
+    primal residual, and a row with ``y_i != 0`` has either ``C x`` within
+    ``||r||_inf`` of its active bound or a multiplier below ``||r||_inf / L``
+    (epsilon-complementarity); stationarity holds by construction
+    (``x = x(y)``). It stops at ``max_iter`` otherwise. ``tol`` is floored at
+    ``64 eps``. The second term is the round-off floor of ``C x``, which is
+    computed as ``C x0 - C H^{-1} C' y``: where the unconstrained minimiser lies
+    far outside the bounds the two terms are large and nearly cancel, and a
+    float32 residual cannot get much below ``eps |C x0|`` (in float64 the term
+    is some 1e-14 and never decides).
 
     Args:
         H: ``(n, n)`` symmetric positive definite Hessian (its symmetric part

@@ -70,6 +70,15 @@ def conditioned_instances(seed, count, cond_range=(30.0, 500.0)):
     return H, g, C, lower, upper
 
 
+def saturated_instances(seed, count):
+    """:func:`conditioned_instances` with cond(H) 300-3000 and a linear term ten times larger, so
+    the unconstrained minimiser lies far outside the bounds (``|H^-1 g|`` about 8 against
+    amplitude bounds of about 1): the saturated steps of a disturbance-rejection loop, with large
+    multipliers on the active rows."""
+    H, g, C, lower, upper = conditioned_instances(seed, count, cond_range=(300.0, 3000.0))
+    return H, 10 * g, C, lower, upper
+
+
 def mpc_instances(seed, count=BATCH, family="random"):
     """Feasible QPs of the MPC's shape: H = 2 (G'G + W), g = -2 G'e.
 

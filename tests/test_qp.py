@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from qp_instances import BATCH, N, conditioned_instances, mpc_instances
+from qp_instances import BATCH, N, conditioned_instances, mpc_instances, saturated_instances
 from qp_reference import daqp_solve
 
 from jaxquad.qp import QPSolution, box_and_rate_constraints, solve_qp
@@ -212,6 +212,28 @@ def test_default_settings_converge_on_conditioned_family(conditioned, dtype):
     assert bool(np.all(sol.converged)), np.flatnonzero(~np.asarray(sol.converged))
     stats = assert_matches_daqp(H, g, C, lo, up, sol, atol=ATOL_COND[dtype])
     assert stats["frac_active"] >= 0.5, stats
+
+
+def test_float32_converges_where_the_unconstrained_minimiser_lies_far_outside_the_bounds():
+    """The stopping rule's round-off floor ``64 eps (1 + max |C x0|)`` (docs/qp.md, "Stopping
+    rule"): ``z = C x`` is computed as ``C x0 - C H^-1 C' y``, so where ``|C x0|`` is large its
+    rounding error is about ``eps |C x0|``, and a tolerance relative to ``|C x|`` alone cannot be met
+    in float32. On :func:`saturated_instances`, float32, default settings, warm-started at DAQP's
+    multipliers (as a closed loop's next QP nearly is): every lane converges and is DAQP's
+    solution. Without the floor, 82 of these 1,000 stopped unconverged at ``max_iter`` (2000),
+    their polished points on the floor (measured). (Cold, the iterations converge too, but on
+    near-degenerate active sets a float32 GPAD point's multipliers are not DAQP's, so that case
+    is not asserted here.)
+
+    Tolerance on x, relative: eps x cond(H) x (1 + |x0|) = 6e-8 x 3000 x 9, about 1.6e-3
+    (measured max 1.5e-4).
+    """
+    H, g, C, lo, up = saturated_instances(seed=7, count=1000)
+    y_ref = np.stack([daqp_solve(*(a[b] for a in (H, g, C, lo, up)))[1] for b in range(len(H))])
+    sol = batched_warm(*(jnp.asarray(a, jnp.float32) for a in (H, g, C, lo, up, y_ref)))
+    assert bool(np.all(sol.converged)), np.flatnonzero(~np.asarray(sol.converged))
+    stats = assert_matches_daqp(H, g, C, lo, up, sol, atol=2e-3)
+    assert stats["frac_active"] >= 0.9, stats
 
 
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32], ids=["f64", "f32"])

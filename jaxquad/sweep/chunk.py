@@ -20,9 +20,10 @@ rounding in K (both within 3e-3 of float64 on paper-inertia's 1,024 samples).
 
 Why a fixed block width: XLA's CPU kernels round differently for different batch widths (measured
 in float32: widths 8 and 16 agree bit for bit, 32 and 64 differ from them in the last bits).
-Wider blocks run faster (64 lanes: about 0.65x the throughput of one 256-wide vmap) but pad small
-sweeps more; changing ``lanes`` changes results in the last bits, so it is one of a run's settings.
-64 suits CPUs; a GPU wants thousands of lanes per block.
+On a CPU wider blocks no longer run faster (one core, DO-AFMPC: 16.4, 15.5 and 18.5 us per
+sample-step at 64, 128 and 256 lanes; docs/performance.md) and pad small sweeps more; changing
+``lanes`` changes results in the last bits, so it is one of a run's settings. 64 suits CPUs; a GPU
+wants thousands of lanes per block.
 
 A chunk is a pure function of its :class:`ChunkTask`, here or on a cluster worker.
 """
