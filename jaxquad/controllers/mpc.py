@@ -77,6 +77,12 @@ INPUT_WEIGHTS = ("feedback", "applied")
 CONSTRAINTS = ("applied", "feedback")
 #: AFMPC's Np_max (the paper's), the default prediction length of the whole family.
 NP_MAX = 20
+#: The closed loop's QP iteration cap. Under vmap only the lanes still running after the warm
+#: start's polish pay for it (the QP's tail in groups). At 100, ill-conditioned saturated steps
+#: (cond(H) 4e3-8e4, 175-380 iterations) stopped over tolerance; 500 solves every closed-loop QP of
+#: the paper studies, and solve_qp's 2000 was no better there and costs more on a QP that never
+#: converges (docs/performance.md, issue 16's thirteenth step).
+QP_MAX_ITER = 500
 
 
 @pytree_dataclass
@@ -158,12 +164,7 @@ class MPC:
     observer: Array
     np_max: int = static_field(default=20)
     n_c: int = static_field(default=3)
-    # Under vmap only the lanes still running after the warm start's polish pay for the cap (the
-    # QP's tail in groups). At 100, ill-conditioned saturated steps (cond(H) 4e3-8e4, 175-380
-    # iterations) stopped over tolerance; 500 solves every closed-loop QP of the paper studies, and
-    # solve_qp's 2000 was no better there and costs more on a QP that never converges
-    # (docs/performance.md, issue 16's thirteenth step).
-    qp_max_iter: int = static_field(default=500)
+    qp_max_iter: int = static_field(default=QP_MAX_ITER)
     qp_polish: bool = static_field(default=True)
 
     @property
@@ -346,7 +347,7 @@ def _mpc(
     n_c: int = 3,
     limits: InputLimits | None = None,
     dt: float = 0.2,
-    qp_max_iter: int = 500,
+    qp_max_iter: int = QP_MAX_ITER,
     qp_tol: float = 1e-6,
     qp_polish: bool = True,
     horizon_update: str = "before-solve",
