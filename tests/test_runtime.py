@@ -158,3 +158,69 @@ def test_the_single_loop_compiler_builds_another_program_that_rounds_differently
         else:
             np.testing.assert_array_equal(b[k], a[k], err_msg=k)
     np.testing.assert_allclose(b["rmse"], a["rmse"], rtol=0, atol=1e-12)  # measured 3.4e-13 rad
+
+
+# A loop of elementwise operations only (no library call, which keeps a loop from being hoisted):
+# XLA builds it as one function when its memory traffic is under the small-loop threshold, as a
+# call tagged xla_cpu_small_call in the compiled program's text.
+def _small_loop(x):
+    import jax
+
+    return jax.lax.fori_loop(0, 50, lambda i, c: c * 1.01 + jax.numpy.cos(c), x)
+
+
+def _hoisted(compiler_options) -> bool:
+    import jax
+    import jax.numpy as jnp
+
+    program = jax.jit(_small_loop, compiler_options=compiler_options).lower(jnp.ones((64, 64), jnp.float32))
+    return "xla_cpu_small_call" in program.compile().as_text()
+
+
+def test_backend_options_reach_the_one_program_that_names_them():
+    # 64 x 64 float32 (16 KiB a trip): over XLA's default threshold of 1 KiB, under 1 GiB.
+    from jaxquad.sweep.backend_options import KEY
+    from jaxquad.sweep.runtime import SMALL_LOOPS
+
+    assert not _hoisted({})
+    assert _hoisted({KEY: SMALL_LOOPS})
+    assert not _hoisted({KEY: "xla_cpu_small_while_loop_byte_threshold=0"})  # (0: XLA's pass off)
+    assert not _hoisted({})  # the process's other programs as they were
+
+
+def test_compile_options_without_backend_options_are_jaxs_own_byte_for_byte_and_the_cache_key_sees_them():
+    import hashlib
+
+    from jax._src import cache_key, compiler
+
+    from jaxquad.sweep import backend_options
+
+    own = compiler.get_compile_options.__wrapped__  # JAX's function, under jaxquad's wrapper
+    for overrides in (None, {}, {"xla_cpu_use_fusion_emitters": False}):
+        ours = compiler.get_compile_options(1, 1, env_options_overrides=overrides)
+        assert ours.SerializeAsString() == own(1, 1, env_options_overrides=overrides).SerializeAsString()
+    base = own(1, 1)
+    extra = backend_options.with_extra_options(base, {"xla_cpu_small_while_loop_byte_threshold": "7"})
+    assert b"xla_cpu_small_while_loop_byte_threshold\x12\x017" in extra.SerializeAsString()
+
+    def key(options) -> str:  # the persistent compilation cache's hash of a program's options
+        h = hashlib.sha256()
+        cache_key._hash_serialized_compile_options(h, options)
+        return h.hexdigest()
+
+    assert key(extra) != key(base) == key(own(1, 1))
+    with pytest.raises(ValueError, match="xla_backend_extra_options: expected key=value"):
+        backend_options.parse("threshold")
+
+
+def test_without_jaxquads_wrapper_xla_refuses_backend_options_rather_than_ignoring_them(monkeypatch):
+    # So a process that lacked the wrapper could not run jaxquad's programs with other settings.
+    import jax
+    from jax._src import compiler
+
+    from jaxquad.sweep.runtime import COMPILER_OPTIONS
+
+    monkeypatch.setattr(compiler, "get_compile_options", compiler.get_compile_options.__wrapped__)
+    jax.clear_caches()  # (no compiled program of an earlier test stands in)
+    with pytest.raises(Exception, match="xla_backend_extra_options.*not a valid message value"):
+        _hoisted(COMPILER_OPTIONS)

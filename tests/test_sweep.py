@@ -99,6 +99,20 @@ def test_determinism_and_chunk_size_invariance_bit_for_bit(tmp_path):
     assert len(a) == 150 and a["sample"].tolist() == list(range(150))
 
 
+def test_a_sample_runs_in_the_same_lane_whatever_the_chunk_size(tmp_path):
+    # Chunks of 100 and of 16 start inside 64-lane blocks (at samples 100, 16, 48, ...): each runs its
+    # samples in the lanes they have in chunks of 64 (i % 64), since the last lanes of a block can
+    # round apart. Measured when every chunk began at lane 0: samples 127, 163 and 191 of these 200
+    # PID loops changed with chunks of 100, 127 and 191 with chunks of 16.
+    path = write_study(tmp_path, samples=200)
+    kw = {"controllers": ["pid"]}
+    a = sweep(path, tmp_path / "a", chunk_size=64, **kw)
+    for size in (100, 16):
+        pd.testing.assert_frame_equal(
+            a, sweep(path, tmp_path / f"{size}", chunk_size=size, **kw), check_exact=True
+        )
+
+
 def test_one_compilation_per_controller(tmp_path):
     path = write_study(tmp_path, samples=50)
     kw = {"chunk_size": 24, "lanes": 24, "controllers": ["pid"]}  # (a width no other test uses)
@@ -504,16 +518,20 @@ def assert_equal_but_the_last_bits(a, b):
 
 
 def test_the_chunk_program_compiles_with_its_options_which_round_float64_in_the_last_bits(tmp_path):
-    """chunk_program compiles with COMPILER_OPTIONS (XLA's CPU loop emitters, per program): its
-    compiled program is not the one XLA's defaults give, and the float64 numbers are those of the
-    defaults' program but for the last bits, which 25 steps of closed loop amplify to at most ~5e-13
-    rad of RMSE (measured, DO-AFMPC; docs/performance.md). PID, one 8-lane block: a cheap program
-    that has the plant's kernels, whose float32 rounding the options change."""
+    """chunk_program compiles with COMPILER_OPTIONS (XLA's CPU loop emitters and every small loop
+    as one function, per program): its compiled program is not the one XLA's defaults give, more of
+    its loops are hoisted, and the float64 numbers are those of the defaults' program but for the
+    last bits, which 25 steps of closed loop amplify to at most ~5e-13 rad of RMSE (measured,
+    DO-AFMPC; docs/performance.md). PID, one 8-lane block: a cheap program that has the plant's
+    kernels, whose float32 rounding the options change."""
     from jaxquad.sweep.chunk import chunk_program
     from jaxquad.sweep.inputs import design_rows
     from jaxquad.sweep.runtime import COMPILER_OPTIONS
 
-    assert COMPILER_OPTIONS == {"xla_cpu_use_fusion_emitters": False}
+    assert COMPILER_OPTIONS == {
+        "xla_cpu_use_fusion_emitters": False,
+        "xla_backend_extra_options": "xla_cpu_small_while_loop_byte_threshold=1073741824",
+    }
     study = load_study(write_study(tmp_path, samples=8, precision="float64"))
     design = draw_design(study)
     samples = np.arange(8)
@@ -524,15 +542,17 @@ def test_the_chunk_program_compiles_with_its_options_which_round_float64_in_the_
         ours = chunk_program.trace(inputs, lanes=8).lower().compile()
         theirs = defaults.trace(inputs, lanes=8).lower().compile()
         assert ours.as_text() != theirs.as_text()
+        assert ours.as_text().count("xla_cpu_small_call") > theirs.as_text().count("xla_cpu_small_call")
         a, b = jax.tree_util.tree_leaves(ours(inputs)), jax.tree_util.tree_leaves(theirs(inputs))
     assert_equal_but_the_last_bits(a, b)
 
 
 def test_a_single_run_and_timing_compile_with_the_chunks_options(tmp_path):
     """The one loop of ``jaxquad simulate`` and of ``[timing]`` is ``simulate`` compiled with
-    COMPILER_OPTIONS (XLA's loop emitters), as the chunk program is: not the program XLA's defaults
-    give, float64 numbers those of the defaults' program but for the last bits (PID, 15 steps: a
-    cheap loop that has the plant's kernels); ``[timing]`` times that program."""
+    COMPILER_OPTIONS (loop emitters, small loops hoisted), as the chunk program is: not the program
+    XLA's defaults give, more of its loops hoisted, float64 numbers those of the defaults' program
+    but for the last bits (PID, 15 steps: a cheap loop that has the plant's kernels); ``[timing]``
+    times that program."""
     from jaxquad.sweep import single, timing
     from jaxquad.sweep.inputs import nominal_inputs
 
@@ -543,6 +563,7 @@ def test_a_single_run_and_timing_compile_with_the_chunks_options(tmp_path):
         ours = single.single_loop.trace(*args).lower().compile()
         theirs = jax.jit(simulate).trace(*args).lower().compile()
         assert ours.as_text() != theirs.as_text()
+        assert ours.as_text().count("xla_cpu_small_call") > theirs.as_text().count("xla_cpu_small_call")
         a, b = jax.tree_util.tree_leaves(ours(*args)), jax.tree_util.tree_leaves(theirs(*args))
     assert_equal_but_the_last_bits(a, b)
     assert timing.single_loop is single.single_loop

@@ -1,6 +1,7 @@
 """Running a study: the samples through every controller, vmapped and chunked, stored in a run folder.
 
-Modules, lowest first: ``runtime`` (precision, devices, compilation cache), ``progress``,
+Modules, lowest first: ``backend_options`` (XLA's per-program backend options), ``runtime``
+(precision, devices, XLA's options, compilation cache), ``progress``,
 ``inputs`` (the batch of closed loops from the study and its design), ``chunk`` (one compiled
 chunk program), ``storage`` (the self-verifying run folder), ``cluster`` and ``executors`` (where
 chunks run), ``timing`` and ``traces``, ``engine`` (:func:`run_sweep`, :func:`resume_sweep`),

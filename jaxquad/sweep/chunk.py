@@ -2,12 +2,14 @@
 
 A chunk of at most ``chunk_size`` samples runs in steps of one block of ``lanes`` samples per
 device (the last padded with copies of its last sample, dropped afterwards), so every step of a
-controller has the same shapes and compiles once, whatever the sample count. The program is
+controller has the same shapes and compiles once, whatever the sample count. Sample i runs in lane
+i % lanes of its block (a chunk that starts inside a block is padded in front too), since the last
+lanes of a block can round differently from the others. The program is
 ``jit(lax.map(vmap(simulate + certificate)))`` over blocks, the blocks sharded over the local
 devices (``jax.shard_map``); a step is its one-block-per-device call, and the chunk queues all
 its steps before it awaits the first, so the caller can count finished blocks. Every block runs
-the same program, so a sample's result does not depend on the chunk size or the device count,
-bit for bit (tests/test_sweep.py).
+the same program and a sample the same lane, so a sample's result does not depend on the chunk
+size or the device count, bit for bit (tests/test_sweep.py).
 
 The certificate of a controller that every sample shares (none of its options sampled, its model
 not following the plant: :func:`jaxquad.study.parameters.controller_varies`) takes that controller
@@ -132,10 +134,11 @@ def chunk_program(
     return jax.shard_map(blocks, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(inputs)
 
 
-def padded(samples: np.ndarray, size: int) -> np.ndarray:
-    """Positions 0..len-1 of ``samples``, then the last repeated up to ``size``."""
+def padded(samples: np.ndarray, size: int, offset: int = 0) -> np.ndarray:
+    """Positions 0..len-1 of ``samples`` after ``offset`` copies of the first, then the last repeated
+    up to ``size``."""
     n = len(samples)
-    return np.concatenate([np.arange(n), np.full(size - n, n - 1)])
+    return np.concatenate([np.zeros(offset, np.int64), np.arange(n), np.full(size - offset - n, n - 1)])
 
 
 def _on_host(tree):
@@ -158,7 +161,12 @@ def run_chunk(task: ChunkTask, devices: int = 1, on_block=None) -> pd.DataFrame:
     study, n = task.study, len(task.samples)
     devices = chunk_devices(task.chunk_size, devices, task.lanes)
     step = task.lanes * devices
-    pad = padded(task.samples, -(-n // step) * step)
+    # Sample i runs in lane i % lanes of its block whatever the chunk size: a chunk that starts
+    # inside a block is padded in front. A lane's last bits can differ from another's (the last
+    # lanes of a block round apart: 23 of 200 PID samples changed between chunks of 64 and of 100
+    # when every chunk began at lane 0), so a sample's lane is part of its result.
+    offset = int(task.samples[0]) % task.lanes if n else 0
+    pad = padded(task.samples, -(-(offset + n) // step) * step, offset)
     rows = {k: v[pad] for k, v in task.rows.items()}
     samples = np.asarray(task.samples)[pad]
     shared = not controller_varies(study, task.controller)
@@ -176,9 +184,9 @@ def run_chunk(task: ChunkTask, devices: int = 1, on_block=None) -> pd.DataFrame:
         done = []
         for i, out in enumerate(running):
             done.append(flatten(*jax.device_get(out)))
-            if on_block is not None:
-                on_block(min(step, n - i * step))
-    cols = {k: np.concatenate([d[k] for d in done])[:n] for k in done[0]}
+            if on_block is not None:  # the step's real samples
+                on_block(min((i + 1) * step, offset + n) - max(i * step, offset))
+    cols = {k: np.concatenate([d[k] for d in done])[offset : offset + n] for k in done[0]}
     return pd.DataFrame(
         {
             "controller": task.controller,

@@ -5,7 +5,9 @@ precision is the context :func:`precision`, restored on exit. The process-wide c
 :func:`use_cpu_devices`, :func:`use_sequential_schedule` and :func:`use_single_loop_compiler` (both
 for one closed loop at a time) and :func:`use_compilation_cache`, are opt-in calls that the command
 line makes (and a Python caller may make) before JAX's first operation. :data:`COMPILER_OPTIONS`
-are XLA's options for the programs jaxquad compiles itself, given per program.
+are XLA's options for the programs jaxquad compiles itself, given per program; one of them is a
+backend option, which this module's import lets a jit pass on (:mod:`jaxquad.sweep.backend_options`
+wraps one JAX function, and leaves the options of every program that names none as they were).
 """
 
 from __future__ import annotations
@@ -14,6 +16,12 @@ import os
 from pathlib import Path
 
 import jax
+
+from jaxquad.sweep import backend_options
+
+# COMPILER_OPTIONS name a backend option, which only the wrapper passes on (a program that names
+# one does not compile without it): in place before any of jaxquad's programs compiles.
+backend_options.install()
 
 
 def precision(name: str):
@@ -46,19 +54,30 @@ def use_cpu_devices() -> int:
     return jax.local_device_count()
 
 
+#: XLA's CPU setting (a backend option) of the memory traffic per loop under which a loop without a
+#: library call is compiled as one function instead of one runtime task per operation and iteration;
+#: the default, 1 KiB, leaves out a 20-step condensing. 1 GiB leaves out no loop of a closed loop.
+SMALL_LOOPS = "xla_cpu_small_while_loop_byte_threshold=1073741824"
+
 #: XLA's options for the programs jaxquad compiles itself: the sweep's chunk program and the single
 #: loop of ``jaxquad simulate`` and of a study's ``[timing]``. Given per program
 #: (``jax.jit(..., compiler_options=...)``), not per process, so that every process that runs them
 #: (this one, a cluster worker, a caller of the Python API) compiles the same program and gets the
-#: same numbers, and JAX's compilation cache keys on them. XLA's CPU loop emitters instead of its
-#: newer MLIR fusion emitters: the MPC family's chunk program compiles in about a quarter less time
-#: and runs as fast, DO-AFMPC's single loop in about a third less and runs as fast
-#: (docs/performance.md). Some kernels round differently in the last bit (the plant's, in float32),
+#: same numbers, and JAX's compilation cache keys on them. Each changes how XLA builds the program,
+#: not what it computes; some kernels round differently in the last bit (the plant's, in float32),
 #: which a closed loop amplifies as it does any rounding change (another ``lanes`` too): float64
-#: metrics move in their last digits (RMSEs by 5e-13 rad at most, measured), float32 mean RMSEs by
-#: up to 1.3 of their standard errors on paper-inertia, the paper's verdicts the same. A field of
-#: XLA's debug options that only its CPU compiler reads.
-COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+#: metrics move in their last digits, float32 mean RMSEs by a fraction of their standard errors,
+#: the paper's verdicts stay the same (docs/performance.md).
+COMPILER_OPTIONS = {
+    # XLA's CPU loop emitters instead of its newer MLIR fusion emitters: the MPC family's chunk
+    # program compiles in about a quarter less time and runs as fast, DO-AFMPC's single loop in
+    # about a third less.
+    "xla_cpu_use_fusion_emitters": False,
+    # Small loops as one function each (SMALL_LOOPS): a one-core chunk step about 9% faster, and
+    # the chunk program compiles no slower (docs/performance.md). A map entry of XLA's debug
+    # options, which a jit's compiler_options reach only through backend_options.
+    backend_options.KEY: SMALL_LOOPS,
+}
 
 #: The XLA flag of :func:`use_sequential_schedule`.
 SCHEDULE_FLAG = "xla_cpu_enable_concurrency_optimized_scheduler"
@@ -71,10 +90,9 @@ SINGLE_LOOP_FLAGS = {
     # cost per call is large next to a 6 x 6 product, and a library call keeps its loop from
     # becoming one function (the next flag).
     "xla_cpu_experimental_ynn_fusion_type": "",
-    # Compile every loop as one function, not as one runtime task per operation per iteration.
-    # XLA does this for loops that access fewer bytes than the threshold (default 1 KiB, which a
-    # 20-step condensing already exceeds); 1 GiB leaves no loop of one closed loop out.
-    "xla_backend_extra_options": "xla_cpu_small_while_loop_byte_threshold=1073741824",
+    # Small loops as one function each (SMALL_LOOPS), for every program of the process: what
+    # COMPILER_OPTIONS gives jaxquad's own programs, here for a caller's jax.jit(simulate) too.
+    "xla_backend_extra_options": SMALL_LOOPS,
 }
 
 
@@ -124,9 +142,12 @@ def use_single_loop_compiler() -> bool:
     schedule alone (float32; float64 21-29 against 57), for about 1 s more compile time per
     program. The numbers round differently, not differently computed: float64 results agree with
     XLA's default to 1e-9 (tests/test_runtime.py) and float32 RMSEs to about 2e-5 rad (the snippet
-    of docs/simulate.md, tests/test_docs_site.py). A batched sweep gains nothing from it (its
-    kernels are already large), so only a caller who asks gets it; ``jaxquad simulate``, whose one
-    short run is mostly compile time, keeps the sequential schedule alone.
+    of docs/simulate.md, tests/test_docs_site.py). jaxquad's own programs hoist their small loops
+    anyway, per program (:data:`COMPILER_OPTIONS`); what this adds, YNNPACK off (so the loops with
+    its fusions are hoisted too) and the sequential schedule, the batched sweep does not gain from
+    (its kernels are large, and without YNNPACK its chunk step measured slower), so only a caller who
+    asks gets it; ``jaxquad simulate``, whose one short run is mostly compile time, asks for the
+    sequential schedule alone.
 
     Like :func:`use_sequential_schedule`: only before JAX's first operation; a flag that the
     process's ``XLA_FLAGS`` already names is left as it is. Returns whether every one of these
