@@ -46,6 +46,7 @@ QUICK = {
     "bench_gradient.py": ["--batch", "32", "--repeats", "2"],
     "bench_first_run.py": ["--repeats", "1"],
     "bench_compile.py": ["--repeats", "1"],
+    "bench_chunk_options.py": ["--repeats", "2"],
 }
 
 
