@@ -101,8 +101,8 @@ def test_determinism_and_chunk_size_invariance_bit_for_bit(tmp_path):
 
 def test_a_sample_runs_in_the_same_lane_whatever_the_chunk_size(tmp_path):
     # Chunks of 100 and of 16 start inside 64-lane blocks (at samples 100, 16, 48, ...): each runs its
-    # samples in the lanes they have in chunks of 64 (i % 64), since the last lanes of a block can
-    # round apart. Measured when every chunk began at lane 0: samples 127, 163 and 191 of these 200
+    # samples in the lanes they have in chunks of 64 (i % 64), since a block's lanes do not all
+    # round alike. Measured when every chunk began at lane 0: samples 127, 163 and 191 of these 200
     # PID loops changed with chunks of 100, 127 and 191 with chunks of 16.
     path = write_study(tmp_path, samples=200)
     kw = {"controllers": ["pid"]}
@@ -111,6 +111,24 @@ def test_a_sample_runs_in_the_same_lane_whatever_the_chunk_size(tmp_path):
         pd.testing.assert_frame_equal(
             a, sweep(path, tmp_path / f"{size}", chunk_size=size, **kw), check_exact=True
         )
+
+
+def test_a_saved_trace_is_its_rows_own_run(tmp_path):
+    # The 100 worst of 200 PID loops rerun for traces.parquet, each in its lane of the sweep: the
+    # largest |error| per axis recomputed from the trace in numpy (float32, as the loop computes it;
+    # a subtraction and a maximum, exact) is the row's, bit for bit. Rerun in lanes 0..99, as before,
+    # sample 191 (lane 63 in the sweep, 31 there) had another pitch error in the 7th digit.
+    path = write_study(tmp_path, samples=200)
+    res = sweep(path, tmp_path / "r", chunk_size=64, save_traces=100, controllers=["pid"]).set_index("sample")
+    traces = pd.read_parquet(tmp_path / "r" / "traces.parquet")
+    assert traces["sample"].nunique() == 100
+    for s, g in traces.groupby("sample"):
+        g = g.sort_values("k")
+        keep = (g["k"] >= 1) & g["valid"]
+        for a in ("roll", "pitch", "yaw"):
+            e = g[f"{a}_rad"].to_numpy(np.float32) - g[f"ref_{a}_rad"].to_numpy(np.float32)
+            worst = max(float(np.max(np.abs(e[keep.to_numpy()]), initial=0)), 0.0)
+            assert worst == res.loc[s, f"max_abs_error_{a}_rad"], (s, a)
 
 
 def test_one_compilation_per_controller(tmp_path):

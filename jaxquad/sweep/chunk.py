@@ -3,8 +3,8 @@
 A chunk of at most ``chunk_size`` samples runs in steps of one block of ``lanes`` samples per
 device (the last padded with copies of its last sample, dropped afterwards), so every step of a
 controller has the same shapes and compiles once, whatever the sample count. Sample i runs in lane
-i % lanes of its block (a chunk that starts inside a block is padded in front too), since the last
-lanes of a block can round differently from the others. The program is
+i % lanes of its block (a chunk that starts inside a block is padded in front too), since a
+block's lanes do not all round alike. The program is
 ``jit(lax.map(vmap(simulate + certificate)))`` over blocks, the blocks sharded over the local
 devices (``jax.shard_map``); a step is its one-block-per-device call, and the chunk queues all
 its steps before it awaits the first, so the caller can count finished blocks. Every block runs
@@ -162,9 +162,9 @@ def run_chunk(task: ChunkTask, devices: int = 1, on_block=None) -> pd.DataFrame:
     devices = chunk_devices(task.chunk_size, devices, task.lanes)
     step = task.lanes * devices
     # Sample i runs in lane i % lanes of its block whatever the chunk size: a chunk that starts
-    # inside a block is padded in front. A lane's last bits can differ from another's (the last
-    # lanes of a block round apart: 23 of 200 PID samples changed between chunks of 64 and of 100
-    # when every chunk began at lane 0), so a sample's lane is part of its result.
+    # inside a block is padded in front. A lane's last bits can differ from another's (XLA's
+    # vectorised loops do not treat all lanes alike: 23 of 200 PID samples changed between chunks
+    # of 64 and of 100 when every chunk began at lane 0), so a sample's lane is part of its result.
     offset = int(task.samples[0]) % task.lanes if n else 0
     pad = padded(task.samples, -(-(offset + n) // step) * step, offset)
     rows = {k: v[pad] for k, v in task.rows.items()}

@@ -1,4 +1,5 @@
-"""Time series of a sweep's worst samples (``traces.parquet``), rerun through a padded chunk."""
+"""Time series of a sweep's worst samples (``traces.parquet``), rerun through a padded chunk, each sample
+in its own lane."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pandas as pd
 from jaxquad.dynamics import AXES
 from jaxquad.study.parameters import controller_varies
 from jaxquad.study.spec import Study
-from jaxquad.sweep.chunk import chunk_program, padded, padded_size
+from jaxquad.sweep.chunk import chunk_program, padded_size
 from jaxquad.sweep.inputs import design_rows, loop_inputs
 from jaxquad.sweep.runtime import precision
 
@@ -22,6 +23,24 @@ def worst_samples(results: pd.DataFrame, controller: str, count: int) -> np.ndar
     return np.sort(g["sample"].to_numpy()[order[:count]])
 
 
+def in_own_lanes(picked: np.ndarray, lanes: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """A batch of whole blocks (at least ``size`` lanes) in which each of the ``picked`` samples runs in
+    lane ``sample % lanes``, its lane in the sweep (:func:`jaxquad.sweep.chunk.run_chunk`: a lane's
+    last bits can differ from another's), so that a trace is its row's own run. Returns the
+    position in ``picked`` of the sample at each position of the batch (the first where a position
+    is only padding) and each picked sample's position in the batch. Samples of the same lane go
+    to successive blocks."""
+    lane = np.asarray(picked) % lanes
+    by_lane = np.argsort(lane, kind="stable")
+    first = np.searchsorted(lane[by_lane], lane[by_lane])  # where each one's lane begins in by_lane
+    block = np.empty(len(lane), np.int64)
+    block[by_lane] = np.arange(len(lane)) - first  # rank among the samples of the same lane
+    where = block * lanes + lane
+    order = np.zeros(max(size, (int(block.max(initial=0)) + 1) * lanes), np.int64)
+    order[where] = np.arange(len(lane))
+    return order, where
+
+
 def traces(
     study: Study, design, results: pd.DataFrame, count: int, chunk_size: int, lanes: int
 ) -> pd.DataFrame:
@@ -30,13 +49,14 @@ def traces(
     with precision(study.precision), jax.default_matmul_precision("highest"):  # as run_chunk
         for c in results["controller"].unique():
             picked = worst_samples(results, c, count)
-            samples = picked[padded(picked, padded_size(max(chunk_size, len(picked)), 1, lanes))]
+            order, where = in_own_lanes(picked, lanes, padded_size(max(chunk_size, len(picked)), 1, lanes))
+            samples = picked[order]
             inputs = loop_inputs(study, c, design_rows(design, samples), samples)
             shared = not controller_varies(study, c)
             _, _, traj = chunk_program(
                 inputs, with_trajectory=True, devices=1, lanes=lanes, shared_controller=shared
             )
-            for j, s in enumerate(picked):
+            for j, s in zip(where, picked, strict=True):
                 t, x, r = (np.asarray(v[j]) for v in (traj.t, traj.x, traj.reference))
                 u = np.vstack([np.asarray(traj.control.u[j]), np.full((1, 3), np.nan)])
                 cols = {
