@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import time
 from pathlib import Path
@@ -29,7 +28,7 @@ from jaxquad.study.parameters import controller_varies
 from jaxquad.study.parse import load_study
 from jaxquad.sweep.chunk import LANES, chunk_program
 from jaxquad.sweep.inputs import design_rows, loop_inputs
-from jaxquad.sweep.runtime import COMPILER_OPTIONS, precision
+from jaxquad.sweep.runtime import COMPILER_OPTIONS, precision, usable_cores
 from jaxquad.sweep.storage import write_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -91,7 +90,7 @@ def main() -> None:
         "controller": args.controller,
         "samples": args.samples,
         "devices": devices,
-        "usable_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "usable_cores": usable_cores(),
         "metrics_bit_for_bit": same,
         "results": results,
     }

@@ -92,7 +92,7 @@ SINGLE_LOOP_FLAGS = {
     "xla_cpu_experimental_ynn_fusion_type": "",
     # Small loops as one function each (SMALL_LOOPS), for every program of the process: what
     # COMPILER_OPTIONS gives jaxquad's own programs, here for a caller's jax.jit(simulate) too.
-    "xla_backend_extra_options": SMALL_LOOPS,
+    backend_options.KEY: SMALL_LOOPS,
 }
 
 
