@@ -321,21 +321,23 @@ def _polish_start(d: _Scaled, y) -> _PolishCarry:
     return _PolishCarry((y > 0) & jnp.isfinite(d.up), (y < 0) & jnp.isfinite(d.lo), y, accepted)
 
 
-def _first_active(act: Array, n: int, dtype) -> tuple[Array, Array]:
-    """The first ``k = min(n, m)`` of the ``m`` rows that ``act`` marks, as a 0/1 selection ``S``
-    (k, m), ``S[i, j] = 1`` where row ``j`` is the ``i``-th active one, and the (k,) mask of the
-    slots that hold one.
+def _first_active(act: Array, n: int) -> tuple[Array, Array, Array]:
+    """The first ``k = min(n, m)`` of the ``m`` rows that ``act`` marks: ``rows`` (k,), the index
+    of the ``i``-th active row in slot ``i``; ``valid`` (k,), the slots that hold one; ``pos``
+    (m,), each row's place among the active rows.
 
     An equality-constrained QP in ``n`` variables has at most ``n`` independent active rows, so
     ``k`` slots hold every active set that can be a solution's; a guess with more rows than that
     is dependent, the rows after the ``k``-th get no multiplier, and the criterion judges the
-    result like any other guess. Products with ``S`` only copy entries, so the gathered system
-    is exactly ``M_AA``.
+    result like any other guess. The system is gathered by index, so it is exactly ``M_AA``
+    (selection products ``S M S'`` gave the same numbers, bit for bit, at ten times the
+    arithmetic: the chunk step measured 10% slower with them).
     """
     pos = jnp.cumsum(act.astype(jnp.int32)) - 1
     slots = jnp.arange(min(n, act.shape[0]))
-    sel = act[None, :] & (pos[None, :] == slots[:, None])
-    return sel.astype(dtype), (slots <= pos[-1]).astype(dtype)
+    hit = act[None, :] & (pos[None, :] == slots[:, None])
+    rows = jnp.sum(jnp.where(hit, jnp.arange(act.shape[0])[None, :], 0), axis=1)
+    return rows, slots <= pos[-1], pos
 
 
 def _polish(d: _Scaled, carry: _PolishCarry, tol, passes: int, until_accepted: bool = False) -> _PolishCarry:
@@ -362,11 +364,14 @@ def _polish(d: _Scaled, carry: _PolishCarry, tol, passes: int, until_accepted: b
         act = act_up | act_lo
         bnd = jnp.where(act_up, d.up, jnp.where(act_lo, d.lo, 0))
         # M_AA y_A = q_A - b_A and y = 0 off A, on the first n active rows gathered into fixed
-        # shape (n, not m: 9 of the MPC's 18 rows) as K = S M S' + diag(1 - valid).
-        sel, valid = _first_active(act, d.x0.shape[0], dtype)
-        kmat = sel @ d.ms @ sel.T + jnp.diag(1 - valid)
+        # shape (n, not m: 9 of the MPC's 18 rows) as K = M[rows, rows] + diag(empty slots).
+        rows, valid, pos = _first_active(act, d.x0.shape[0])
+        k = rows.shape[0]
+        both = valid[:, None] & valid[None, :]
+        kmat = jnp.where(both, d.ms[rows[:, None], rows], 0) + jnp.diag((~valid).astype(dtype))
         r = linalg.cholesky(kmat, floor)
-        yp = sel.T @ linalg.solve_upper_t(r, linalg.solve_lower(r, sel @ (d.q - bnd)))
+        y_slots = linalg.solve_upper_t(r, linalg.solve_lower(r, jnp.where(valid, (d.q - bnd)[rows], 0)))
+        yp = jnp.where(act & (pos < k), y_slots[jnp.clip(pos, 0, k - 1)], 0)
         zp = d.q - d.ms @ yp
         # Wrong-signed multipliers are zeroed; if they were significant the
         # criterion below rejects the result.
