@@ -47,6 +47,7 @@ QUICK = {
     "bench_first_run.py": ["--repeats", "1"],
     "bench_compile.py": ["--repeats", "1"],
     "bench_chunk_options.py": ["--repeats", "2"],
+    "bench_chunk_step.py": ["--repeats", "2", "--rounds", "1"],
 }
 
 

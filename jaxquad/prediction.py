@@ -17,13 +17,17 @@ x_j = A x_{j-1} + B u_{j-1} + R and dx_j/dU = A dx_{j-1}/dU + B E_{j-1}, one
 (6x6)(6x(1+3Nc)) product of [x_j | dx_j/dU] per step, instead of gathering powers
 of A into block-Toeplitz matrices.
 
-Under ``vmap`` (a sweep's 64-lane blocks) the recursion has a batching rule of its own
-(:func:`_predict_lanes_last`): the lanes go last, so each step's product is six broadcast
+Under ``vmap`` (a sweep's 64-lane blocks) the cost has a batching rule of its own
+(:func:`_cost_lanes_last`): the lanes go last, so each step's product is six broadcast
 multiply-adds over (6, 1+3Nc, lanes) arrays, one elementwise kernel, where a ``vmap``-ed ``@`` is a
 batched dot of 6 x 6 matrices (measured in 64-lane blocks, float32, one core: 4.5 against 6.4 us
-per condensing, the H and g products included). Its numbers are the per-sample recursion's but
-for rounding (the product's sum runs in another order). Derivatives (the certificate's Jacobian,
-tuning's gradients) go through the per-sample recursion, batched or not.
+per condensing). The same steps add their terms of H and g, ``dy_j' Q_j dy_j`` and
+``dy_j' Q_j e_j``, as broadcast multiply-adds over the lanes, so the outputs of the horizon are
+never stored and only H and g are put back lanes first. (The stored outputs, put lanes first for
+batched dots of H and g, cost more than the recursion: their transposes alone were 13% of a
+DO-AFMPC chunk step in a profile; the chunk step measured 12-17% faster without them.) Its numbers
+are the per-sample cost's but for rounding (the sums run in another order). Derivatives (the
+certificate's Jacobian, tuning's gradients) go through the per-sample cost, batched or not.
 """
 
 from __future__ import annotations
@@ -76,16 +80,21 @@ def condense(
     Returns:
         QPCost for U in R^{3 Nc}.
     """
+    weights = horizon_weights(horizon, r_future.shape[0], x.dtype)[:, None] * q  # (np_max, 3)
+    H, g = _cost(model.A, model.B, model.R, x, r_future, weights, w, n_c)
+    return QPCost(H=H, g=g)
+
+
+def _cost_one(A, B, R, x, r_future, weights, w, n_c: int) -> tuple[Array, Array]:
+    """(H, g) of one sample: the prediction's outputs [y_j | dy_j/dU] and their weighted sums."""
     np_max = r_future.shape[0]
-    dtype = x.dtype
-    outputs = jnp.swapaxes(_predict(model.A, model.B, model.R, x, np_max, n_c), 0, 1)  # (np_max, 3, 1 + 3Nc)
+    outputs = _predict_one(A, B, R, x, np_max, n_c)  # (np_max, 3, 1 + 3Nc)
     y_free, dy_dU = outputs[..., 0], outputs[..., 1:]
-    weights = horizon_weights(horizon, np_max, dtype)[:, None] * q  # (np_max, 3)
     err = y_free - r_future
     wdy = weights[..., None] * dy_dU  # (np_max, 3, 3Nc)
     H = 2.0 * (jnp.einsum("joa,job->ab", dy_dU, wdy) + jnp.diag(jnp.tile(w, n_c)))
     g = 2.0 * jnp.einsum("joa,jo->a", wdy, err)
-    return QPCost(H=0.5 * (H + H.T), g=g)
+    return 0.5 * (H + H.T), g
 
 
 # --------------------------------------------------------------------------
@@ -109,10 +118,7 @@ def _recursion_inputs(B: Array, R: Array, x: Array, np_max: int, n_c: int, lane_
 
 
 def _predict_one(A: Array, B: Array, R: Array, x: Array, np_max: int, n_c: int) -> Array:
-    """The outputs [y_j | dy_j/dU] of the prediction over np_max steps, (3, np_max, 1 + 3Nc): output
-    first, so that under a plain ``vmap`` the lanes come first, as in the batching rule's result
-    (a scan stacks its outputs ahead of the lanes; a transpose puts them first). The two must agree:
-    JAX records a batched call's output axes from one and may take its values from the other.
+    """The outputs [y_j | dy_j/dU] of the prediction over np_max steps, (np_max, 3, 1 + 3Nc).
 
     The free response and its derivative side by side, [x_j | dx_j/dU] (6, 1 + 3Nc), so each step
     is one product: under a plain vmap two tiny dots per step cost more than one (measured, 64-lane
@@ -124,47 +130,62 @@ def _predict_one(A: Array, B: Array, R: Array, x: Array, np_max: int, n_c: int) 
         xg = A @ xg + offset * mask[None, :]
         return xg, xg[out]
 
-    return jnp.swapaxes(jax.lax.scan(step, start, masks)[1], 0, 1)
+    return jax.lax.scan(step, start, masks)[1]
 
 
-def _predict_lanes_last(axis_size, in_batched, A, B, R, x, *, np_max: int, n_c: int):
-    """The batching rule of :func:`_predict`: the same recursion with the lanes last (module
-    docstring). Each step's product is ``sum_k A[:, k] xg[k]`` in order of k, one broadcast
-    multiply-add per k over (6, 1 + 3Nc, L): XLA fuses them into one elementwise kernel."""
-    A, B, R, x = (jnp.moveaxis(a, 0, -1) for a in all_batched(axis_size, in_batched, A, B, R, x))
+def _cost_lanes_last(axis_size, in_batched, A, B, R, x, r_future, weights, w, *, n_c: int):
+    """The batching rule of :func:`_cost`: the recursion with the lanes last (module docstring).
+    Each step's product is ``sum_k A[:, k] xg[k]`` in order of k, one broadcast multiply-add per k
+    over (6, 1 + 3Nc, L), and the step's terms of H and g, output by output, are added to the sums
+    it carries: XLA fuses each into one elementwise kernel."""
+    args = all_batched(axis_size, in_batched, A, B, R, x, r_future, weights, w)
+    A, B, R, x, r_future, weights, w = (jnp.moveaxis(a, 0, -1) for a in args)
+    np_max = r_future.shape[0]
     offset, masks, start = _recursion_inputs(B, R, x, np_max, n_c, lane_axes=(axis_size,))
+    n_dec = start.shape[1] - 1
 
-    def step(xg, mask):
+    def step(carry, inputs):
+        xg, hs, gs = carry
+        mask, weight, ref = inputs  # (1 + 3Nc,), (3, L), (3, L)
         prod = A[:, 0, None, :] * xg[0][None]
         for k in range(1, A.shape[1]):
             prod = prod + A[:, k, None, :] * xg[k][None]
         xg = prod + offset * mask[None, :, None]
-        return xg, jnp.stack([xg[i] for i in OUTPUT_INDEX])
+        for o, i in enumerate(OUTPUT_INDEX):  # y_j's rows: [free response | dy/dU] (1 + 3Nc, L)
+            dy = xg[i, 1:]
+            wdy = weight[o] * dy
+            hs = hs + dy[:, None] * wdy[None]
+            gs = gs + wdy * (xg[i, 0] - ref[o])
+        return (xg, hs, gs), None
 
-    outputs = jax.lax.scan(step, start, masks)[1]  # (np_max, 3, 1 + 3Nc, L)
-    return jnp.transpose(outputs, (3, 1, 0, 2)), True  # (L, 3, np_max, 1 + 3Nc)
+    zero = jnp.zeros((n_dec, n_dec, axis_size), x.dtype), jnp.zeros((n_dec, axis_size), x.dtype)
+    hs, gs = jax.lax.scan(step, (start, *zero), (masks, weights, r_future))[0][1:]
+    eye = jnp.eye(n_dec, dtype=hs.dtype)[:, :, None]
+    H = 2.0 * (hs + eye * jnp.tile(w, (n_c, 1))[None])
+    H = 0.5 * (H + jnp.swapaxes(H, 0, 1))
+    return (jnp.moveaxis(H, -1, 0), jnp.moveaxis(2.0 * gs, -1, 0)), (True, True)
 
 
 @functools.cache
-def _batched_recursion(np_max: int, n_c: int):
-    """:func:`_predict_one` for static sizes, with :func:`_predict_lanes_last` as its vmap."""
+def _batched_cost(n_c: int):
+    """:func:`_cost_one` for a static Nc, with :func:`_cost_lanes_last` as its vmap."""
 
     @jax.custom_batching.custom_vmap
-    def predict(A, B, R, x):
-        return _predict_one(A, B, R, x, np_max, n_c)
+    def cost(A, B, R, x, r_future, weights, w):
+        return _cost_one(A, B, R, x, r_future, weights, w, n_c)
 
-    predict.def_vmap(functools.partial(_predict_lanes_last, np_max=np_max, n_c=n_c))
-    return predict
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(4, 5))
-def _predict(A: Array, B: Array, R: Array, x: Array, np_max: int, n_c: int) -> Array:
-    """:func:`_predict_one`, with :func:`_predict_lanes_last` as its batching rule."""
-    return _batched_recursion(np_max, n_c)(A, B, R, x)
+    cost.def_vmap(functools.partial(_cost_lanes_last, n_c=n_c))
+    return cost
 
 
-@_predict.defjvp
-def _predict_jvp(np_max, n_c, primals, tangents):
-    # The per-sample recursion's own derivative (batched by plain vmap where it is batched): the
+@functools.partial(jax.custom_jvp, nondiff_argnums=(7,))
+def _cost(A, B, R, x, r_future, weights, w, n_c: int) -> tuple[Array, Array]:
+    """:func:`_cost_one`, with :func:`_cost_lanes_last` as its batching rule."""
+    return _batched_cost(n_c)(A, B, R, x, r_future, weights, w)
+
+
+@_cost.defjvp
+def _cost_jvp(n_c, primals, tangents):
+    # The per-sample cost's own derivative (batched by plain vmap where it is batched): the
     # batching rule is for the forward pass of sweeps, which differentiate nothing.
-    return jax.jvp(lambda *a: _predict_one(*a, np_max, n_c), primals, tangents)
+    return jax.jvp(lambda *a: _cost_one(*a, n_c), primals, tangents)

@@ -89,17 +89,21 @@ def test_vmap_uses_the_lanes_last_recursion_and_equals_a_loop(rng, dtype, rtol):
     batched = jax.jit(jax.vmap(lambda *a: cost(*a, dtype=dtype)))(*args)
     one = jax.jit(lambda *a: cost(*a, dtype=dtype))
     looped = [one(*(a[i] for a in args)) for i in range(LANES)]
-    # Only the order of each step's six-term sums differs (float32: a few ulps of H's entries).
+    # Only the order of the sums differs, each step's six terms and H's and g's 60 (float32: a few
+    # ulps of H's entries).
     scale = max(float(jnp.max(jnp.abs(h))) for h, _ in looped)
     for i, (H, g) in enumerate(looped):
         np.testing.assert_allclose(batched[0][i], H, rtol=rtol, atol=rtol * scale)
         np.testing.assert_allclose(batched[1][i], g, rtol=rtol, atol=rtol * scale)
-    # The batching rule is the one at work: the prediction's scan has no dot left in it (a plain vmap
-    # has a batched dot there), while the per-sample recursion keeps its product.
+    # The batching rule is the one at work: one scan, the recursion that also sums H and g, and no
+    # dot left (a plain vmap has batched dots there), while the per-sample recursion keeps its
+    # product and the sums their einsums.
     vmapped = jax.make_jaxpr(jax.vmap(lambda *a: cost(*a, dtype=dtype)))(*args).jaxpr
     single = jax.make_jaxpr(lambda *a: cost(*a, dtype=dtype))(*(a[0] for a in args)).jaxpr
-    assert [_primitives(b, []).count("dot_general") for b in _scan_bodies(vmapped, [])] == [0]
+    assert _primitives(vmapped, []).count("dot_general") == 0
+    assert len(_scan_bodies(vmapped, [])) == 1
     assert [_primitives(b, []).count("dot_general") for b in _scan_bodies(single, [])] == [1]
+    assert _primitives(single, []).count("dot_general") == 3
 
 
 def test_vmap_with_a_shared_model_equals_a_loop(rng):
