@@ -51,6 +51,34 @@ def test_metrics_match_a_direct_numpy_computation():
     assert not bool(m.diverged) and int(m.diverged_step) == -1
 
 
+def test_each_step_previews_the_reference_at_its_own_sample_times():
+    """At step k a controller sees r(k dt), ..., r((k + preview) dt), to the last step and past the
+    run's end, whatever its preview (a reference read from a precomputed table would have to reach
+    that far: a dynamic slice past a table's end is shifted, not cut). Against numpy's sinusoid in
+    float64: neighbouring samples differ by ~0.1 rad, rounding by ~1e-16."""
+    base = pid()
+
+    class LongPreview:  # PID, asking for seven samples of preview
+        preview = 7
+        limits = base.limits
+
+        def init(self, x):
+            return base.init(x)
+
+        def step(self, state, x, preview):
+            return base.step(state, x, preview[:2])
+
+    steps = 12
+    scenario = paper_scenario("tracking", steps=steps)
+    run = jax.jit(lambda s, p: simulate(LongPreview(), s, p, probe=lambda c, x, r: r))
+    seen = np.asarray(run(scenario, plant(NOMINAL)).probe)
+    t = (np.arange(steps)[:, None] + np.arange(8)[None, :]) * float(scenario.dt)
+    r = jax.tree_util.tree_map(np.asarray, scenario.reference)
+    expected = r.offset + r.amplitude * np.sin(r.omega * t[..., None] + r.phase)
+    assert seen.shape == (steps, 8, 3)
+    np.testing.assert_allclose(seen, expected, rtol=0, atol=1e-14)
+
+
 def test_settling_time_on_hover_from_an_offset():
     scenario = paper_scenario("hover-disturbance", disturbance_amplitude=0.0, steps=100)
     x0 = jnp.asarray([0.3, 0, -0.2, 0, 0.1, 0])
