@@ -89,6 +89,9 @@ def main() -> None:
     if args.child:
         child(args.controller, args.samples, args.repeats)
         return
+    from bench_closed_loop import machine_record
+
+    from jaxquad.sweep.runtime import usable_cores
     from jaxquad.sweep.storage import write_atomic
 
     trees = {"this": None} | ({"compare": args.compare.resolve()} if args.compare else {})
@@ -119,8 +122,11 @@ def main() -> None:
     same = len({d for r in results.values() for d in r["metrics_sha256"]}) == 1
     if args.compare:
         print(f"metrics the same bit for bit in both trees: {same}")
+    # Which machine and how many of its cores the children could use (taskset -c 1 is the one-core
+    # figure: the children inherit it), with the date.
     record = {
-        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        **machine_record(),
+        "usable_cores": usable_cores(),
         "command": "python benchmarks/bench_chunk_step.py",
         "controller": args.controller,
         "samples": args.samples,
