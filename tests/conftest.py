@@ -14,6 +14,9 @@ import jax
 import numpy as np
 import pytest
 
+# ``--compile-times PATH``: each test's XLA compile seconds (tests/compile_times.py).
+from compile_times import pytest_addoption, pytest_configure, pytest_terminal_summary  # noqa: F401
+
 # The CLI keeps compiled programs in ~/.cache/jaxquad/xla; tests write nothing outside their temporary
 # folders: the CLI's default is off, and the run shares one cache of its own (``compilation_cache``).
 os.environ["JAXQUAD_COMPILE_CACHE"] = "0"

@@ -62,13 +62,12 @@ def trace_counts(client) -> list[int]:
 def test_a_local_cluster_gives_the_results_of_a_local_run_bit_for_bit(tmp_path):
     path = write_study(tmp_path, samples=100)
     # The local run first: the workers then take its programs from the test run's compilation cache.
-    # Blocks of 32 lanes: each chunk of 32 one block, no padding (the block width is the run's setting).
-    local = sweep(path, tmp_path / "local", chunk_size=32, lanes=32)
+    # Chunks of 32, each one padded block of the default 64 lanes: the programs tests/test_sweep.py
+    # compiles for this study, not programs of their own (~20 s of compile for the MPC family's).
+    local = sweep(path, tmp_path / "local", chunk_size=32)
     with local_cluster() as cl, Client(cl) as client:
         count_traces(client)
-        remote = sweep(
-            path, tmp_path / "remote", chunk_size=32, lanes=32, devices=None, scheduler=cl.scheduler_address
-        )
+        remote = sweep(path, tmp_path / "remote", chunk_size=32, devices=None, scheduler=cl.scheduler_address)
         # Two controllers, four chunks each: every worker traced each controller it ran at most once.
         counts = trace_counts(client)
         assert sum(counts) >= 2 and max(counts) <= 2
@@ -90,7 +89,7 @@ def test_a_local_cluster_gives_the_results_of_a_local_run_bit_for_bit(tmp_path):
 def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
     path = write_study(tmp_path, samples=320)  # 20 chunks: both workers stay busy long after the first
     out = tmp_path / "remote"
-    kw = {"chunk_size": 16, "lanes": 16, "controllers": ["do-afmpc"]}  # one unpadded block per chunk
+    kw = {"chunk_size": 16, "controllers": ["do-afmpc"]}  # one padded block of 64 lanes per chunk
     local = sweep(path, tmp_path / "local", **kw)  # first: the workers take its program from the cache
     with local_cluster() as cl, Client(cl) as client:
         result, errors = {}, []
@@ -132,16 +131,12 @@ def test_a_killed_client_resumes_on_the_cluster(tmp_path):
     args = [
         "--chunk-size",
         "16",
-        "--lanes",
-        "16",
         "--controllers",
         "do-afmpc",
         "--no-progress",
         "--no-report",
     ]
-    local = sweep(
-        path, tmp_path / "local", chunk_size=16, lanes=16, controllers=["do-afmpc"]
-    )  # first: see above
+    local = sweep(path, tmp_path / "local", chunk_size=16, controllers=["do-afmpc"])  # first: see above
     with local_cluster() as cl:
         cmd = [sys.executable, "-m", "jaxquad.cli", "sweep", str(path), "--out", str(out), *args]
         proc = subprocess.Popen([*cmd, "--scheduler", cl.scheduler_address])

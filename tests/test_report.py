@@ -17,6 +17,9 @@ from jaxquad.cli import app
 pytestmark = pytest.mark.xdist_group("report")
 
 EVIL = "<script>alert(1)</script>"
+# 25 steps and a noisy sensor, as tests/test_sweep.py's study: the scenario's static shape, so the
+# chunk programs (and the traces' programs) are the ones that module compiles, shared through the
+# run's compilation cache (each MPC-family program is ~20 s of compile on 2 busy cores).
 STUDY = f"""
 name = "tiny-report"
 description = "tiny {EVIL} & co"
@@ -27,7 +30,7 @@ samples = 16
 seed = 3
 [scenario]
 reference = "tracking"
-steps = 40
+steps = 25
 [controllers.pid]
 type = "pid"
 [controllers.do-afmpc]
@@ -42,6 +45,10 @@ dist = "uniform"
 low = 0.9
 high = 1.1
 relative = true
+[uncertain.noise_angle_std]
+dist = "uniform"
+low = 0.0
+high = 0.002
 [readings]
 enabled = true
 samples = 8

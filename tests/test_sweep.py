@@ -409,20 +409,27 @@ def test_block_width_is_a_setting_results_agree_to_rounding_and_resume_keeps_it(
 def test_a_second_run_takes_its_programs_from_the_compilation_cache(tmp_path):
     path = write_study(tmp_path, samples=8)
     code = textwrap.dedent("""
-        import sys, jax
-        hits = []
+        import json, sys, jax
+        hits, compiled = [], []
         jax.monitoring.register_event_listener(
             lambda name, **kw: hits.append(name) if name == "/jax/compilation_cache/cache_hits" else None
+        )
+        jax.monitoring.register_event_duration_secs_listener(
+            lambda name, s, **kw: compiled.append(kw.get("fun_name"))
+            if name == "/jax/core/compile/backend_compile_duration" else None
         )
         from jaxquad.cli import app
         try:
             app(sys.argv[1:], standalone_mode=False)
         finally:
-            print("HITS", len(hits))
+            print("RUN", json.dumps({"hits": len(hits), "compiled": compiled}))
     """)
+    # Every compile cached, however short: PID's program is then enough to show the cache at work
+    # (JAX keeps only compiles over 1 s by default; DO-AFMPC's, ~20 s on 2 busy cores, was needed).
     env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "JAXQUAD_COMPILE_CACHE": "1"}
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    hits = []
+    runs = []
     for name in ("first", "second"):
         args = [
             "sweep",
@@ -434,15 +441,17 @@ def test_a_second_run_takes_its_programs_from_the_compilation_cache(tmp_path):
             "--devices",
             "1",
             "--controllers",
-            "do-afmpc",  # (PID's chunk program may compile in under JAX's 1 s threshold for caching)
+            "pid",
         ]
         run = subprocess.run(
             [sys.executable, "-c", code, *args], env=env, capture_output=True, text=True, timeout=600
         )
         assert run.returncode == 0, run.stderr
-        hits.append(int(run.stdout.rsplit("HITS", 1)[1]))
-    # JAX caches compilations over 1 s: DO-AFMPC's chunk function at least.
-    assert hits[0] == 0 and hits[1] >= 1
+        runs.append(json.loads(run.stdout.rsplit("RUN", 1)[1]))
+    # The first run compiled its programs, the chunk program among them; the second took every one of
+    # them from the cache (JAX's compile event marks a program's compile or its load from the cache).
+    assert runs[0]["hits"] == 0 and "jit(chunk_program)" in runs[0]["compiled"]
+    assert runs[1]["compiled"] == runs[0]["compiled"] and runs[1]["hits"] == len(runs[0]["compiled"])
     assert any((tmp_path / "cache" / "jaxquad" / "xla").iterdir())
     first, second = (pd.read_parquet(tmp_path / n / "results.parquet") for n in ("first", "second"))
     pd.testing.assert_frame_equal(first, second, check_exact=True)
