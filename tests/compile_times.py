@@ -1,7 +1,7 @@
 """``pytest --compile-times PATH``: each test's XLA compile seconds, by program, from JAX's own compile
-events. Most of the suite's time is compiling (docs/performance.md, "seventeenth step"), and compile
-seconds move far less with a busy host than a test's wall time, so they are the measure to compare
-when a change of the tests is meant to compile less.
+events. Most of the suite's time is compiling (docs/performance.md, "seventeenth step"): which programs
+a test compiles, and for how long, says what a change of the tests changed, where whole suites' wall
+times on a shared host move by 10% from one run to the next.
 
 Each process writes JSON lines, one per test: ``{"test", "wall_s", "compile_s", "programs"}``,
 ``programs`` the compile seconds per jitted function's name (``jit(simulate)``, ...). With xdist every
