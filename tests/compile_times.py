@@ -12,6 +12,7 @@ the total. Compiles in a test's subprocesses (the command line, cluster workers)
 from __future__ import annotations
 
 import collections
+import contextlib
 import json
 import os
 import time
@@ -25,6 +26,23 @@ import pytest
 COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 
 
+@contextlib.contextmanager
+def events_by_function(event: str, *, seconds: bool = False):
+    """JAX's ``event`` while the block runs, by jitted function's name: how many (or, ``seconds``, how
+    long in all). JAX's own events, not counters in the library."""
+    totals: collections.Counter = collections.Counter()
+
+    def listener(name, duration, **kwargs):
+        if name == event:
+            totals[kwargs.get("fun_name", "?")] += duration if seconds else 1
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield totals
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+
+
 def pytest_addoption(parser):
     parser.addoption(
         "--compile-times",
@@ -36,24 +54,17 @@ def pytest_addoption(parser):
 
 
 class CompileTimes:
-    """Sums JAX's compile events while each test runs (setup, call and teardown together)."""
+    """Writes one row per test: its compile seconds by program (setup, call and teardown together)."""
 
     def __init__(self, path: Path):
-        self.path = path
-        self.programs: collections.Counter = collections.Counter()
         self.file = path.open("w")
-        jax.monitoring.register_event_duration_secs_listener(self._heard)
-
-    def _heard(self, event, duration, **kwargs):
-        if event == COMPILE_EVENT:
-            self.programs[kwargs.get("fun_name", "?")] += duration
 
     @pytest.hookimpl(hookwrapper=True)
     def pytest_runtest_protocol(self, item, nextitem):
-        self.programs.clear()
         start = time.perf_counter()
-        yield
-        programs = {k: round(v, 3) for k, v in self.programs.most_common()}
+        with events_by_function(COMPILE_EVENT, seconds=True) as programs:
+            yield
+        programs = {k: round(v, 3) for k, v in programs.most_common()}
         row = {
             "test": item.nodeid,
             "wall_s": round(time.perf_counter() - start, 3),
@@ -64,7 +75,6 @@ class CompileTimes:
         self.file.flush()
 
     def pytest_unconfigure(self, config):
-        jax.monitoring.unregister_event_duration_listener(self._heard)
         self.file.close()
 
 
@@ -82,7 +92,7 @@ def pytest_configure(config):
     worker = os.environ.get("PYTEST_XDIST_WORKER")
     if worker is not None:
         config.pluginmanager.register(CompileTimes(path.with_name(f"{path.name}.{worker}")), "compile-times")
-    elif not config.pluginmanager.hasplugin("xdist") or not config.getoption("numprocesses", default=None):
+    elif not config.getoption("numprocesses", default=None):  # no xdist, or -n 0
         config.pluginmanager.register(CompileTimes(path), "compile-times")
     else:  # xdist's controller: the workers write, it reads them at the end
         for old in path.parent.glob(path.name + ".gw*"):

@@ -3,8 +3,6 @@ JAX's trace counter."""
 
 from __future__ import annotations
 
-import collections
-import contextlib
 import importlib.util
 import os
 import sys
@@ -14,8 +12,14 @@ import jax
 import numpy as np
 import pytest
 
-# ``--compile-times PATH``: each test's XLA compile seconds (tests/compile_times.py).
-from compile_times import pytest_addoption, pytest_configure, pytest_terminal_summary  # noqa: F401
+# ``--compile-times PATH``: each test's XLA compile seconds (tests/compile_times.py), whose JAX event
+# listener ``traced`` shares.
+from compile_times import (  # noqa: F401 (pytest's hooks, found by name)
+    events_by_function,
+    pytest_addoption,
+    pytest_configure,
+    pytest_terminal_summary,
+)
 
 # The CLI keeps compiled programs in ~/.cache/jaxquad/xla; tests write nothing outside their temporary
 # folders: the CLI's default is off, and the run shares one cache of its own (``compilation_cache``).
@@ -58,22 +62,11 @@ def rng():
 TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
 
 
-@contextlib.contextmanager
 def traced():
     """Count JAX's traces of jitted functions while the block runs, by function name:
     ``with traced() as counts: ...; counts["chunk_program"]``. JAX's own compile events, not
     counters in the library, so it counts exactly what recompiles."""
-    counts: collections.Counter = collections.Counter()
-
-    def listener(event, duration, **kwargs):
-        if event == TRACE_EVENT:
-            counts[kwargs.get("fun_name", "?")] += 1
-
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
-        yield counts
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
+    return events_by_function(TRACE_EVENT)
 
 
 def import_file(path: Path):
