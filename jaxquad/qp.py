@@ -470,10 +470,11 @@ def _iterate(d: _Scaled, s: _State, tol, o: _Options, stop) -> _State:
 
     def block(s: _State) -> _State:
         # The stopping test runs every check_every iterations only: under vmap
-        # each loop trip also pays a select per carried array.
-        for i in range(check_every):
-            s = substep(s, check=i == check_every - 1)
-        return s
+        # each loop trip also pays a select per carried array. The unchecked
+        # iterations as a loop, not unrolled: one copy of their code, which
+        # compiles in less time and runs as fast (docs/performance.md).
+        s = lax.fori_loop(0, check_every - 1, lambda i, s: substep(s, check=False), s)
+        return substep(s, check=True)
 
     s = lax.while_loop(lambda s: (s.k + check_every <= stop) & ~s.done, block, s)
     if check_every > 1:

@@ -209,9 +209,14 @@ def test_worst_case_search_beats_its_starts(tmp_path):
     out = tmp_path / "run" / "worst-case"  # as kept in a run folder, which the report shows
     with traced() as traces:
         r = wc.run_worst_case(path, starts=2, steps=10, learning_rate=0.1, out=out, progress=False)
-    # The gradient and the per-start cost are traced once each for all 10 steps.
-    assert traces["<lambda>"] == 1 and traces["costs"] == 1
+    # One program gives each step's per-start costs and their gradient, traced once for all 10
+    # steps; no forward program of its own.
+    assert traces["total"] == 1 and traces["costs"] == 0
     cases = r.cases
+    # Its costs are each start's own J: at step 0 (the start points) those of the unbatched loop, which
+    # on this smooth hover case agree to float32 rounding (measured 1.3e-6 relative).
+    first = r.curve[r.curve["step"] == 0].set_index("start")["cost"]
+    np.testing.assert_allclose(first[cases["start_sample"]], cases["start_cost"], rtol=1e-4)
     # Never worse than where it started (both scored by the same unbatched loop) ...
     assert np.all(cases["found_cost"] >= cases["start_cost"])
     # ... and here clearly worse: at hover a larger disturbance amplitude is a larger error.
@@ -231,8 +236,8 @@ def test_worst_case_search_beats_its_starts(tmp_path):
     assert again == pytest.approx(r.worst_found["cost"], rel=1e-5)
     assert r.simulations == {
         "monte_carlo": 16,
-        "search_forward": 22,
-        "search_gradient": 20,
+        "search_forward": 0,
+        "search_gradient": 22,
         "verification": 4,
     }
     from jaxquad.report.content import _worst_case_section

@@ -216,9 +216,14 @@ def _ascend(spec: SearchSpec, values_at, u0) -> tuple[np.ndarray, np.ndarray, li
     def costs(u):
         return _batch_costs(values_at(u), window=spec.gradient_window)
 
-    # The starts are independent, so the gradient of the sum is each start's own gradient.
-    grad = jax.jit(jax.grad(lambda u: jnp.sum(costs(u))))
-    forward = jax.jit(costs)
+    def total(u):
+        j = costs(u)
+        return jnp.sum(j), j
+
+    # The starts are independent, so the gradient of the sum is each start's own gradient. One
+    # program gives each step's costs and gradient: a forward program beside it would be a second
+    # compile of the same batched loop, and a second forward pass per step.
+    value_and_grad = jax.jit(jax.value_and_grad(total, has_aux=True))
 
     @jax.jit
     def update(u, g, state):
@@ -231,14 +236,14 @@ def _ascend(spec: SearchSpec, values_at, u0) -> tuple[np.ndarray, np.ndarray, li
     with ProgressBar(spec.progress, total=spec.steps, label=f"worst-case {spec.controller}: search") as bar:
         bar.status("compiling")
         for k in range(spec.steps + 1):
-            j = np.asarray(forward(u))
+            (_, j), g = value_and_grad(u)
+            j = np.asarray(j)
             rows += [{"step": k, "start": s, "cost": float(v)} for s, v in enumerate(j)]
             better = j > best_j
             best_j = np.where(better, j, best_j)
             best_u = np.where(better[:, None], np.asarray(u), best_u)
             if k == spec.steps:
                 break
-            g = grad(u)
             u, state = update(u, jnp.where(jnp.isfinite(g), g, 0), state)
             bar.advance(1, f"worst J {best_j.max():.4g}")
     return best_u, best_j, rows
@@ -363,8 +368,9 @@ def _write(spec: SearchSpec, design: dict, o: Outcome) -> WorstCaseResult:
         },
         "simulations": {
             "monte_carlo": study.sampler.samples,
-            "search_forward": spec.starts * (spec.steps + 1),
-            "search_gradient": spec.starts * spec.steps,
+            # Each step's costs come with their gradient (one program): no forward-only loops.
+            "search_forward": 0,
+            "search_gradient": spec.starts * (spec.steps + 1),
             "verification": 2 * spec.starts,
         },
         "starts": spec.starts,
