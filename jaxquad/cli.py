@@ -738,9 +738,8 @@ def worst_case(
     typer.echo(
         f"{r.controller}: worst of {sims['monte_carlo']} sampled: J = {r.worst_sampled['cost']:.6g} rad^2"
     )
-    forward = f" and {sims['search_forward']} forward" if sims["search_forward"] else ""
     typer.echo(
-        f"worst found by {sims['search_gradient']} gradient{forward} evaluations: "
+        f"worst found by {sims['search_gradient']} gradient evaluations: "
         f"J = {r.worst_found['cost']:.6g} rad^2 at "
         + ", ".join(f"{k} = {v:.6g}" for k, v in r.worst_found["params"].items())
     )
