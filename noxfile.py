@@ -36,7 +36,7 @@ def docs(session: nox.Session) -> None:
 #: ``nox -s bench -- --quick``: every benchmark at small sizes, to check the harness (not the figures).
 QUICK = {
     "bench_closed_loop.py": ["--batch", "256", "--steps", "30", "--repeats", "2"],
-    "bench_baseline.py": ["--batch", "256", "--steps", "30", "--repeats", "2"],
+    "bench_baseline.py": "--batch 256 --steps 30 --repeats 2 --sweep-samples 64 192".split(),
     "bench_profile.py": ["--samples", "256", "--steps", "30", "--repeats", "2"],
     "bench_qp.py": ["--plants", "64", "--steps", "30", "--repeats", "2"],
     "bench_qp_cold.py": ["--count", "200", "--repeats", "2", "--shared", "100"],

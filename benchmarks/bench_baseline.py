@@ -10,11 +10,14 @@ In the same run: jaxquad's unbatched jitted loop and its vmapped batch (float32 
 device and sharded over all), compile time excluded; and the unbatched loop again in processes of
 their own, with XLA's sequential schedule as ``jaxquad simulate`` runs it
 (:func:`jaxquad.sweep.runtime.use_sequential_schedule`) and with the single-loop compiler
-(:func:`jaxquad.sweep.runtime.use_single_loop_compiler`): XLA's flags are per process. The ratios
-``baseline us/step / jaxquad us/step`` go to reports/bench-baseline.json, against each solver and
-against the faster one.
+(:func:`jaxquad.sweep.runtime.use_single_loop_compiler`): XLA's flags are per process. And
+``jaxquad sweep`` itself (:func:`sweep_case`): the marginal cost per step of ``paper-inertia``'s DO-AFMPC
+loops through ``run_sweep`` on all devices (issue 16's measure: 1,000 against 11,000 samples, the
+certificate and storage included), compiled first, in this process. The ratios ``baseline us/step /
+jaxquad us/step`` go to reports/bench-baseline.json, against each solver and against the faster one.
 
     python benchmarks/bench_baseline.py [--steps 150] [--repeats 5] [--batch 10000] [--devices 1 2]
+        [--sweep-samples 1000 11000]
 """
 
 from __future__ import annotations
@@ -83,6 +86,45 @@ def unbatched_cases(name: str, steps: int, repeats: int) -> list[dict]:
     return json.loads(out.strip().splitlines()[-1])
 
 
+def sweep_case(samples: tuple[int, int], repeats: int) -> dict:
+    """``jaxquad sweep studies/paper-inertia.toml --controllers do-afmpc`` in this process on all its
+    devices, at two sample counts: the marginal cost per simulated step, (T(large) - T(small)) /
+    ((large - small) x steps), each T the median of ``repeats`` runs after one that compiles."""
+    import tempfile
+
+    from jaxquad import sweep
+    from jaxquad.study import load_study
+
+    study = Path(__file__).resolve().parents[1] / "studies" / "paper-inertia.toml"
+    steps = load_study(study).scenario.steps
+    walls = {}
+    with tempfile.TemporaryDirectory() as tmp:
+
+        def run(n: int, name: str) -> float:
+            t0 = time.perf_counter()
+            sweep.run_sweep(study, out=Path(tmp) / name, samples=n, controllers=["do-afmpc"], progress=False)
+            return time.perf_counter() - t0
+
+        for n in samples:  # each size's programs compiled first (a small chunk may run on one device)
+            run(n, f"compile-{n}")
+        for n in samples:
+            walls[n] = [run(n, f"{n}-{i}") for i in range(repeats)]
+    small, large = (statistics.median(walls[n]) for n in samples)
+    return {
+        "controller": "do-afmpc",
+        "dtype": load_study(study).precision,
+        "batch": samples[1] - samples[0],
+        "batched": True,
+        "sweep": True,
+        "devices": jax.local_device_count(),
+        "steps": steps,
+        "samples": list(samples),
+        "runs_s": {str(n): walls[n] for n in samples},
+        "us_per_step": (large - small) / ((samples[1] - samples[0]) * steps) * 1e6,
+        "xla_flags": "default",
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=150)
@@ -90,6 +132,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=10_000)
     ap.add_argument("--devices", type=int, nargs="+", default=sorted({1, jax.local_device_count()}))
     ap.add_argument("--solvers", nargs="+", default=["osqp", "daqp"])
+    ap.add_argument("--sweep-samples", type=int, nargs=2, default=[1000, 11000], metavar=("SMALL", "LARGE"))
     ap.add_argument("--out", type=Path, default=Path("reports/bench-baseline.json"))
     args = ap.parse_args()
 
@@ -114,10 +157,13 @@ def main() -> None:
     cases = [dict(c, xla_flags="default") for c in cases]
     for name in FLAG_SETS:
         cases += unbatched_cases(name, args.steps, args.repeats)
+    cases.append(sweep_case(tuple(args.sweep_samples), args.repeats))
     for c in cases:
         c["speedup"] = {b["solver"]: b["us_per_step"] / c["us_per_step"] for b in baselines}
         c["speedup_vs_fastest_baseline"] = best["us_per_step"] / c["us_per_step"]
         kind = "1 loop, unbatched" if not c["batched"] else f"vmap x{c['batch']}, {c['devices']} dev"
+        if c.get("sweep"):
+            kind = f"jaxquad sweep, marginal, {c['devices']} dev"
         kind += "" if c["xla_flags"] == "default" else f", {c['xla_flags']}"
         ratios = "  ".join(f"x{v:9.1f} vs {k}" for k, v in c["speedup"].items())
         print(

@@ -142,6 +142,72 @@ def test_one_compilation_per_controller(tmp_path):
     assert traces["chunk_program"] == 0
 
 
+def test_the_next_chunk_is_dispatched_before_the_current_one_is_awaited(tmp_path, monkeypatch):
+    # The local executor keeps the devices fed: chunk i + 1's steps are queued before chunk i's
+    # are awaited (and stored), the next controller's first chunk before the last one of the
+    # controller before it (that call compiles PID's program while DO-AFMPC's chunk runs). The
+    # rows are those of a sweep of one chunk at a time, bit for bit.
+    from jaxquad.sweep import chunk, executors
+
+    path = write_study(tmp_path)
+    events = []
+    start, rows = executors.start_chunk, chunk.StartedChunk.rows
+    monkeypatch.setattr(
+        executors, "start_chunk", lambda t, d: events.append(f"start {t.controller} {t.index}") or start(t, d)
+    )
+    monkeypatch.setattr(
+        chunk.StartedChunk,
+        "rows",
+        lambda self, on_block=None: (
+            events.append(f"rows {self.task.controller} {self.task.index}") or rows(self, on_block)
+        ),
+    )
+    fed = sweep(path, tmp_path / "fed", chunk_size=20)
+    assert events == [  # the study's order: do-afmpc, then pid
+        "start do-afmpc 0",
+        "start do-afmpc 1",
+        "rows do-afmpc 0",
+        "start pid 0",
+        "rows do-afmpc 1",
+        "start pid 1",
+        "rows pid 0",
+        "rows pid 1",
+    ]
+    one_at_a_time = lambda self, tasks, report=None: ((t, chunk.run_chunk(t, self.devices)) for t in tasks)  # noqa: E731
+    monkeypatch.setattr(executors.LocalExecutor, "run", one_at_a_time)
+    alone = sweep(path, tmp_path / "alone", chunk_size=20)
+    pd.testing.assert_frame_equal(fed, alone, check_exact=True)
+
+
+def test_a_chunk_that_fails_to_start_stops_the_sweep_after_the_one_before_is_stored(tmp_path, monkeypatch):
+    # Chunk 2 cannot start (here: its program fails): chunks 0 and 1 are stored before the error
+    # ends the sweep, and a resume computes chunk 2 only, to the rows of an uninterrupted run.
+    from jaxquad.sweep import executors
+
+    path = write_study(tmp_path)
+    kw = {"chunk_size": 16, "controllers": ["pid"]}
+    full = sweep(path, tmp_path / "full", **kw)
+    start = executors.start_chunk
+
+    def fails_at_2(task, devices):
+        if task.index == 2:
+            raise RuntimeError("chunk 2 cannot start")
+        return start(task, devices)
+
+    monkeypatch.setattr(executors, "start_chunk", fails_at_2)
+    with pytest.raises(RuntimeError, match="chunk 2 cannot start"):
+        sweep(path, tmp_path / "r", **kw)
+    assert sorted(f.name for f in (tmp_path / "r" / "chunks").iterdir()) == [
+        "pid-000000.parquet",
+        "pid-000001.parquet",
+    ]
+    started = []
+    monkeypatch.setattr(executors, "start_chunk", lambda t, d: started.append(t.index) or start(t, d))
+    resumed = sweep(path, tmp_path / "r", resume=True, **kw)
+    assert started == [2]
+    pd.testing.assert_frame_equal(resumed, full, check_exact=True)
+
+
 @pytest.mark.slow
 def test_sweep_equals_a_loop_of_single_simulations(tmp_path):
     # 64 samples in chunks of 16 (each chunk one padded block of 64 lanes): 4 chunks per controller.

@@ -150,13 +150,43 @@ def _on_host(tree):
     return jax.tree_util.tree_map(host, tree)
 
 
-def run_chunk(task: ChunkTask, devices: int = 1, on_block=None) -> pd.DataFrame:
-    """The results rows of one chunk, sharded over ``devices`` local devices.
+@dataclasses.dataclass(frozen=True)
+class StartedChunk:
+    """A chunk whose steps are dispatched (:func:`start_chunk`); :meth:`rows` awaits them."""
+
+    task: ChunkTask
+    running: list  # each step's (metrics, certificate), JAX arrays still being computed
+    offset: int  # the lanes of padding in front of the chunk's first sample
+    step: int  # samples per step
+
+    def rows(self, on_block=None) -> pd.DataFrame:
+        """The chunk's results rows, its steps awaited in order: ``on_block(k)`` hears of each finished
+        step with its ``k`` real samples."""
+        task, n, offset, step = self.task, len(self.task.samples), self.offset, self.step
+        done = []
+        for i, out in enumerate(self.running):
+            done.append(flatten(*jax.device_get(out)))
+            if on_block is not None:  # the step's real samples
+                on_block(min((i + 1) * step, offset + n) - max(i * step, offset))
+        cols = {k: np.concatenate([d[k] for d in done])[offset : offset + n] for k in done[0]}
+        return pd.DataFrame(
+            {
+                "controller": task.controller,
+                "controller_type": task.study.controller(task.controller).type,
+                "sample": np.asarray(task.samples, np.int64),
+                **task.rows,
+                **cols,
+            }
+        )
+
+
+def start_chunk(task: ChunkTask, devices: int = 1) -> StartedChunk:
+    """Dispatch every step of one chunk, sharded over ``devices`` local devices, without awaiting
+    them (the first call of a program traces and compiles it first).
 
     The chunk runs as steps of one block per device, each the same compiled program (a sample's
-    numbers depend on its block alone, never on the chunk size), dispatched asynchronously and
-    then awaited in order: ``on_block(k)`` hears of each finished step with its ``k`` real samples,
-    so progress moves per block. Steps holding only padding are not run.
+    numbers depend on its block alone, never on the chunk size). Steps holding only padding are not
+    run.
     """
     study, n = task.study, len(task.samples)
     devices = chunk_devices(task.chunk_size, devices, task.lanes)
@@ -181,18 +211,11 @@ def run_chunk(task: ChunkTask, devices: int = 1, on_block=None) -> pd.DataFrame:
             running.append(
                 chunk_program(inputs, devices=devices, lanes=task.lanes, shared_controller=shared)[:2]
             )
-        done = []
-        for i, out in enumerate(running):
-            done.append(flatten(*jax.device_get(out)))
-            if on_block is not None:  # the step's real samples
-                on_block(min((i + 1) * step, offset + n) - max(i * step, offset))
-    cols = {k: np.concatenate([d[k] for d in done])[offset : offset + n] for k in done[0]}
-    return pd.DataFrame(
-        {
-            "controller": task.controller,
-            "controller_type": study.controller(task.controller).type,
-            "sample": np.asarray(task.samples, np.int64),
-            **task.rows,
-            **cols,
-        }
-    )
+    return StartedChunk(task, running, offset, step)
+
+
+def run_chunk(task: ChunkTask, devices: int = 1, on_block=None) -> pd.DataFrame:
+    """The results rows of one chunk, sharded over ``devices`` local devices: :func:`start_chunk`,
+    then its steps awaited in order (``on_block(k)``: :meth:`StartedChunk.rows`), so progress moves
+    per block."""
+    return start_chunk(task, devices).rows(on_block)

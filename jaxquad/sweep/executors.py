@@ -11,7 +11,7 @@ from typing import Protocol
 
 import pandas as pd
 
-from jaxquad.sweep.chunk import ChunkTask, run_chunk
+from jaxquad.sweep.chunk import ChunkTask, StartedChunk, start_chunk
 from jaxquad.sweep.runtime import device_kind
 
 #: ``report(task, k)``: progress of a task (k samples more done; 0 when it starts).
@@ -36,7 +36,12 @@ class Executor(Protocol):
 
 
 class LocalExecutor:
-    """Chunks one after another in this process, each sharded over ``devices`` local devices."""
+    """Chunks in this process, each sharded over ``devices`` local devices, one after another on the
+    devices: the next chunk's steps are dispatched before the current one's are awaited, so the
+    devices have work while the host builds a chunk's inputs, stores the rows of the one before, or
+    traces and compiles the next controller's program (2-10% faster on 2 cores: docs/performance.md).
+    The same programs on the same inputs: the same rows as one chunk at a time.
+    """
 
     def __init__(self, devices: int):
         self.devices = devices
@@ -48,10 +53,25 @@ class LocalExecutor:
         self, tasks: list[ChunkTask], report: Report | None = None
     ) -> Iterator[tuple[ChunkTask, pd.DataFrame]]:
         report = report or (lambda task, k: None)
+        previous = None
         for task in tasks:
             report(task, 0)
-            # Block by block: run_chunk awaits its blocks in order.
-            yield task, run_chunk(task, self.devices, on_block=lambda k, task=task: report(task, k))
+            try:
+                started = start_chunk(task, self.devices)
+            except Exception:
+                if previous is not None:  # computed already: stored before the error stops the sweep
+                    yield previous.task, self._rows(previous, report)
+                raise
+            if previous is not None:
+                yield previous.task, self._rows(previous, report)
+            previous = started
+        if previous is not None:
+            yield previous.task, self._rows(previous, report)
+
+    @staticmethod
+    def _rows(started: StartedChunk, report: Report) -> pd.DataFrame:
+        # Block by block: the steps are awaited in order.
+        return started.rows(on_block=lambda k: report(started.task, k))
 
     def close(self) -> None:
         pass
