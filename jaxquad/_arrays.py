@@ -13,11 +13,15 @@ gradients, the worst-case search) the values are tracers, and the same code runs
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+_HOST = contextvars.ContextVar("jaxquad_host_arrays", default=False)
 
 
 def concrete(*values: Any) -> bool:
@@ -30,11 +34,28 @@ def array_module(*values: Any):
     return np if concrete(*values) else jnp
 
 
-def device_array(value: Any, dtype: Any = None) -> jax.Array:
+def device_array(value: Any, dtype: Any = None) -> jax.Array | np.ndarray:
     """``value`` as a device array of ``dtype`` (None: its own), rounded once, compiling nothing
-    where it is concrete; a traced value goes through ``jnp.asarray``."""
+    where it is concrete; a traced value goes through ``jnp.asarray``. Under :func:`host_arrays`, a
+    numpy array instead."""
     if not concrete(value):
         return jnp.asarray(value, dtype)
     if isinstance(value, jax.Array) and (dtype is None or value.dtype == np.dtype(dtype)):
         return value
+    if _HOST.get():
+        return np.asarray(value, dtype)
     return jax.device_put(np.asarray(value, dtype))
+
+
+@contextlib.contextmanager
+def host_arrays():
+    """:func:`device_array` gives numpy arrays while the block runs (in this thread): for values that
+    are a jitted program's arguments, which jit copies to the devices itself (a sweep's chunks). The
+    same values and dtypes, so the same program; and no ``jax.device_put`` per leaf, which was most
+    of the time the host took to build a chunk's inputs (DO-AFMPC, 128 samples: 7.0-7.4 against
+    0.85 ms)."""
+    token = _HOST.set(True)
+    try:
+        yield
+    finally:
+        _HOST.reset(token)

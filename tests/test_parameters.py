@@ -223,6 +223,32 @@ HOST_STUDY = {
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_under_host_arrays_loop_inputs_are_numpy_with_the_device_arrays_types_and_values(dtype):
+    # A sweep's chunk builds its inputs as numpy arrays (jaxquad._arrays.host_arrays): every leaf
+    # has the type jit sees of the device array built without it (shape, dtype, weak type: the same
+    # program) and its value, bit for bit; most leaves are numpy, not copied to a device.
+    from jaxquad._arrays import device_array, host_arrays
+    from jaxquad.sweep import loop_inputs
+
+    study = parse_study({**HOST_STUDY, "precision": dtype})
+    design, samples = draw_design(study), np.arange(13)
+    with precision(dtype):
+        for c in ("d", "ds", "p", "ps"):
+            device = loop_inputs(study, c, design, samples)
+            with host_arrays():
+                host = loop_inputs(study, c, design, samples)
+            assert jax.tree.structure(host) == jax.tree.structure(device)
+            paths, leaves = zip(*jax.tree_util.tree_leaves_with_path(device), strict=True)
+            pairs = list(zip(paths, leaves, jax.tree.leaves(host), strict=True))
+            for path, a, b in pairs:
+                assert jax.typeof(b) == jax.typeof(a), (c, path)
+                np.testing.assert_array_equal(np.asarray(b), np.asarray(a), err_msg=f"{c} {path}")
+            on_host = sum(isinstance(b, np.ndarray) for _, _, b in pairs)
+            assert on_host > len(pairs) // 2, (c, on_host, len(pairs))
+    assert isinstance(device_array(np.ones(2), np.float32), jax.Array)  # off again after the block
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_loop_inputs_are_built_on_the_host_bit_for_bit_as_jax_numpy_would(dtype, monkeypatch):
     # jaxquad._arrays: concrete values are formed with numpy, so that a chunk's inputs compile
     # nothing. 13 samples: a shape no other test builds, so jax.numpy would have to compile here.

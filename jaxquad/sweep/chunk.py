@@ -40,6 +40,7 @@ import numpy as np
 import pandas as pd
 from jax.sharding import Mesh, PartitionSpec
 
+from jaxquad._arrays import host_arrays
 from jaxquad.certificate import mpc_certificate, no_certificate
 from jaxquad.controllers import MPC
 from jaxquad.simulate import simulate
@@ -205,9 +206,10 @@ def start_chunk(task: ChunkTask, devices: int = 1) -> StartedChunk:
         running = []
         for start in range(0, len(pad), step):
             part = slice(start, start + step)
-            inputs = loop_inputs(study, task.controller, {k: v[part] for k, v in rows.items()}, samples[part])
-            if devices > 1:
-                inputs = _on_host(inputs)
+            # Host arrays (numpy, but for the weak-typed leaves): jit copies them to the devices.
+            with host_arrays():
+                part_rows = {k: v[part] for k, v in rows.items()}
+                inputs = _on_host(loop_inputs(study, task.controller, part_rows, samples[part]))
             running.append(
                 chunk_program(inputs, devices=devices, lanes=task.lanes, shared_controller=shared)[:2]
             )
