@@ -89,7 +89,8 @@ def unbatched_cases(name: str, steps: int, repeats: int) -> list[dict]:
 def sweep_case(samples: tuple[int, int], repeats: int) -> dict:
     """``jaxquad sweep studies/paper-inertia.toml --controllers do-afmpc`` in this process on all its
     devices, at two sample counts: the marginal cost per simulated step, (T(large) - T(small)) /
-    ((large - small) x steps), each T the median of ``repeats`` runs after one that compiles."""
+    ((large - small) x steps), each T the median of ``repeats`` runs after one that compiles. The
+    study's own steps (150), whatever ``--steps`` says: compare it with baselines of 150 steps."""
     import tempfile
 
     from jaxquad import sweep
