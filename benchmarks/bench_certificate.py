@@ -2,10 +2,10 @@
 
 ``mpc_certificate`` of DO-AFMPC for ``--samples`` plant inertias drawn within +-10% of the model's,
 vmapped over 64-lane blocks, the blocks in a ``lax.map`` (as ``jaxquad.sweep.chunk`` does, without
-the closed loop), in the chunk's two cases: the controller shared by every sample (an argument, not
-batched: its feedback gains once per block) and the controller batched (one copy per sample, as when
-one of its options is sampled). Reports the time per sample of each (median of ``--repeats``) and
-the compile times.
+the closed loop, with the chunk program's compiler options), in the chunk's two cases: the
+controller shared by every sample (an argument, not batched: its feedback gains once per block) and
+the controller batched (one copy per sample, as when one of its options is sampled). Reports the
+time per sample of each (median of ``--repeats``) and the compile times.
 
     taskset -c 1 python benchmarks/bench_certificate.py [--samples 1280] [--repeats 5]
         [--dtype float32]
@@ -27,7 +27,11 @@ import numpy as np  # noqa: E402
 
 from jaxquad.certificate import mpc_certificate  # noqa: E402
 from jaxquad.controllers import make_controller  # noqa: E402
+from jaxquad.sweep.runtime import COMPILER_OPTIONS  # noqa: E402
 from jaxquad.sweep.storage import write_atomic  # noqa: E402
+
+# The sweep's own compiler options (its chunk program's): its loops compiled as the sweep's are.
+OPTIONS = {"compiler_options": COMPILER_OPTIONS}
 
 LANES = 64
 
@@ -49,11 +53,11 @@ def main() -> None:
     copies = jax.tree_util.tree_map(lambda v: jax.numpy.broadcast_to(v, (*blocks.shape[:2], *v.shape)), ctrl)
     cases = {
         "shared": (
-            jax.jit(lambda c, J: jax.lax.map(jax.vmap(lambda j: mpc_certificate(c, j)), J)),
+            jax.jit(lambda c, J: jax.lax.map(jax.vmap(lambda j: mpc_certificate(c, j)), J), **OPTIONS),
             (ctrl, blocks),
         ),
         "per_sample": (
-            jax.jit(lambda c, J: jax.lax.map(lambda b: jax.vmap(mpc_certificate)(*b), (c, J))),
+            jax.jit(lambda c, J: jax.lax.map(lambda b: jax.vmap(mpc_certificate)(*b), (c, J)), **OPTIONS),
             (copies, blocks),
         ),
     }

@@ -15,7 +15,7 @@ of the 9 operating points x_i of Table 2 (rates 0, yaw 0):
   fixed-horizon controller's frozen loop is certified exactly. For the
   adaptive horizon these are the loops it starts in and saturates at;
   intermediate horizons are not checked (each costs as much again; the
-  three cost about a tenth of a 150-step closed loop in a float32 sweep,
+  three cost about 3% of a 150-step closed loop in a float32 sweep,
   whose chunks work out a shared controller's gains once per block),
   and stable frozen loops would not prove the switched loop stable in any
   case, so this is a diagnostic, not a proof.
@@ -38,7 +38,7 @@ import jax.numpy as jnp
 from jax import Array, lax
 
 from jaxquad import linalg
-from jaxquad._pytree import batched_like, pytree_dataclass
+from jaxquad._pytree import all_batched, pytree_dataclass
 from jaxquad.controllers.mpc import MPC
 from jaxquad.fuzzy import PAPER_OPERATING_POINTS_DEG, linearise, model_at, operating_state
 from jaxquad.observer import observer_gain
@@ -58,11 +58,13 @@ class Certificate:
 
 # Batched LAPACK calls (solve, eig) under vmap deadlocked intermittently on
 # jaxlib 0.10.2's CPU runtime (see jaxquad/qp.py), so the certificate uses only
-# matrix products and the QP module's rolled Cholesky. The products of the
-# squarings and doublings are linalg.matmul's broadcast form, in rolled loops:
-# they cut the certificate from 1,916 to 251 us per sample and its compile
-# time from 7.5 to 4.0 s (benchmarks/bench_certificate.py: DO-AFMPC, float32,
-# 64-lane blocks, one core; the unrolled broadcast form compiled twice as long).
+# matrix products and the QP module's rolled Cholesky. The 27 local loops of a
+# sample are analysed side by side with the loops in the last axis (and under
+# vmap every sample's, in groups of _GROUP): each 6 x 6 product is six broadcast
+# multiply-adds over all of them, in rolled loops. Measured in the sweep's chunk
+# program (DO-AFMPC, float32, 64-lane blocks, one core, the sweep's compiler
+# options): 128-152 us per sample with the loops batched first (linalg.matmul's
+# broadcast form per loop), 31-42 with them last (docs/performance.md).
 #
 # Squarings: the Gelfand estimate ||A^k||_F^(1/k), k = 2^j, is an upper bound on
 # rho(A) with relative bias at most (cond(V) sqrt(n))^(1/k) - 1 (V the
@@ -74,6 +76,126 @@ class Certificate:
 # negligible in float32 for rho < 1 - 1e-5 with j = 20 (rho ~ 0.3-0.5 here).
 _SQUARINGS = {"float64": 40, "float32": 24}
 _DOUBLINGS = {"float64": 30, "float32": 20}
+#: Local loops analysed at once under vmap (a group's arrays stay in the core's first-level
+#: cache): 64 measured fastest of 16, 32, 64, 128 and 192, and all of a block's 1,728 loops at
+#: once about 3 times slower.
+_GROUP = 64
+
+
+def _matmul(a: Array, b: Array) -> Array:
+    """``a @ b`` for stacks of matrices with the lanes last, ``(n, n, L)``: ``sum_k a[:, k] b[k]``
+    in order of k, one broadcast multiply-add over ``(n, n, L)`` per k."""
+    out = a[:, 0, None] * b[None, 0]
+    for k in range(1, a.shape[1]):
+        out = out + a[:, k, None] * b[None, k]
+    return out
+
+
+def _entries(a: Array) -> list[Array]:
+    """The entries of ``(n, n, L)`` matrices, row by row, each ``(L,)``."""
+    return list(a.reshape(-1, a.shape[-1]))
+
+
+def _sum_of_squares(a: Array) -> Array:
+    """``||a||_F^2`` per lane, the entries in order, for ``(n, n, L)``."""
+    e = _entries(a)
+    out = e[0] * e[0]
+    for v in e[1:]:
+        out = out + v * v
+    return out
+
+
+def _spectral_radius(A: Array) -> Array:
+    """rho(A) per lane for ``(n, n, L)`` (see :func:`spectral_radius`)."""
+    tiny = jnp.finfo(A.dtype).tiny
+    c0 = jnp.sqrt(_sum_of_squares(A))
+
+    def square(j, carry):
+        b, log_rho = carry
+        b = _matmul(b, b)
+        c = jnp.maximum(jnp.sqrt(_sum_of_squares(b)), tiny)
+        # 2^-j exactly (ldexp), so the rolled loop adds what the unrolled one did.
+        log_rho = log_rho + jnp.log(c) * jnp.ldexp(jnp.ones((), A.dtype), -j)
+        return b / c, log_rho
+
+    squarings = _SQUARINGS.get(jnp.dtype(A.dtype).name, 40)
+    carry = (A / jnp.maximum(c0, tiny), jnp.log(jnp.maximum(c0, tiny)))
+    _, log_rho = lax.fori_loop(1, squarings + 1, square, carry)
+    return jnp.where(c0 > 0, jnp.exp(log_rho), 0.0)
+
+
+def _lyapunov(A: Array) -> Array:
+    """P per lane for ``(n, n, L)`` (see :func:`lyapunov`)."""
+
+    def double(carry):
+        j, P, A = carry
+        return j + 1, P + _matmul(jnp.swapaxes(A, 0, 1), _matmul(P, A)), _matmul(A, A)
+
+    doublings = _DOUBLINGS.get(jnp.dtype(A.dtype).name, 30)
+    eye = jnp.broadcast_to(jnp.eye(A.shape[0], dtype=A.dtype)[:, :, None], A.shape)
+    # Once every lane's power A_j is exactly zero, the doublings left add exactly zero to P (a
+    # finite P; an unstable lane's powers grow instead and run to the cap): stopping there gives
+    # the same P, bit for bit, in about half the doublings (rho ~ 0.45 underflows after 8 or 9).
+    cond = lambda c: (c[0] < doublings) & jnp.any(c[2] != 0)  # noqa: E731
+    return lax.while_loop(cond, double, (jnp.zeros((), jnp.int32), eye, A))[1]
+
+
+def _min_eigenvalue_psd(P: Array) -> Array:
+    """lambda_min per lane of symmetric ``(n, n, L)`` (see :func:`min_eigenvalue_psd`)."""
+    n = P.shape[0]
+    rows = []
+    for i in range(n):  # Gershgorin bound on lambda_max(P)
+        row = jnp.abs(P[i, 0])
+        for j in range(1, n):
+            row = row + jnp.abs(P[i, j])
+        rows.append(row)
+    s = rows[0]
+    for row in rows[1:]:
+        s = jnp.maximum(s, row)
+    return s - _spectral_radius(s * jnp.eye(n, dtype=P.dtype)[:, :, None] - P)
+
+
+def _figures_lanes_last(A_cl: Array) -> tuple[Array, Array, Array]:
+    """rho, lambda_min(P) (-inf where not finite) and the Lyapunov test, per lane of ``(n, n, L)``
+    closed loops: every operation an elementwise one over the lanes."""
+    rho = _spectral_radius(A_cl)
+    P = _lyapunov(A_cl)
+    min_eig = _min_eigenvalue_psd(0.5 * (P + jnp.swapaxes(P, 0, 1)))
+    finite = jnp.isfinite(P[0, 0])
+    for v in _entries(P)[1:]:
+        finite = finite & jnp.isfinite(v)
+    ok = (rho < 1) & finite & (min_eig > 0)
+    return rho, jnp.where(jnp.isfinite(min_eig), min_eig, -jnp.inf), ok
+
+
+def _local_figures_batched(axis_size, in_batched, A_cl):
+    """The batching rule of :func:`local_figures`: every sample's loops side by side, lanes last."""
+    (A_cl,) = all_batched(axis_size, in_batched, A_cl)
+    b, k, n = A_cl.shape[:3]
+    flat = A_cl.reshape(b * k, n, n)
+    # Zero matrices pad the last group (their figures are dropped; a lane's figures do not
+    # depend on the others in its group, nor on when the group's doublings stop).
+    pad = -(b * k) % _GROUP
+    flat = jnp.concatenate([flat, jnp.zeros((pad, n, n), flat.dtype)]) if pad else flat
+    groups = jnp.moveaxis(flat.reshape(-1, _GROUP, n, n), 1, -1)  # (groups, n, n, _GROUP)
+    out = lax.map(_figures_lanes_last, groups)
+    return tuple(v.reshape(-1)[: b * k].reshape(b, k) for v in out), (True, True, True)
+
+
+@jax.custom_batching.custom_vmap
+def local_figures(A_cl: Array) -> tuple[Array, Array, Array]:
+    """``(rho, lambda_min(P), ok)`` of each of the ``(k, n, n)`` local closed loops ``A_cl``: the
+    spectral radius, the smallest eigenvalue of the Lyapunov solution P of ``A' P A - P = -I``
+    (-inf where P is not finite) and whether P certifies the loop (rho < 1, P finite and > 0).
+
+    The matrices are tiny (6 x 6) and many (27 per sample), so each loop runs with the loops
+    side by side in the last axis, every product a broadcast multiply-add over all of them; under
+    ``vmap`` the batching rule puts every sample's loops there too. Each loop's operations are the
+    same either way, so a sample's figures do not depend on the others."""
+    return _figures_lanes_last(jnp.moveaxis(A_cl, 0, -1))
+
+
+local_figures.def_vmap(_local_figures_batched)
 
 
 def spectral_radius(A: Array) -> Array:
@@ -83,21 +205,7 @@ def spectral_radius(A: Array) -> Array:
     underflows: with B_0 = A / c_0 and B_j = B_{j-1}^2 / c_j (c_j Frobenius
     norms), log rho ~ log c_0 + sum_j 2^-j log c_j.
     """
-    tiny = jnp.finfo(A.dtype).tiny
-    c0 = jnp.sqrt(jnp.sum(A * A))
-
-    def square(j, carry):
-        b, log_rho = carry
-        b = linalg.matmul(b, b)
-        c = jnp.sqrt(jnp.sum(b * b))
-        # 2^-j exactly (ldexp), so the rolled loop adds what the unrolled one did.
-        log_rho = log_rho + jnp.log(jnp.maximum(c, tiny)) * jnp.ldexp(jnp.ones((), A.dtype), -j)
-        return b / jnp.maximum(c, tiny), log_rho
-
-    squarings = _SQUARINGS.get(jnp.dtype(A.dtype).name, 40)
-    carry = (A / jnp.maximum(c0, tiny), jnp.log(jnp.maximum(c0, tiny)))
-    _, log_rho = lax.fori_loop(1, squarings + 1, square, carry)
-    return jnp.where(c0 > 0, jnp.exp(log_rho), 0.0)
+    return _spectral_radius(A[:, :, None])[0]
 
 
 def _solve_spd(H: Array, B: Array) -> Array:
@@ -128,20 +236,12 @@ def lyapunov(A: Array) -> Array:
     (Smith's method). It converges iff rho(A) < 1; otherwise P grows without
     bound (inf in float32; callers also check rho < 1).
     """
-
-    def double(_, carry):
-        P, A = carry
-        return P + linalg.matmul(A.T, linalg.matmul(P, A)), linalg.matmul(A, A)
-
-    doublings = _DOUBLINGS.get(jnp.dtype(A.dtype).name, 30)
-    P, _ = lax.fori_loop(0, doublings, double, batched_like((jnp.eye(A.shape[0], dtype=A.dtype), A), A))
-    return P
+    return _lyapunov(A[:, :, None])[:, :, 0]
 
 
 def min_eigenvalue_psd(P: Array) -> Array:
     """lambda_min of a symmetric P: s - lambda_max(s I - P) with s >= lambda_max(P)."""
-    s = jnp.max(jnp.sum(jnp.abs(P), axis=1))  # Gershgorin bound on lambda_max(P)
-    return s - spectral_radius(s * jnp.eye(P.shape[0], dtype=P.dtype) - P)
+    return _min_eigenvalue_psd(P[:, :, None])[0]
 
 
 def mpc_certificate(controller: MPC, plant_inertia: Array) -> Certificate:
@@ -156,19 +256,14 @@ def mpc_certificate(controller: MPC, plant_inertia: Array) -> Certificate:
     ).astype(jnp.int32)
     horizons = jnp.where(controller.adaptive, horizons, controller.np_init.astype(jnp.int32))
 
-    def at_point(x_op, horizon):
-        model = model_at(rules, x_op)
-        K = mpc_feedback(controller, model, horizon)
+    def closed_loop(x_op, horizon):
+        K = mpc_feedback(controller, model_at(rules, x_op), horizon)
         true = linearise(x_op, plant_inertia, dt)
-        A_cl = true.A + true.B @ K
-        rho = spectral_radius(A_cl)
-        P = lyapunov(A_cl)
-        min_eig = min_eigenvalue_psd(0.5 * (P + P.T))
-        ok = (rho < 1) & jnp.all(jnp.isfinite(P)) & (min_eig > 0)
-        return rho, jnp.where(jnp.isfinite(min_eig), min_eig, -jnp.inf), ok
+        return true.A + true.B @ K
 
-    over_h = jax.vmap(at_point, in_axes=(None, 0))
-    rho, min_eig, ok = jax.vmap(over_h, in_axes=(0, None))(points, horizons)
+    over_h = jax.vmap(closed_loop, in_axes=(None, 0))
+    A_cl = jax.vmap(over_h, in_axes=(0, None))(points, horizons)
+    rho, min_eig, ok = local_figures(A_cl.reshape(-1, *A_cl.shape[-2:]))
 
     hover = operating_state(jnp.zeros(2, dtype))
     K_obs = observer_gain(model_at(rules, hover).B, controller.observer_lambda)

@@ -248,7 +248,7 @@ class _State(NamedTuple):
     k: Array  # GPAD iterations done
     y: Array  # scaled multipliers
     y_prev: Array
-    z: Array  # C_s x(y)
+    z: Array  # C_s x(y), while the lane iterates (a done lane no longer reads it)
     z_prev: Array
     t: Array  # FISTA momentum parameter
     done: Array
@@ -432,11 +432,12 @@ def _start(H, g, C, lower, upper, warm_start, tol, o: _Options):
 
 
 def _accept(d: _Scaled, s: _State, polish: _PolishCarry) -> _State:
-    """The state with the polish's point taken where it was accepted."""
+    """The state with the polish's point taken where it was accepted. Its ``z`` is left as it
+    was: only the GPAD iterations read ``z``, and a lane the polish solved is done, so it runs
+    none (an 18 x 18 product per lane less: 2% of DO-AFMPC's chunk step, the same numbers)."""
     acc = polish.accepted & ~s.polished
     return s._replace(
         y=jnp.where(acc, polish.best, s.y),
-        z=jnp.where(acc, d.q - d.ms @ polish.best, s.z),
         done=s.done | acc,
         polished=s.polished | acc,
     )

@@ -101,3 +101,47 @@ def test_an_unstable_local_loop_is_not_certified():
     cert = jax.jit(mpc_certificate)(do_afmpc(), jax.numpy.asarray(NOMINAL / 50))
     assert float(cert.spectral_radius) > 1 and not bool(cert.lyapunov_ok)
     assert float(cert.observer_contraction) > 1
+
+
+def _closed_loops(n, dtype, seed=0):
+    """``n`` random 6 x 6 local loops, most of them stable, number 3 scaled far outside."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((n, 6, 6)) * 0.12 + np.eye(6) * rng.uniform(0.2, 0.6, (n, 1, 1))
+    A[3] *= 40.0
+    return jax.numpy.asarray(A, dtype)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_loops_figures_under_vmap_are_each_samples_own_bit_for_bit(dtype):
+    # The batching rule analyses every sample's loops side by side, in groups of 64 padded with
+    # zero matrices, and a group's doublings stop when all its powers are zero; none of it may
+    # change a sample's figures. 7 samples x 27 loops: 189, not a multiple of the group.
+    from jaxquad.certificate import local_figures
+
+    A = _closed_loops(7 * 27, dtype).reshape(7, 27, 6, 6)
+    batched = jax.jit(jax.vmap(local_figures))(A)
+    one = jax.jit(local_figures)
+    for i in range(7):
+        for got, want in zip(batched, one(A[i]), strict=True):
+            np.testing.assert_array_equal(np.asarray(got)[i], np.asarray(want))
+    rho, min_eig, ok = (np.asarray(v) for v in batched)
+    assert rho[0, 3] > 1 and min_eig[0, 3] == -np.inf  # its P overflowed (inf in float32)
+    np.testing.assert_array_equal(ok, rho < 1)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_lyapunov_doublings_stop_at_zero_powers_with_the_same_p(dtype):
+    # Against every doubling of the series (20 in float32, 30 in float64) in float64 numpy, and
+    # against scipy's solver: stopping once all powers are zero leaves out only terms that are
+    # exactly zero (the batched test above checks the bits; here the numbers).
+    from jaxquad.certificate import _DOUBLINGS, lyapunov
+
+    A = np.asarray(_closed_loops(5, dtype, seed=1), np.float64)[[0, 1, 2, 4]]  # (3 is unstable)
+    rtol = 1e-12 if dtype == np.float64 else 2e-6  # float32: a few eps per doubling
+    for a in A:
+        P, Ak = np.eye(6), a.copy()
+        for _ in range(_DOUBLINGS[np.dtype(dtype).name]):
+            P, Ak = P + Ak.T @ P @ Ak, Ak @ Ak
+        got = np.asarray(jax.jit(lyapunov)(jax.numpy.asarray(a, dtype)))
+        for want in (P, solve_discrete_lyapunov(a.T, np.eye(6))):
+            np.testing.assert_allclose(got, want, rtol=rtol, atol=rtol * np.abs(want).max())
