@@ -135,7 +135,8 @@ def _lyapunov(A: Array) -> Array:
     eye = jnp.broadcast_to(jnp.eye(A.shape[0], dtype=A.dtype)[:, :, None], A.shape)
     # Once every lane's power A_j is exactly zero, the doublings left add exactly zero to P (a
     # finite P; an unstable lane's powers grow instead and run to the cap): stopping there gives
-    # the same P, bit for bit, in about half the doublings (rho ~ 0.45 underflows after 8 or 9).
+    # the same P, bit for bit, in fewer doublings (the paper's loops at the nominal plant, rho up
+    # to 0.36: 7 of 20 in float32, 10 of 30 in float64).
     cond = lambda c: (c[0] < doublings) & jnp.any(c[2] != 0)  # noqa: E731
     return lax.while_loop(cond, double, (jnp.zeros((), jnp.int32), eye, A))[1]
 
@@ -191,7 +192,8 @@ def local_figures(A_cl: Array) -> tuple[Array, Array, Array]:
     The matrices are tiny (6 x 6) and many (27 per sample), so each loop runs with the loops
     side by side in the last axis, every product a broadcast multiply-add over all of them; under
     ``vmap`` the batching rule puts every sample's loops there too. Each loop's operations are the
-    same either way, so a sample's figures do not depend on the others."""
+    same either way, so a sample's figures do not depend on the others. (A diagnostic, not
+    differentiable: a ``custom_vmap`` function has no derivative rule, and nothing differentiates it.)"""
     return _figures_lanes_last(jnp.moveaxis(A_cl, 0, -1))
 
 
