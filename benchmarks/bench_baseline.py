@@ -97,7 +97,8 @@ def sweep_case(samples: tuple[int, int], repeats: int) -> dict:
     from jaxquad.study import load_study
 
     study = Path(__file__).resolve().parents[1] / "studies" / "paper-inertia.toml"
-    steps = load_study(study).scenario.steps
+    spec = load_study(study)
+    steps = spec.scenario.steps
     walls = {}
     with tempfile.TemporaryDirectory() as tmp:
 
@@ -113,7 +114,7 @@ def sweep_case(samples: tuple[int, int], repeats: int) -> dict:
     small, large = (statistics.median(walls[n]) for n in samples)
     return {
         "controller": "do-afmpc",
-        "dtype": load_study(study).precision,
+        "dtype": spec.precision,
         "batch": samples[1] - samples[0],
         "batched": True,
         "sweep": True,

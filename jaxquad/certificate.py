@@ -60,8 +60,8 @@ class Certificate:
 # jaxlib 0.10.2's CPU runtime (see jaxquad/qp.py), so the certificate uses only
 # matrix products and the QP module's rolled Cholesky. The 27 local loops of a
 # sample are analysed side by side with the loops in the last axis (and under
-# vmap every sample's, in groups of _GROUP): each 6 x 6 product is six broadcast
-# multiply-adds over all of them, in rolled loops. Measured in the sweep's chunk
+# vmap every sample's, in groups of _GROUP): each 6 x 6 product is linalg.matmul's six
+# broadcast multiply-adds over all of them, in rolled loops. Measured in the sweep's chunk
 # program (DO-AFMPC, float32, 64-lane blocks, one core, the sweep's compiler
 # options): 128-152 us per sample with the loops batched first (linalg.matmul's
 # broadcast form per loop), 31-42 with them last (docs/performance.md).
@@ -80,15 +80,6 @@ _DOUBLINGS = {"float64": 30, "float32": 20}
 #: cache): 64 measured fastest of 16, 32, 64, 128 and 192, and all of a block's 1,728 loops at
 #: once about 3 times slower.
 _GROUP = 64
-
-
-def _matmul(a: Array, b: Array) -> Array:
-    """``a @ b`` for stacks of matrices with the lanes last, ``(n, n, L)``: ``sum_k a[:, k] b[k]``
-    in order of k, one broadcast multiply-add over ``(n, n, L)`` per k."""
-    out = a[:, 0, None] * b[None, 0]
-    for k in range(1, a.shape[1]):
-        out = out + a[:, k, None] * b[None, k]
-    return out
 
 
 def _entries(a: Array) -> list[Array]:
@@ -112,7 +103,7 @@ def _spectral_radius(A: Array) -> Array:
 
     def square(j, carry):
         b, log_rho = carry
-        b = _matmul(b, b)
+        b = linalg.matmul(b, b)
         c = jnp.maximum(jnp.sqrt(_sum_of_squares(b)), tiny)
         # 2^-j exactly (ldexp), so the rolled loop adds what the unrolled one did.
         log_rho = log_rho + jnp.log(c) * jnp.ldexp(jnp.ones((), A.dtype), -j)
@@ -129,7 +120,7 @@ def _lyapunov(A: Array) -> Array:
 
     def double(carry):
         j, P, A = carry
-        return j + 1, P + _matmul(jnp.swapaxes(A, 0, 1), _matmul(P, A)), _matmul(A, A)
+        return j + 1, P + linalg.matmul(jnp.swapaxes(A, 0, 1), linalg.matmul(P, A)), linalg.matmul(A, A)
 
     doublings = _DOUBLINGS.get(jnp.dtype(A.dtype).name, 30)
     eye = jnp.broadcast_to(jnp.eye(A.shape[0], dtype=A.dtype)[:, :, None], A.shape)
@@ -142,7 +133,7 @@ def _lyapunov(A: Array) -> Array:
 
 
 def _min_eigenvalue_psd(P: Array) -> Array:
-    """lambda_min per lane of symmetric ``(n, n, L)`` (see :func:`min_eigenvalue_psd`)."""
+    """lambda_min per lane of symmetric ``(n, n, L)``: s - lambda_max(s I - P) with s >= lambda_max(P)."""
     n = P.shape[0]
     rows = []
     for i in range(n):  # Gershgorin bound on lambda_max(P)
@@ -239,11 +230,6 @@ def lyapunov(A: Array) -> Array:
     bound (inf in float32; callers also check rho < 1).
     """
     return _lyapunov(A[:, :, None])[:, :, 0]
-
-
-def min_eigenvalue_psd(P: Array) -> Array:
-    """lambda_min of a symmetric P: s - lambda_max(s I - P) with s >= lambda_max(P)."""
-    return _min_eigenvalue_psd(P[:, :, None])[0]
 
 
 def mpc_certificate(controller: MPC, plant_inertia: Array) -> Certificate:

@@ -71,7 +71,8 @@ def solve_upper_t(r: Array, w: Array) -> Array:
 
 def matmul(a: Array, b: Array) -> Array:
     """``a @ b`` for small matrices, as ``sum_k a[:, k] b[k, :]`` in broadcast multiply-adds (in
-    order of ``k``; see the module docstring for why)."""
+    order of ``k``; see the module docstring for why). Axes after the first two are lanes: for
+    ``(n, k, L)`` and ``(k, m, L)`` stacks it is each lane's product (the certificate's loops)."""
     out = a[:, 0, None] * b[None, 0, :]
     for k in range(1, a.shape[1]):
         out = out + a[:, k, None] * b[None, k, :]
