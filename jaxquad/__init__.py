@@ -12,15 +12,76 @@ run folders) -> ``jaxquad.report`` -> ``jaxquad.search`` (tuning, worst case) ->
 (docs/layout.md).
 """
 
-from jaxquad.controllers import CONTROLLER_NAMES, make_controller
-from jaxquad.controllers.mpc import afmpc, do_afmpc, linear_mpc
-from jaxquad.controllers.pid import pid
-from jaxquad.metrics import Metrics
-from jaxquad.params import InputLimits, QuadParams, motor_limits, nominal_params, paper_limits
-from jaxquad.qp import QPSolution, solve_qp
-from jaxquad.scenario import Scenario, paper_scenario
-from jaxquad.simulate import Plant, SimResult, plant, simulate
-from jaxquad.trajectory import Trajectory
+from __future__ import annotations
+
+import importlib
+import sys
+import types
+from typing import TYPE_CHECKING
+
+#: Each public name and the module that defines it. They load on first use (PEP 562): importing
+#: ``jaxquad`` alone, as ``jaxquad --help`` and every submodule's import do, costs no JAX.
+_EXPORTS = {
+    "CONTROLLER_NAMES": "jaxquad.choices",
+    "make_controller": "jaxquad.controllers",
+    "afmpc": "jaxquad.controllers.mpc",
+    "do_afmpc": "jaxquad.controllers.mpc",
+    "linear_mpc": "jaxquad.controllers.mpc",
+    "pid": "jaxquad.controllers.pid",
+    "Metrics": "jaxquad.metrics",
+    "InputLimits": "jaxquad.params",
+    "QuadParams": "jaxquad.params",
+    "motor_limits": "jaxquad.params",
+    "nominal_params": "jaxquad.params",
+    "paper_limits": "jaxquad.params",
+    "QPSolution": "jaxquad.qp",
+    "solve_qp": "jaxquad.qp",
+    "Scenario": "jaxquad.scenario",
+    "paper_scenario": "jaxquad.scenario",
+    "Plant": "jaxquad.simulate",
+    "SimResult": "jaxquad.simulate",
+    "plant": "jaxquad.simulate",
+    "simulate": "jaxquad.simulate",
+    "Trajectory": "jaxquad.trajectory",
+}
+
+if TYPE_CHECKING:  # what type checkers and documentation tools read
+    from jaxquad.choices import CONTROLLER_NAMES
+    from jaxquad.controllers import make_controller
+    from jaxquad.controllers.mpc import afmpc, do_afmpc, linear_mpc
+    from jaxquad.controllers.pid import pid
+    from jaxquad.metrics import Metrics
+    from jaxquad.params import InputLimits, QuadParams, motor_limits, nominal_params, paper_limits
+    from jaxquad.qp import QPSolution, solve_qp
+    from jaxquad.scenario import Scenario, paper_scenario
+    from jaxquad.simulate import Plant, SimResult, plant, simulate
+    from jaxquad.trajectory import Trajectory
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'jaxquad' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value  # the next lookup is an ordinary one
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS})
+
+
+class _Package(types.ModuleType):
+    """The import system binds each submodule to an attribute of its package as it loads it; the
+    function ``jaxquad.simulate`` must not become the module ``jaxquad.simulate`` that way."""
+
+    def __setattr__(self, name: str, value) -> None:
+        if name in _EXPORTS and isinstance(value, types.ModuleType):
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
+
 
 __version__ = "0.1.0"
 

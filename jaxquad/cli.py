@@ -1,33 +1,41 @@
 """The ``jaxquad`` command line. Thin: parse options, call one library function, print.
 
 The library names its keywords in errors (``samples: must be >= 1``); :func:`_run` maps them to
-this command's flags (``--samples``) and exits with code 2. Each command imports the library when it
-runs: JAX, matplotlib and pandas take seconds to import, which ``jaxquad --help`` should not pay.
+this command's flags (``--samples``) and exits with code 2, as it does for a file that cannot be
+written (a full disk, a read-only folder, a name too long), naming it. Ctrl-C exits with code 130 and
+one line. Each command imports the library when it runs: JAX, matplotlib and pandas take seconds to
+import, which ``jaxquad --help`` and ``--version`` should not pay (the choices its options offer
+come from :mod:`jaxquad.choices`, which imports nothing).
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import functools
 import inspect
 import json
 import math
+import shlex
+import signal
 import sys
 import warnings
 from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import typer
 
-from jaxquad.controllers import CONTROLLER_NAMES
-from jaxquad.controllers.base import PREVIOUS_INPUTS
-from jaxquad.controllers.mpc import CONSTRAINTS, HORIZON_UPDATES, INPUT_WEIGHTS
-from jaxquad.params import LIMITS
-from jaxquad.scenario import SCENARIOS
-from jaxquad.simulate import DISTURBANCE_STEPS
-from jaxquad.study.errors import OptionError, StudyError
+from jaxquad.choices import (
+    CONSTRAINTS,
+    CONTROLLER_NAMES,
+    DISTURBANCE_STEPS,
+    HORIZON_UPDATES,
+    INPUT_WEIGHTS,
+    LIMITS,
+    PREVIOUS_INPUTS,
+    SCENARIOS,
+)
 
 # Help texts: Typer shows them through rich, which reads "[cluster]" as markup and keeps a
 # docstring's line breaks, so a paragraph broke mid-sentence at any width. Every command (and the
@@ -73,6 +81,17 @@ class _Command(typer.core.TyperCommand):
         super().__init__(*args, **kwargs)
         _tidy(self)
 
+    def invoke(self, ctx):
+        """Run the command (its options parsed, so never for ``--help``): the compilation cache on
+        first, and Ctrl-C anywhere in it, its imports included, as one line and exit code 130."""
+        try:
+            from jaxquad.sweep.runtime import use_compilation_cache
+
+            use_compilation_cache()
+            return super().invoke(ctx)
+        except KeyboardInterrupt:
+            _fail("interrupted", 130)
+
 
 class _Group(typer.core.TyperGroup):
     def __init__(self, *args, **kwargs):
@@ -85,6 +104,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     cls=_Group,
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
 
 ScenarioName = Enum("ScenarioName", {n.replace("-", "_"): n for n in SCENARIOS}, type=str)
@@ -135,9 +155,6 @@ def _root(
 
     Compiled programs are kept in ~/.cache/jaxquad/xla (JAX_COMPILATION_CACHE_DIR to move it,
     JAXQUAD_COMPILE_CACHE=0 to turn it off), so a second run skips compilation."""
-    from jaxquad.sweep.runtime import use_compilation_cache
-
-    use_compilation_cache()
 
 
 def _show_warning(default, plain, message, category, *args, **kwargs) -> None:
@@ -167,9 +184,12 @@ def _fail(message: str, code: int = 2):
     raise typer.Exit(code)
 
 
-def _run(ctx: typer.Context, fn, *args, **kwargs):
+def _run(ctx: typer.Context, fn, *args, hint=None, **kwargs):
     """``fn(*args, **kwargs)``; a bad study or option (StudyError, naming its key) exits with code 2,
-    the key shown as the command's flag; a run folder's warnings print as plain lines while it runs."""
+    the key shown as the command's flag, and so does a file that cannot be written (:func:`_os_error`,
+    followed by ``hint(error)`` when given); a run folder's warnings print as plain lines while it
+    runs."""
+    from jaxquad.study.errors import OptionError, StudyError
     from jaxquad.sweep.storage import RunFolderWarning
 
     try:
@@ -179,6 +199,36 @@ def _run(ctx: typer.Context, fn, *args, **kwargs):
     except StudyError as e:  # an OptionError names a keyword, any other a key of the study file
         key = _flag(ctx, e.key) if isinstance(e, OptionError) else e.key
         _fail(f"{key}: {e.message}" if key else e.message)
+    except OSError as e:
+        _fail(_os_error(ctx, e) + (hint(e) if hint else ""))
+    except SystemExit as e:  # typer's own exit is not one: this is a user's module, factory or signal
+        _fail(
+            f"user code called sys.exit({e.code!r}) (a controller factory, signal or module the study "
+            "or --controller names); raise an exception there instead to report a problem",
+            1,
+        )
+
+
+#: Why a name a file system refuses is refused, and what it takes.
+_TOO_LONG = "a file or folder name may be at most 255 bytes, a path at most 4096"
+
+
+def _os_error(ctx: typer.Context, e: OSError) -> str:
+    """An OSError as one line: the command's flag or argument whose path holds the file, the file, and
+    what went wrong, a full disk said in words."""
+    path = e.filename
+    flag = ""
+    if path is not None:
+        for name, value in ctx.params.items():
+            if isinstance(value, Path) and (Path(path) == value or value in Path(path).parents):
+                flag = f"{_flag(ctx, name)}: "
+                break
+    where = f"{str(path)!r}: " if path is not None else ""
+    if e.errno == errno.ENOSPC:
+        return f"{flag}the disk is full: cannot write {str(path or 'a file')!r} ({e.strerror})"
+    if e.errno == errno.ENAMETOOLONG:
+        return f"{flag}{where}name too long ({_TOO_LONG})"
+    return f"{flag}{where}{e.strerror or type(e).__name__}"
 
 
 def _names(values: list[str] | None) -> list[str] | None:
@@ -423,7 +473,8 @@ def sweep(
         progress=progress,
     )
     with _report_helper(report) as helper:
-        results = _sweep_or_exit(ctx, run_sweep, study, **options)
+        folder = functools.partial(_sweep_folder, study, out)
+        results = _sweep_or_exit(ctx, folder, run_sweep, study, **options)
         _finish_sweep(ctx, results, report, readings, devices, progress, helper)
 
 
@@ -462,19 +513,53 @@ def resume_command(
 
     use_cpu_devices()
     with _report_helper(report) as helper:
-        results = _sweep_or_exit(
-            ctx, resume_sweep, run_dir, devices=devices, scheduler=scheduler, progress=progress
-        )
+        options = dict(devices=devices, scheduler=scheduler, progress=progress)
+        results = _sweep_or_exit(ctx, lambda: run_dir, resume_sweep, run_dir, **options)
         _finish_sweep(ctx, results, report, readings, devices, progress, helper)
 
 
-def _sweep_or_exit(ctx: typer.Context, fn, *args, **kwargs):
-    from jaxquad.sweep.cluster import ClusterError
+def _sweep_folder(study: Path, out: Path | None) -> Path | None:
+    """The run folder ``jaxquad sweep`` writes in: ``--out``, else (as :func:`jaxquad.sweep.run_sweep`
+    names it) ``runs/`` and the study's name; None when the study file does not say."""
+    if out is not None:
+        return out
+    import tomllib
+
+    from jaxquad.study.errors import StudyError
+    from jaxquad.study.parse import read_study_text
 
     try:
-        return _run(ctx, fn, *args, **kwargs)
+        name = tomllib.loads(read_study_text(study)).get("name", study.stem)
+    except (StudyError, tomllib.TOMLDecodeError, RecursionError):
+        return None
+    return Path("runs") / name if isinstance(name, str) else None
+
+
+def _sweep_or_exit(ctx: typer.Context, folder, fn, *args, again_with: str = "resume", **kwargs):
+    """``_run(ctx, fn, ...)`` for a command that stores chunks in the run folder ``folder()``: Ctrl-C
+    (code 130) and a file that cannot be written (code 2) say how to continue (``jaxquad
+    {again_with} FOLDER``); a cluster's failure exits with code 1."""
+    from jaxquad.sweep.cluster import ClusterError
+    from jaxquad.sweep.storage import MANIFEST
+
+    def again(first: str = "") -> str:
+        where = folder()
+        try:
+            started = where is not None and (where / MANIFEST).is_file()
+        except OSError:  # e.g. a name too long to look up
+            started = False
+        if not started:
+            return "the sweep had not started: nothing to continue"
+        command = f"jaxquad {again_with} {shlex.quote(str(where))}"
+        return f"finished chunks are kept; {first}continue with {command}"
+
+    def hint(e: OSError) -> str:
+        return "; " + again("free some space, then " if e.errno == errno.ENOSPC else "")
+
+    try:
+        return _run(ctx, fn, *args, hint=hint, **kwargs)
     except KeyboardInterrupt:
-        _fail("interrupted: finished chunks are kept; continue with jaxquad resume OUT", 130)
+        _fail(f"interrupted: {again()}", 130)
     except ClusterError as e:
         _fail(str(e), 1)
 
@@ -503,7 +588,9 @@ def _finish_sweep(
     out = Path(results.attrs["out"])
     typer.echo(f"results: {out}")
     if readings and enabled(out):
-        runs = _sweep_or_exit(ctx, run_readings, out, devices=devices, progress=progress)
+        runs = _sweep_or_exit(
+            ctx, lambda: out, run_readings, out, devices=devices, progress=progress, again_with="readings"
+        )
         typer.echo(f"readings: {len(runs)} run(s) in {out / 'readings'}")
     if report:
         _write_report(ctx, out, after_sweep=True, helper=helper)
@@ -512,10 +599,17 @@ def _finish_sweep(
 def _write_report(ctx: typer.Context, run_dir: Path, *, after_sweep: bool = False, helper=None) -> None:
     from jaxquad.report import build_report
 
+    # The sweep's results are complete on disk whatever happens to its report: say so.
+    again = f"; write it with jaxquad report {shlex.quote(str(run_dir))}"
+    if after_sweep:
+        again = f"; the results in {run_dir} are complete{again}"
+    on_file_error = again if after_sweep else ""
     try:
         # The sweep's helper, or one of the report's own.
         with _report_helper(True) if helper is None else contextlib.nullcontext(helper) as helper:
-            paths = _run(ctx, build_report, run_dir, helper=helper)
+            paths = _run(ctx, build_report, run_dir, helper=helper, hint=lambda e: on_file_error)
+    except KeyboardInterrupt:
+        _fail(f"interrupted: the report was not written (a previous one is left as it was){again}", 130)
     except Exception as e:
         if not after_sweep or isinstance(e, typer.Exit):
             raise
@@ -574,7 +668,15 @@ def readings_command(
     use_cpu_devices()
     given = tuple(_names(names)) if names else None
     runs = _sweep_or_exit(
-        ctx, run_readings, run_dir, samples=samples, names=given, devices=devices, progress=progress
+        ctx,
+        lambda: run_dir,
+        run_readings,
+        run_dir,
+        samples=samples,
+        names=given,
+        devices=devices,
+        progress=progress,
+        again_with="readings",
     )
     for r in runs:
         typer.echo(f"{r.reading}: {', '.join(r.controllers)} on {r.samples} samples -> {run_dir / r.folder}")
@@ -747,11 +849,25 @@ def worst_case(
 
 
 def _fmt(v) -> str:
+    import numpy as np
+
     return np.array2string(np.atleast_1d(np.asarray(v)), precision=4, separator=", ")
 
 
+def _terminated(signum, frame) -> None:
+    raise KeyboardInterrupt  # the stop Ctrl-C makes: finished chunks kept, the session marked interrupted
+
+
 def main() -> None:
-    app()
+    """The ``jaxquad`` command. Ctrl-C outside a command's own run (while Python imports what the
+    command line needs, or prints help) exits as it does inside one: one line, code 130. SIGTERM (a
+    batch scheduler's stop, ``kill``) stops the same way."""
+    signal.signal(signal.SIGTERM, _terminated)
+    try:
+        app()
+    except KeyboardInterrupt:
+        print("Error: interrupted", file=sys.stderr)
+        sys.exit(130)
 
 
 if __name__ == "__main__":

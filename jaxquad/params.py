@@ -20,13 +20,12 @@ from jax import Array
 
 from jaxquad._arrays import device_array
 from jaxquad._pytree import pytree_dataclass, replace
+from jaxquad.choices import LIMITS
 
 Frame = Literal["x", "plus"]
 #: Table 1's principal inertias [Jxx, Jyy, Jzz], kg m^2: the nominal plant, and every controller's
 #: default model.
 NOMINAL_INERTIA = (0.029, 0.029, 0.055)
-#: The input-limit readings (note 7): Section 6's numbers, or derived from the rotor speeds (X or plus frame).
-LIMITS = ("paper", "motor-x", "motor-plus")
 
 
 def default_dtype():

@@ -23,9 +23,9 @@ from jax import Array
 
 from jaxquad._arrays import array_module, device_array
 from jaxquad._pytree import pytree_dataclass, static_field
+from jaxquad.choices import SCENARIOS
 from jaxquad.params import default_dtype
 
-SCENARIOS = ("tracking", "hover-disturbance")
 PAPER_DT = 0.2
 PAPER_STEPS = 150
 #: Paper 6.2: disturbance amplitude (N m) and frequency (Hz).

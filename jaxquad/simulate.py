@@ -26,6 +26,7 @@ import numpy as np
 from jax import Array
 
 from jaxquad._pytree import batched_like, pytree_dataclass, static_field
+from jaxquad.choices import DISTURBANCE_STEPS
 from jaxquad.controllers.base import Controller
 from jaxquad.dynamics import rk4_step
 from jaxquad.metrics import Metrics, compute_metrics
@@ -35,9 +36,6 @@ from jaxquad.trajectory import Trajectory
 
 DEFAULT_ATTITUDE_BOUND = 1.5  # rad (86 deg): the Euler model is singular at 90 deg pitch
 DEFAULT_YAW_ERROR_BOUND = float(np.pi)  # rad: half a turn off the yaw reference
-#: Readings of the disturbance inside the plant step (the first is the default): a function of
-#: continuous time, evaluated at every RK4 stage, or held at its value at the sample time.
-DISTURBANCE_STEPS = ("continuous", "held")
 
 
 @pytree_dataclass

@@ -12,6 +12,7 @@ from report_checks import check_pdf_is_the_html
 from typer.testing import CliRunner
 
 from jaxquad.cli import app
+from jaxquad.sweep.storage import manifest_bytes
 
 # One worker runs this module, so its module fixture is built once.
 pytestmark = pytest.mark.xdist_group("report")
@@ -184,7 +185,7 @@ def test_provenance_says_where_the_chunks_ran(run, tmp_path):
         "hardware": ["x86_64 EPYC (cpu)"],
     }
     manifest["sessions"].append({**manifest["sessions"][0], **cluster})
-    (copy / "manifest.json").write_text(json.dumps(manifest))
+    (copy / "manifest.json").write_bytes(manifest_bytes(manifest))  # as a sweep writes it
     assert dict(collect(copy).provenance)["computed on"] == (
         f"{here}; then dask cluster at tcp://10.0.0.1:8786, 2 worker(s) at the start; hardware: x86_64 EPYC "
         "(cpu); blocks of 64 samples"
@@ -192,7 +193,7 @@ def test_provenance_says_where_the_chunks_ran(run, tmp_path):
     # A folder written before sessions recorded it kept the last session's in settings_info.
     manifest["sessions"] = [{"start": "-", "end": "-", "wall_s": 1.0}]
     manifest["settings_info"] = {"devices": None, "device_kind": None, "cluster": cluster}
-    (copy / "manifest.json").write_text(json.dumps(manifest))
+    (copy / "manifest.json").write_bytes(manifest_bytes(manifest))  # as a sweep writes it
     assert dict(collect(copy).provenance)["computed on"].startswith("dask cluster at tcp://10.0.0.1:8786")
 
 

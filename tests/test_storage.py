@@ -3,6 +3,7 @@ on resume (and said so) and named by the report; a corrupt manifest or results f
 one row per (controller, sample); the lock; every session recorded. Each resumed folder is compared
 with an uninterrupted run, numeric columns exactly equal."""
 
+import hashlib
 import json
 import shutil
 
@@ -15,7 +16,7 @@ from typer.testing import CliRunner
 from jaxquad.cli import app
 from jaxquad.report import ReportError, check_run_dir
 from jaxquad.sweep import ResumeError, RunFolderWarning, resume_sweep, run_sweep
-from jaxquad.sweep.storage import check_rows
+from jaxquad.sweep.storage import SEAL, check_rows, manifest_bytes
 
 # One worker runs this module, so its module fixture is built once.
 pytestmark = pytest.mark.xdist_group("storage")
@@ -42,6 +43,11 @@ def copy(reference, tmp_path):
 
 def chunk(out, i):
     return out / "chunks" / f"pid-{i:06d}.parquet"
+
+
+def write_manifest(out, manifest):
+    """Write a manifest as the sweep writes one (sealed): a state the sweep itself can leave."""
+    (out / "manifest.json").write_bytes(manifest_bytes(manifest))
 
 
 def assert_same(resumed, df):
@@ -84,7 +90,7 @@ def test_a_chunk_without_record_is_checked_by_its_content(reference, tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     for key in ("pid-000000", "pid-000001"):
         del manifest["chunks"][key]
-    (out / "manifest.json").write_text(json.dumps(manifest))
+    write_manifest(out, manifest)
     shutil.copy(chunk(out, 2), chunk(out, 1))  # unrecorded and misplaced: samples 32..47 at 16..31
     before = chunk(out, 0).stat().st_mtime_ns
     assert_same(resumed_with_warning(out, "pid-000001.*does not hold exactly samples 16..31"), df)
@@ -176,7 +182,7 @@ def test_a_folder_from_before_the_records_resumes_and_reports(reference, tmp_pat
     # sessions without their executor, settings_info, and a results file to rebuild.
     path, out, df = copy(reference, tmp_path)
     manifest = json.loads((out / "manifest.json").read_text())
-    for k in ("chunks", "outputs", "options", "study_name"):
+    for k in ("chunks", "outputs", "options", "study_name", "inputs", "code", SEAL):
         manifest.pop(k)
     manifest["settings"].pop("lanes")
     manifest["sessions"] = [
@@ -214,7 +220,7 @@ def test_a_resume_with_other_versions_says_so(reference, tmp_path):
     path, out, df = copy(reference, tmp_path)
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["versions"]["jax"] = "0.0.1"
-    (out / "manifest.json").write_text(json.dumps(manifest))
+    write_manifest(out, manifest)
     assert_same(resumed_with_warning(out, "started with other versions .jax 0.0.1 then"), df)
 
 
@@ -223,6 +229,10 @@ def test_the_report_reads_a_study_file_with_a_byte_order_mark(reference, tmp_pat
 
     path, out, df = copy(reference, tmp_path)
     (out / "study.toml").write_bytes(b"\xef\xbb\xbf" + (out / "study.toml").read_bytes())
+    # As a sweep started from that file records it.
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["inputs"]["study.toml"]["sha256"] = hashlib.sha256((out / "study.toml").read_bytes()).hexdigest()
+    write_manifest(out, manifest)
     report = collect(out)
     assert dict(report.provenance)["uncertain parameters"] == "inertia_x, inertia_z, noise_angle_std, x0_roll"
     assert "note" not in dict(report.provenance)

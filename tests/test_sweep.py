@@ -382,7 +382,9 @@ def test_resume_after_kill_9_equals_an_uninterrupted_run(tmp_path):
     resumed = sweep(path, out, chunk_size=16, resume=True, controllers=["do-afmpc"])
     full = sweep(path, tmp_path / "full", chunk_size=16, controllers=["do-afmpc"])
     pd.testing.assert_frame_equal(resumed, full, check_exact=True)
-    assert len(json.loads((out / "manifest.json").read_text())["sessions"]) == 2
+    # The killed session, which nothing ended, is marked so by the resume.
+    sessions = json.loads((out / "manifest.json").read_text())["sessions"]
+    assert [s["status"] for s in sessions] == ["interrupted", "complete"]
 
 
 @pytest.mark.slow
@@ -564,6 +566,7 @@ def test_default_chunk_is_one_block_and_run_folders_from_before_lanes_resume(tmp
     full = sweep(path, old, chunk_size=100, controllers=["pid"])
     manifest = json.loads((old / "manifest.json").read_text())
     del manifest["settings"]["lanes"]
+    del manifest["manifest_sha256"]  # nor a seal
     (old / "manifest.json").write_text(json.dumps(manifest))
     (old / "chunks" / "pid-000001.parquet").unlink()
     (old / "results.parquet").unlink()

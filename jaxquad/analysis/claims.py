@@ -25,8 +25,9 @@ The verdict rule (:func:`evaluate`), with 95% paired bootstrap CIs from
 - ``us_per_step`` (timing.csv) is one measurement per controller without a CI:
   the comparisons use the numbers themselves, with the same magnitude rule.
 
-A claim on a controller missing from the run (a sweep of some of the study's controllers) is *not
-evaluated*.
+A comparison with fewer than two valid pairs (none survived, or one sample) has no CI and supports
+nothing: *not reproduced*, and the reason says there are not enough finite samples. A claim on a
+controller missing from the run (a sweep of some of the study's controllers) is *not evaluated*.
 """
 
 from __future__ import annotations
@@ -146,6 +147,19 @@ class _Comparison:
     text: str
 
 
+@dataclasses.dataclass(frozen=True)
+class _Gap:
+    """A comparison that cannot be made: ``measured`` when the data say so (too few finite pairs for a
+    CI: nothing supports the claim), not when an input is missing."""
+
+    reason: str
+    measured: bool
+
+
+def _pct(x: float) -> str:
+    return f"{x:+.1%}" if math.isfinite(x) else "undefined"
+
+
 def _paired_of(res):
     """``stats.paired(res, metric, baseline=b)`` by ``(metric, b)``, each computed once: the
     claims of a paper compare the same baselines on the same metrics again and again (the
@@ -153,15 +167,15 @@ def _paired_of(res):
     return functools.cache(lambda metric, b: stats.paired(res, metric, baseline=b, confidence=CONFIDENCE))
 
 
-def _compare(res, timing, metric: str, a: str, b: str, paired_of) -> _Comparison | str:
-    """``a`` against ``b`` on ``metric``; a string says why it cannot be compared. ``paired_of``:
+def _compare(res, timing, metric: str, a: str, b: str, paired_of) -> _Comparison | _Gap:
+    """``a`` against ``b`` on ``metric``, or why they cannot be compared. ``paired_of``:
     :func:`_paired_of` of ``res``, shared by the comparisons of one evaluation."""
     if metric in TIMING_METRICS:
         if timing is None:
-            return "timing.csv is missing (the study's [timing] was off or the run predates it)"
+            return _Gap("timing.csv is missing (the study's [timing] was off or the run predates it)", False)
         va, vb = _timing_value(timing, a), _timing_value(timing, b)
         if not (math.isfinite(va) and math.isfinite(vb)):
-            return f"timing.csv has no us_per_step for {a if not math.isfinite(va) else b}"
+            return _Gap(f"timing.csv has no us_per_step for {a if not math.isfinite(va) else b}", False)
         rel = va / vb - 1
         return _Comparison(
             rel,
@@ -171,19 +185,31 @@ def _compare(res, timing, metric: str, a: str, b: str, paired_of) -> _Comparison
         )
     p = paired_of(metric, b)
     p = p[p["controller"] == a]
-    if not len(p) or not p["n_pairs"].iloc[0]:
-        why = " (NaN: no run settled)" if metric == "settling_time_s" else ""
-        return f"no sample where both {a} and {b} have a finite, non-diverged {metric}{why}"
+    n_pairs = int(p["n_pairs"].iloc[0]) if len(p) else 0
+    if n_pairs < 2:
+        why = " (NaN: no run settled)" if metric == "settling_time_s" and not n_pairs else ""
+        where = "no sample" if not n_pairs else "only 1 sample"
+        return _Gap(
+            f"{where} where both {a} and {b} have a finite, non-diverged {metric}{why}: not enough "
+            "finite samples for a CI",
+            True,
+        )
     r = p.iloc[0]
     ci = f"{CONFIDENCE:.0%} CI"
     n_samples = int((res["controller"] == a).sum())
-    dropped = "" if int(r["n_pairs"]) == n_samples else f" of {n_samples} (the others diverged or are NaN)"
+    dropped = "" if n_pairs == n_samples else f" of {n_samples} (the others diverged or are NaN)"
+    if math.isfinite(r["rel_diff"]):
+        change = f"{_pct(r['rel_diff'])} ({ci} {_pct(r['rel_ci_low'])} to {_pct(r['rel_ci_high'])})"
+    else:  # a baseline mean of 0: only the difference has a value
+        change = (
+            f"difference {r['mean_diff']:+.4g} ({ci} {r['diff_ci_low']:+.4g} to {r['diff_ci_high']:+.4g}), "
+            f"relative change undefined ({b}'s mean is 0)"
+        )
     return _Comparison(
         float(r["rel_diff"]),
         float(r["diff_ci_high"]) < 0,
         float(r["diff_ci_low"]) > 0,
-        f"{a} vs {b}: {r['rel_diff']:+.1%} ({ci} {r['rel_ci_low']:+.1%} to {r['rel_ci_high']:+.1%}), "
-        f"win rate {r['win_rate']:.0%}, n = {int(r['n_pairs'])} pairs{dropped}",
+        f"{a} vs {b}: {change}, win rate {r['win_rate']:.0%}, n = {n_pairs} pairs{dropped}",
     )
 
 
@@ -214,20 +240,21 @@ def _evaluate_claim(claim: Claim, res, timing, paired_of) -> Verdict:
         return Verdict(claim, "not evaluated", f"not in this run: {', '.join(missing)}")
     if claim.kind != "ordering":
         cmp = _compare(res, timing, claim.metric, claim.controller, claim.baseline, paired_of)
-        if isinstance(cmp, str):
-            # No valid pair is a measured outcome (nothing to support the claim); a missing file is not.
-            return Verdict(claim, "not reproduced" if cmp.startswith("no sample") else "not evaluated", cmp)
+        if isinstance(cmp, _Gap):
+            # Too few valid pairs is a measured outcome (nothing to support the claim); a missing file is not.
+            return Verdict(claim, "not reproduced" if cmp.measured else "not evaluated", cmp.reason)
         return Verdict(claim, *_judge_pair(claim, cmp))
     holds, notes = [], []
     for a, b in zip(claim.order, claim.order[1:], strict=False):
         cmp = _compare(res, timing, claim.metric, a, b, paired_of)
-        if isinstance(cmp, str):
+        if isinstance(cmp, _Gap):
             holds.append(False)
-            notes.append(f"{a} < {b}: {cmp}")
+            notes.append(f"{a} < {b}: {cmp.reason}")
             continue
         holds.append(cmp.significant_below)
         mark = "holds" if holds[-1] else ("reversed" if cmp.significant_above else "not significant")
-        notes.append(f"{a} < {b} {mark} ({cmp.rel:+.1%})")
+        rel = _pct(cmp.rel) if math.isfinite(cmp.rel) else "relative change undefined"
+        notes.append(f"{a} < {b} {mark} ({rel})")
     n = len(holds)
     # The claim is about its first method: without its own step the ordering is not reproduced.
     verdict = "reproduced" if all(holds) else "partly reproduced" if holds[0] else "not reproduced"

@@ -407,6 +407,8 @@ def failures(results: pd.DataFrame, *, time_at_limit_threshold: float = 0.5) -> 
 # Sensitivity: rank correlations and Sobol' indices.
 
 SENSITIVITY_COLUMNS = ("controller", "parameter", "metric", "spearman", "ci_low", "ci_high", "p_value", "n")
+#: The fewest valid samples :func:`sensitivity` correlates (its CI's SE divides by n - 3).
+SPEARMAN_MIN_SAMPLES = 4
 
 
 def _spearman(x: np.ndarray, y: np.ndarray) -> np.float64:
@@ -437,7 +439,7 @@ def sensitivity(
 
     Returns:
         One row per (controller, parameter): ``spearman``, ``ci_low``, ``ci_high``, ``p_value``,
-        ``n`` (samples used). A constant parameter or metric, or n < 4, gives NaN.
+        ``n`` (samples used). A constant parameter or metric, or n < :data:`SPEARMAN_MIN_SAMPLES`, gives NaN.
     """
     _check_confidence(confidence)
     missing = [p for p in params if p not in results]
@@ -451,7 +453,7 @@ def sensitivity(
             x = g[p].to_numpy(np.float64, na_value=np.nan)
             use = ok & np.isfinite(x)
             n = int(use.sum())
-            r = _spearman(x[use], v[use]) if n >= 4 else np.nan
+            r = _spearman(x[use], v[use]) if n >= SPEARMAN_MIN_SAMPLES else np.nan
             lo = hi = pv = np.nan
             if np.isfinite(r):
                 with np.errstate(divide="ignore", invalid="ignore"):
@@ -572,7 +574,8 @@ def sobol(
     diverged or non-finite samples gets NaN indices (``n_failed`` says how many), unless
     ``failure_value`` is given: those samples then take that value (a finite penalty, e.g. the
     metric's worst valid value or the divergence bound), and the indices describe the
-    metric with failures scored as that value.
+    metric with failures scored as that value. A metric that is the same at every point has no
+    variance to apportion: NaN indices too.
 
     Args:
         results: a sweep of a ``sampler.method = "saltelli"`` study.
@@ -604,8 +607,9 @@ def sobol(
         n_failed = int((~ok).sum())
         est = np.full((2, d), np.nan)
         lo = hi = np.full((2, d), np.nan)
-        if n_failed == 0 or failure_value is not None:
-            v = np.where(ok, v, np.nan if failure_value is None else failure_value)
+        v = np.where(ok, v, np.nan if failure_value is None else failure_value)
+        # Without variance there is nothing to apportion: scipy's estimators would give 0 for 0 / 0.
+        if (n_failed == 0 or failure_value is not None) and v.max() > v.min():
             f = v.reshape(d + 2, base)
             res = sps.sobol_indices(func={"f_A": f[:1], "f_B": f[1:2], "f_AB": f[2:, None]}, n=base)
             est = np.stack([res.first_order, res.total_order]).reshape(2, d)

@@ -39,6 +39,11 @@ def summarise(results: pd.DataFrame) -> pd.DataFrame:
     return d[list(COLUMNS)].reset_index(drop=True)
 
 
+def _deg(rad: float) -> str:
+    """rad as deg to 3 decimals; '-' where no sample has a value (all diverged)."""
+    return f"{np.degrees(rad):.3f}" if np.isfinite(rad) else "-"
+
+
 def table(summary: pd.DataFrame) -> str:
     """A short text table: per controller, failures, RMSE per axis (mean and p95, deg), and the
     fraction of samples that settle (||e|| < 0.05 rad for good) with their median settling time."""
@@ -54,12 +59,13 @@ def table(summary: pd.DataFrame) -> str:
         cells = []
         for a in AXES:
             r = m.loc[f"rmse_{a}_rad"]
-            cells.append(f"{np.degrees(r['mean']):9.3f} / {np.degrees(r['p95']):7.3f}")
+            cells.append(f"{_deg(r['mean']):>9} / {_deg(r['p95']):>7}")
         settled, median = "-", "-"
         if "settling_time_s" in m.index:  # n_used: the samples that settled (a finite time)
             s = m.loc["settling_time_s"]
             settled = f"{100 * s['n_used'] / max(int(s['n_samples']), 1):.0f}%"
-            median = "not settled" if s["n_used"] == 0 else f"{s['median']:.2f}"
+            survived = s["n_samples"] > s["n_failed"]
+            median = "-" if not survived else "not settled" if s["n_used"] == 0 else f"{s['median']:.2f}"
         lines.append(
             f"{controller:<14}{int(first['n_samples']):>8}{int(first['n_failed']):>7}  "
             + "".join(f"{c:>20}" for c in cells)

@@ -1,13 +1,15 @@
 """Controllers with one interface (see :mod:`jaxquad.controllers.base`).
 
-``REGISTRY`` maps the CLI names to constructors; a new controller is one file
-plus one line here, and every controller test is parametrised over it.
+``REGISTRY`` maps the CLI names to constructors; a new controller is one file, one line here
+and its name in :data:`jaxquad.choices.CONTROLLER_NAMES` (which the command line reads without
+importing JAX), and every controller test is parametrised over it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 
+from jaxquad.choices import CONTROLLER_NAMES
 from jaxquad.controllers.base import Controller, ControlOutput
 from jaxquad.controllers.mpc import MPC, MPCState, afmpc, do_afmpc, linear_mpc
 from jaxquad.controllers.pid import PID, PIDState, pid
@@ -18,7 +20,6 @@ REGISTRY: dict[str, Callable[..., Controller]] = {
     "afmpc": afmpc,
     "do-afmpc": do_afmpc,
 }
-CONTROLLER_NAMES = tuple(REGISTRY)
 
 
 def make_controller(name: str, **options) -> Controller:

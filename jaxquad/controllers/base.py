@@ -20,12 +20,8 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxquad._pytree import pytree_dataclass
+from jaxquad.choices import PREVIOUS_INPUTS  # noqa: F401 (re-exported with the protocol)
 from jaxquad.params import InputLimits
-
-#: Readings of u(-1), the input before the first sample (docs/paper-notes.md): "zero", the
-#: first move is rate-limited from rest (the default); "none", there is no previous input, so the
-#: first move is limited in amplitude only.
-PREVIOUS_INPUTS = ("zero", "none")
 
 
 def check_reading(name: str, value: str, allowed: tuple[str, ...]) -> bool:

@@ -46,6 +46,7 @@ from jax import Array
 
 from jaxquad._arrays import device_array
 from jaxquad._pytree import pytree_dataclass, static_field
+from jaxquad.choices import CONSTRAINTS, HORIZON_UPDATES, INPUT_WEIGHTS
 from jaxquad.controllers.base import PREVIOUS_INPUTS, ControlOutput, check_reading, initial_input
 from jaxquad.controllers.horizon import adapt_horizon
 from jaxquad.dynamics import OUTPUT_INDEX
@@ -70,11 +71,6 @@ from jaxquad.params import NOMINAL_INERTIA, InputLimits, default_dtype, paper_li
 from jaxquad.prediction import condense
 from jaxquad.qp import box_and_rate_constraints, solve_qp
 
-#: Readings of the horizon update, the input weight and the constraints (module docstring); the
-#: first of each is the default.
-HORIZON_UPDATES = ("before-solve", "after-solve")
-INPUT_WEIGHTS = ("feedback", "applied")
-CONSTRAINTS = ("applied", "feedback")
 #: AFMPC's Np_max (the paper's), the default prediction length of the whole family.
 NP_MAX = 20
 #: The closed loop's QP iteration cap. Under vmap only the lanes still running after the warm

@@ -20,7 +20,7 @@ from jaxquad.report.content import Figure, ReportError, check_run_dir, collect
 from jaxquad.report.helper import Helper, wanted
 from jaxquad.report.html import render_html
 from jaxquad.report.pdf import pdf_unavailable, write_pdf
-from jaxquad.sweep.storage import write_atomic
+from jaxquad.sweep.storage import naming, write_atomic
 
 __all__ = ["ReportError", "build_report", "check_run_dir", "report_helper"]
 
@@ -62,10 +62,13 @@ def build_report(run_dir: str | os.PathLike, *, helper: Helper | None = None) ->
     try:
         if not missing:
             # First, as without a helper: a PDF that fails leaves the previous report as it was.
-            if helper is None:
-                write_pdf(html, tmp)
-            else:
-                helper.call(write_pdf, html, tmp)
+            try:
+                if helper is None:
+                    write_pdf(html, tmp)
+                else:
+                    helper.call(write_pdf, html, tmp)
+            except OSError as e:
+                raise naming(e, pdf_path) from None
         figs = run_dir / "figures"
         figs.mkdir(exist_ok=True)
         paths: dict[str, Path] = {}

@@ -32,9 +32,11 @@ from jaxquad.sweep.storage import (
     LEGACY_SETTINGS,
     MANIFEST,
     ResumeError,
+    check_records,
+    check_results_design,
     check_rows,
     file_sha256,
-    read_json,
+    read_manifest,
     read_stored_study,
     study_folder,
 )
@@ -137,8 +139,12 @@ def pct_ci(x, lo, hi) -> str:
 
 
 def check_run_dir(run_dir: Path) -> tuple[dict, pd.DataFrame]:
-    """A finished run folder's manifest and results, verified: every file the manifest records
-    (results, chunks) hashes to its record, and the results hold one row per (controller, sample).
+    """A finished run folder's manifest and results, verified: the manifest is as the sweep wrote it
+    (its seal), every file it records (study.toml, results, chunks) hashes to its record, the
+    journal holds none but the manifest's records, the results hold one row per (controller,
+    sample), and their parameter values are what the study draws with the recorded settings
+    (:func:`jaxquad.sweep.storage.check_results_design`; a note on what could not be checked is the
+    manifest's ``verification_note``).
 
     Raises:
         ReportError: naming what is missing, unfinished, unreadable or not as recorded.
@@ -155,7 +161,7 @@ def check_run_dir(run_dir: Path) -> tuple[dict, pd.DataFrame]:
             "sweep)",
         )
     try:
-        manifest = read_json(run_dir / MANIFEST, "manifest")
+        manifest = read_manifest(run_dir, "run_dir")
     except ResumeError as e:
         raise ReportError("run_dir", e.message) from None
     status = manifest.get("status")
@@ -165,6 +171,10 @@ def check_run_dir(run_dir: Path) -> tuple[dict, pd.DataFrame]:
             f"the sweep in {str(run_dir)!r} is not finished (manifest status {status!r}); resume it first",
         )
     resume = "resume the sweep: it recomputes what is wrong and rewrites the results"
+    try:
+        check_records(run_dir, manifest)
+    except ResumeError as e:
+        raise ReportError("run_dir", e.message) from None
     for name, rec in manifest.get("outputs", {}).items():
         if (run_dir / name).is_file() and file_sha256(run_dir / name) != rec["sha256"]:
             raise ReportError(
@@ -197,7 +207,11 @@ def check_run_dir(run_dir: Path) -> tuple[dict, pd.DataFrame]:
         )
     except ResumeError as e:
         raise ReportError("run_dir", f"{e.message}; {resume}") from None
-    return manifest, results
+    try:
+        note = check_results_design(run_dir, manifest, results)
+    except ResumeError as e:
+        raise ReportError("run_dir", e.message) from None
+    return (dict(manifest, verification_note=note) if note else manifest), results
 
 
 def _load_study(run_dir: Path, name: str, folder: Path | None = None):
@@ -247,7 +261,10 @@ def _summary_section(res, controllers, desc) -> Section:
             return value
         # Only the runs that settle have a settling time: say how many do.
         d = desc.loc[(c, m)]
-        share = d["n_used"] / max(d["n_samples"] - d["n_failed"], 1)
+        survivors = d["n_samples"] - d["n_failed"]
+        if survivors == 0:
+            return "-"
+        share = d["n_used"] / survivors
         return (
             "not settled" if d["n_used"] == 0 else value if share == 1 else f"{value} ({share:.0%} settled)"
         )
@@ -262,7 +279,8 @@ def _summary_section(res, controllers, desc) -> Section:
         ),
         note="Means over the samples that did not diverge and whose value is finite; the settling time "
         "(||e|| < 0.05 rad for good) is over the runs that settle, with their share when not all do. The CI "
-        "is a bootstrap percentile interval.",
+        "is a bootstrap percentile interval; a mean has none with fewer than 2 valid samples (not enough "
+        "finite samples), and '-' means no valid sample.",
     )
     rows = []
     for m in metrics:
@@ -298,7 +316,7 @@ DISTRIBUTION_KEY = "violin: density; box: quartiles; dots: samples"
 def _headline_section(res, controllers, baseline, paper, timing, desc, pairs) -> Section:
     """What a reader wants first: the verdicts on the paper's claims and the key metric per controller
     against the baseline (one table, one figure); the sections after it hold the details."""
-    blocks = []
+    blocks = list(_without_valid_values(res, controllers, desc))
     verdicts = claims_mod.evaluate(paper, res, timing) if paper is not None else []
     if verdicts:
         blocks.append(
@@ -317,16 +335,20 @@ def _headline_section(res, controllers, baseline, paper, timing, desc, pairs) ->
     for c in controllers:
         d = desc.loc[(c, KEY_METRIC)]
         mean = fmt_ci(*(d[k] * factor for k in ("mean", "mean_ci_low", "mean_ci_high")))
+        failed = f"{int(d['n_failed'])} / {int(d['n_samples'])}"
+        if not others:  # nothing to compare with
+            rows.append((c, mean, failed))
+            continue
         if c == baseline:
             versus, wins = "(baseline)", "-"
         else:
             p = key.loc[c]
-            versus = pct_ci(p["rel_diff"], p["rel_ci_low"], p["rel_ci_high"])
-            wins = f"{100 * p['win_rate']:.0f}%"
-        rows.append((c, mean, versus, wins, f"{int(d['n_failed'])} / {int(d['n_samples'])}"))
+            versus, wins = _relative_cell(p), _win_cell(p, ci=False)
+        rows.append((c, mean, versus, wins, failed))
+    failed_note = "failed: diverged or non-finite samples, left out of the mean."
     blocks.append(
         Table(
-            f"{label} per controller, against {baseline}",
+            f"{label} per controller, against {baseline}" if others else f"{label} of {baseline}",
             (
                 "controller",
                 f"mean [95% CI] [{unit}]",
@@ -335,11 +357,13 @@ def _headline_section(res, controllers, baseline, paper, timing, desc, pairs) ->
                 "failed",
             )  # fmt: skip
             if others
-            else ("controller", f"mean [95% CI] [{unit}]", "-", "-", "failed"),
+            else ("controller", f"mean [95% CI] [{unit}]", "failed"),
             tuple(rows),
             note=f"vs {baseline}: the paired relative difference of the mean (negative: lower, i.e. better, "
             f"than {baseline}); lower on: the share of samples where the controller's value is below "
-            f"{baseline}'s (ties count half); failed: diverged or non-finite samples, left out of the mean.",
+            f"{baseline}'s (ties count half); {failed_note}"
+            if others
+            else f"One controller: no comparison. {failed_note[0].upper()}{failed_note[1:]}",
         )
     )
     blocks.append(
@@ -351,6 +375,46 @@ def _headline_section(res, controllers, baseline, paper, timing, desc, pairs) ->
         )
     )
     return Section("results", "Results at a glance", tuple(blocks))
+
+
+def _without_valid_values(res, controllers, desc):
+    """A Text on the controllers with no valid value of the key metric, so that a report of a study
+    where nothing survived says so before its empty tables and figures."""
+    label = F.display(KEY_METRIC)[0]
+    lines = []
+    for c in controllers:
+        d = desc.loc[(c, KEY_METRIC)]
+        if d["n_used"] == 0:
+            lines.append(
+                f"{c}: {F.why_empty(res, c)} ({int(d['n_failed'])} of {int(d['n_samples'])} diverged)"
+            )
+    if lines:
+        yield Text(
+            f"No valid {label} for {len(lines)} of {len(controllers)} controller(s): "
+            + "; ".join(lines)
+            + ". "
+            "A statistic without a valid sample is shown as '-' and a figure without one says why; the "
+            "failed samples are counted in Failures, never averaged in."
+        )
+
+
+def _relative_cell(p) -> str:
+    """A paired row's relative difference [95% CI], or what it lacks (:func:`figures.paired_gap`)."""
+    value = pct_ci(p["rel_diff"], p["rel_ci_low"], p["rel_ci_high"])
+    gap = F.paired_gap(int(p["n_pairs"]), p["rel_diff"])
+    if not gap:
+        return value
+    return f"{value} ({gap})" if math.isfinite(p["rel_diff"]) else gap
+
+
+def _win_cell(p, *, ci: bool) -> str:
+    """A paired row's win rate in %, with its CI where asked and defined; '-' without a pair."""
+    if not p["n_pairs"]:
+        return "-"
+    value = f"{100 * p['win_rate']:.0f}%"
+    if ci and math.isfinite(p["win_ci_low"]):
+        return f"{value} [{100 * p['win_ci_low']:.0f}, {100 * p['win_ci_high']:.0f}]"
+    return value
 
 
 def _baseline(study, controllers) -> str:
@@ -377,11 +441,9 @@ def _paired_section(controllers, baseline, pairs) -> Section | None:
                     F.display(m)[0],
                     str(int(r["n_pairs"])),
                     fmt_ci(r["mean_diff"] * factor, r["diff_ci_low"] * factor, r["diff_ci_high"] * factor)
-                    + f" {unit}",
-                    pct_ci(r["rel_diff"], r["rel_ci_low"], r["rel_ci_high"]),
-                    f"{100 * r['win_rate']:.0f}% [{100 * r['win_ci_low']:.0f}, {100 * r['win_ci_high']:.0f}]"
-                    if math.isfinite(r["win_ci_low"])
-                    else fmt(r["win_rate"]),
+                    + (f" {unit}" if r["n_pairs"] else ""),
+                    _relative_cell(r),
+                    _win_cell(r, ci=True),
                 )
             )
     table = Table(
@@ -408,18 +470,38 @@ def _paired_section(controllers, baseline, pairs) -> Section | None:
     return Section("paired", f"Paired comparison against {baseline}", (table, fig))
 
 
+def _spearman_gaps(res, sens) -> list[str]:
+    """Why each correlation of ``sens`` that is NaN is NaN ("" where it is a number)."""
+    _, factor, unit = F.display(KEY_METRIC)
+    gaps = []
+    for _, r in sens.iterrows():
+        c, n = r["controller"], int(r["n"])
+        if math.isfinite(r["spearman"]):
+            gaps.append("")
+        elif n == 0:
+            gaps.append(F.why_empty(res, c))
+        elif n < stats.SPEARMAN_MIN_SAMPLES:
+            gaps.append(f"{n} finite sample(s): not enough finite samples")
+        else:
+            gaps.append(
+                F.constant_note(F.valid_values(res, c, KEY_METRIC) * factor, unit) or "constant parameter"
+            )
+    return gaps
+
+
 def _sensitivity_section(res, controllers, names, units, saltelli: bool) -> Section | None:
     """``names``: the study's uncertain parameters, ``units`` theirs; ``saltelli``: its design is."""
     params = [p for p in names if p in res and res[p].nunique() > 1]
     if not params:
         return None
     sens = stats.sensitivity(res, KEY_METRIC, params)
+    sens["note"] = _spearman_gaps(res, sens)
     rows = tuple(
         (
             r["controller"],
             r["parameter"],
-            f"{r['spearman']:+.2f}",
-            f"[{r['ci_low']:+.2f}, {r['ci_high']:+.2f}]",
+            f"{r['spearman']:+.2f}" if math.isfinite(r["spearman"]) else r["note"],
+            f"[{r['ci_low']:+.2f}, {r['ci_high']:+.2f}]" if math.isfinite(r["ci_low"]) else "-",
             fmt(r["p_value"], 2),
             str(int(r["n"])),
         )
@@ -429,6 +511,8 @@ def _sensitivity_section(res, controllers, names, units, saltelli: bool) -> Sect
         f"Spearman rank correlation of {F.display(KEY_METRIC)[0]} with each sampled parameter",
         ("controller", "parameter", "rho", "95% CI", "p-value", "n"),
         rows,
+        note="n: the samples that did not diverge and have a finite value; a rank correlation needs "
+        f"{stats.SPEARMAN_MIN_SAMPLES} of them and some spread in both the metric and the parameter.",
     )
     top = list(
         sens.assign(a=sens["spearman"].abs())
@@ -459,8 +543,8 @@ def _sensitivity_section(res, controllers, names, units, saltelli: bool) -> Sect
             _figure(
                 "sobol",
                 "Sobol' indices",
-                "First-order and total Sobol' indices (Saltelli design) with bootstrap CIs; NaN "
-                "indices (a controller with failed samples) are not drawn.",
+                "First-order and total Sobol' indices (Saltelli design) with bootstrap CIs; NaN indices (a "
+                "controller with failed samples, or a constant metric) are not drawn and show as -.",
                 F.sobol_bars(sob, controllers, KEY_METRIC),
             )
         )
@@ -493,7 +577,7 @@ def _convergence_section(res, controllers) -> Section:
                 "Convergence of the Monte Carlo mean",
                 f"Mean {F.display(KEY_METRIC)[0]} over the first n samples with its 95% t interval; "
                 "a flat curve with a narrow band means the sample count suffices.",
-                F.convergence(conv, controllers, KEY_METRIC),
+                F.convergence(conv, controllers, KEY_METRIC, {c: F.why_empty(res, c) for c in controllers}),
             ),
         ),
     )
@@ -545,6 +629,7 @@ def _failures_section(res) -> Section:
         "failures",
         "Failures",
         (
+            Text(_failure_counts(f)),
             Table(
                 "Failed samples per controller",
                 ("controller", "samples", *(k.replace("_", " ") for k in kinds)),
@@ -556,6 +641,16 @@ def _failures_section(res) -> Section:
             ),
         ),
     )
+
+
+def _failure_counts(f) -> str:
+    """One sentence with every controller's count of failed samples (``stats.failures``' frame)."""
+    counts = "; ".join(
+        f"{r['controller']} {int(r['any_failure'])} of {int(r['n_samples'])} ({int(r['diverged'])} diverged)"
+        for _, r in f.iterrows()
+    )
+    lead = "Every sample failed" if (f["any_failure"] == f["n_samples"]).all() else "Failed samples"
+    return f"{lead}: {counts}."
 
 
 def _timing_section(run_dir) -> Section | None:
@@ -949,8 +1044,9 @@ def collect(run_dir: Path, helper=None) -> Report:
         ("versions", ", ".join(f"{k} {v}" for k, v in versions.items())),
         ("report written", time.strftime("%Y-%m-%dT%H:%M:%S%z")),
     ]
-    if inp.load_note:
-        prov.append(("note", inp.load_note))
+    for note in (inp.load_note, manifest.get("verification_note")):
+        if note:
+            prov.append(("note", note))
     baseline = inp.baseline
     source = paper.source if paper is not None and paper.source else "paper"
     # The statistics the headline, the summary and the paired comparison share, computed once.

@@ -126,10 +126,60 @@ def warm_up() -> None:
     png_bytes(fig)
 
 
-def _values(res, controller: str, metric: str) -> np.ndarray:
+def valid_values(res, controller: str, metric: str) -> np.ndarray:
+    """A controller's values of a metric over its samples that did not diverge and are finite."""
     g = res[res["controller"] == controller]
     v = g[metric].to_numpy(float)
     return v[np.isfinite(v) & ~g["diverged"].to_numpy(bool)]
+
+
+# ---------------------------------------------------------------------------
+# What a panel says where it has nothing to draw: a reader must tell a failed study from a blank figure.
+
+NO_SURVIVOR = "no sample survived"
+ALL_NAN = "all values NaN"
+
+
+def why_empty(res, controller: str) -> str:
+    """Why a controller has no valid value of a metric: all its samples diverged, or its survivors'
+    values are NaN (e.g. a settling time where nothing settles)."""
+    diverged = res.loc[res["controller"] == controller, "diverged"].to_numpy(bool)
+    return NO_SURVIVOR if diverged.all() else ALL_NAN
+
+
+def constant_note(values: np.ndarray, unit: str) -> str:
+    """``"constant: x unit"`` where every value (at least two) is the same, ``"one sample: x unit"``
+    where there is one, else ``""``: such a distribution has no spread to draw and no rank to correlate."""
+    if not len(values) or values.min() != values.max():
+        return ""
+    what = "one sample" if len(values) == 1 else "constant"
+    return f"{what}: {values[0]:.4g} {unit}".rstrip()
+
+
+def note(ax, text: str, *, x: float = 0.5, y: float = 0.5, transform=None) -> None:
+    """Grey explanatory text on ``ax`` (axes coordinates unless ``transform``)."""
+    ax.text(
+        x,
+        y,
+        text,
+        ha="center",
+        va="center",
+        color="0.3",
+        fontsize=STYLE["legend.fontsize"],
+        transform=ax.transAxes if transform is None else transform,
+        bbox={"boxstyle": "round", "facecolor": "white", "edgecolor": "0.75"},
+    ).set_in_layout(False)  # where an axis has no data to set its limits, a note may lie outside them
+
+
+def paired_gap(n_pairs: int, rel: float) -> str:
+    """What a paired comparison lacks: ``""`` where it has a relative difference with a CI."""
+    if n_pairs == 0:
+        return "no finite pair"
+    if not np.isfinite(rel):
+        return "undefined: baseline mean 0"
+    if n_pairs < 2:
+        return "1 pair: not enough finite samples for a CI"
+    return ""
 
 
 # ---------------------------------------------------------------------------
@@ -141,7 +191,8 @@ SQUASHED = 1 / 10
 
 
 def _squashed(data) -> bool:
-    filled = [d for d in data if len(d)]
+    # A controller without spread (one sample, a constant) is a dot however the axis is shared.
+    filled = [d for d in data if len(d) and d.max() > d.min()]
     if len(filled) < 2:
         return False
     lo = min(d.min() for d in filled)
@@ -153,11 +204,18 @@ def _squashed(data) -> bool:
 
 
 def _violin(ax, data, positions, colours, rng) -> None:
-    """Violin (density), box (quartiles) and jittered dots (samples) of each array at its position."""
-    parts = ax.violinplot(data, positions=positions, showextrema=False, widths=0.8)
-    for body, c in zip(parts["bodies"], colours, strict=True):
-        body.set_facecolor(c)
-        body.set_alpha(0.35)
+    """Violin (density), box (quartiles) and jittered dots (samples) of each array at its position.
+
+    An array without spread (one sample, or a constant) has no density: it gets the box and dots only.
+    """
+    spread = [i for i, d in enumerate(data) if d.max() > d.min()]
+    if spread:
+        parts = ax.violinplot(
+            [data[i] for i in spread], positions=[positions[i] for i in spread], showextrema=False, widths=0.8
+        )
+        for body, i in zip(parts["bodies"], spread, strict=True):
+            body.set_facecolor(colours[i])
+            body.set_alpha(0.35)
     ax.boxplot(data, positions=positions, widths=0.18, showfliers=False, medianprops={"color": "black"})
     for x, d, c in zip(positions, data, colours, strict=True):
         ax.plot(x + 0.28 + rng.uniform(-0.08, 0.08, len(d)), d, ".", ms=2.5, alpha=0.5, color=c)
@@ -169,6 +227,7 @@ def distributions(res, controllers, metrics):
 
     A row shares one axis across controllers where that reads; where one controller's spread dwarfs
     another's (:data:`SQUASHED`), each controller gets its own panel and axis, and the row's title says so.
+    A controller without valid values says why in its place (:func:`why_empty`), a constant one its value.
     """
     n = len(metrics)
     fig = new_figure(3.0 * n)
@@ -176,33 +235,43 @@ def distributions(res, controllers, metrics):
     col = colors(controllers)
     rng = np.random.default_rng(0)
     for sub, metric in zip(rows, metrics, strict=True):
-        _, factor, _ = display(metric)
-        data = [_values(res, c, metric) * factor for c in controllers]
+        _, factor, unit = display(metric)
+        data = [valid_values(res, c, metric) * factor for c in controllers]
         if _squashed(data):
             sub.suptitle(f"{axis_label(metric)}: one axis per controller (spreads differ widely)", size=10)
             axes = sub.subplots(1, len(controllers), squeeze=False)[0]
             for ax, c, d in zip(axes, controllers, data, strict=True):
                 if len(d):
                     _violin(ax, [d], [0], [col[c]], rng)
+                    _label_constant(ax, d, unit, x=0, transform=ax.get_xaxis_transform())
                 else:
-                    ax.text(0.5, 0.5, "no valid\nsamples", ha="center", va="center", transform=ax.transAxes)
+                    note(ax, why_empty(res, c))
                 ax.set_xticks([0], [c])
                 ax.set_xlim(-0.6, 0.6)
-            axes[0].set_ylabel(display(metric)[2])
+            axes[0].set_ylabel(unit)
             continue
         ax = sub.subplots()
         pos = [i for i, d in enumerate(data) if len(d)]
         if pos:
             _violin(ax, [data[i] for i in pos], pos, [col[controllers[i]] for i in pos], rng)
-        for i, d in enumerate(data):
-            if not len(d):
-                ax.text(
-                    i, 0.5, "no valid\nsamples", ha="center", va="center", transform=ax.get_xaxis_transform()
-                )
+        else:
+            ax.set_yticks([])
+        for i, (c, d) in enumerate(zip(controllers, data, strict=True)):
+            if len(d):
+                _label_constant(ax, d, unit, x=i, transform=ax.get_xaxis_transform())
+            else:
+                note(ax, why_empty(res, c), x=i, transform=ax.get_xaxis_transform())
         ax.set_xticks(range(len(controllers)), controllers)
         ax.set_xlim(-0.6, len(controllers) - 0.4)
         ax.set_ylabel(axis_label(metric))
     return fig
+
+
+def _label_constant(ax, values: np.ndarray, unit: str, *, x: float = 0.5, transform=None) -> None:
+    """:func:`constant_note` near the top of ``ax`` (at ``x``), where the values have no spread."""
+    text = constant_note(values, unit)
+    if text:
+        note(ax, text, x=x, y=0.85, transform=transform)
 
 
 @styled
@@ -219,13 +288,18 @@ def forest(paired_frames, controllers):
             lo, hi = 100 * r["rel_ci_low"], 100 * r["rel_ci_high"]
             x = 100 * r["rel_diff"]
             c = col.get(r["controller"], "black")
-            if np.isfinite(lo) and np.isfinite(hi):
+            if not np.isfinite(x):
+                note(ax, paired_gap(int(r["n_pairs"]), x), y=j, transform=ax.get_yaxis_transform())
+            elif np.isfinite(lo) and np.isfinite(hi):
                 ax.errorbar(x, j, xerr=[[x - lo], [hi - x]], fmt="o", color=c, capsize=3)
             else:
                 ax.plot(x, j, "o", color=c)
+                ax.annotate("no CI", (x, j), xytext=(6, 0), textcoords="offset points", va="center", size=8)
+        if not np.isfinite(p["rel_diff"].to_numpy(float)).any():
+            ax.set_xticks([])
         ax.axvline(0, color="0.3", lw=1, ls="--")
         ax.set_yticks(range(len(p)), list(p["controller"]))
-        ax.invert_yaxis()
+        ax.set_ylim(max(len(p), 1) - 0.4, -0.6)  # top down, also where no row has a point
         ax.set_title(display(metric)[0])
         ax.set_xlabel(f"vs {p['baseline'].iloc[0] if len(p) else '-'} [%]")
     return fig
@@ -233,7 +307,10 @@ def forest(paired_frames, controllers):
 
 @styled
 def tornado(sens, controllers, metric):
-    """Spearman rank correlation of the metric with each parameter, per controller, with CIs."""
+    """Spearman rank correlation of the metric with each parameter, per controller, with CIs.
+
+    A correlation that is NaN is drawn as its reason, ``sens["note"]`` (where that column is given).
+    """
     params = (
         sens.assign(a=sens["spearman"].abs())
         .groupby("parameter")["a"]
@@ -252,8 +329,13 @@ def tornado(sens, controllers, metric):
         rho = s["spearman"].to_numpy(float)
         err = np.abs(np.stack([rho - s["ci_low"].to_numpy(float), s["ci_high"].to_numpy(float) - rho]))
         ax.barh(y, rho, height=h, color=col[c], label=c, xerr=np.nan_to_num(err), capsize=2)
+        if "note" in s:
+            for yi, r, why in zip(y, rho, s["note"], strict=True):
+                if not np.isfinite(r):
+                    note(ax, f"{c}: {why}", y=yi, transform=ax.get_yaxis_transform())
     ax.axvline(0, color="0.3", lw=1)
     ax.set_yticks(range(len(params)), list(params))
+    ax.set_ylim(-0.6, len(params) - 0.4)  # the bars' band, also where none has a length
     ax.set_xlim(-1.05, 1.05)
     ax.set_xlabel(f"Spearman rank correlation with {display(metric)[0]} [-]")
     fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncol=len(controllers))
@@ -271,13 +353,21 @@ def scatter(res, controllers, metric, params, units):
     _, factor, unit = display(metric)
     for i, c in enumerate(controllers):
         g = res[(res["controller"] == c) & ~res["diverged"].astype(bool)]
+        g = g[np.isfinite(g[metric].to_numpy(float))]
         for j, p in enumerate(params):
             ax = axes[i, j]
-            ax.plot(g[p], g[metric] * factor, ".", ms=3.5, alpha=0.7, color=col[c])
-            ax.xaxis.set_major_locator(MaxNLocator(4))
-            ax.yaxis.set_major_locator(MaxNLocator(4))
             if i == k - 1:
                 ax.set_xlabel(f"{p} [{units.get(p) or '-'}]")
+            if not len(g):
+                # The row shares its y axis: no ticks for a row without data.
+                ax.set_yticks([])
+                note(ax, why_empty(res, c))
+                continue
+            ax.plot(g[p], g[metric] * factor, ".", ms=3.5, alpha=0.7, color=col[c])
+            if j == 0:
+                _label_constant(ax, g[metric].to_numpy(float) * factor, unit)
+            ax.xaxis.set_major_locator(MaxNLocator(4))
+            ax.yaxis.set_major_locator(MaxNLocator(4))
         axes[i, 0].set_ylabel(f"{c}\n[{unit}]" if unit else c)
     fig.suptitle(f"{display(metric)[0]} against the sampled parameters", fontsize=STYLE["axes.titlesize"])
     return fig
@@ -300,6 +390,9 @@ def sobol_bars(sob, controllers, metric):
             lo, hi = s[f"{key}_ci_low"].to_numpy(float), s[f"{key}_ci_high"].to_numpy(float)
             err = np.nan_to_num(np.abs(np.stack([v - lo, hi - v])))
             ax.bar(x + off, v, width=0.4, color=colr, label=lab, yerr=err, capsize=3)
+        if not np.isfinite(s[["first_order", "total_order"]].to_numpy(float)).any():
+            failed = int(s["n_failed"].max()) if len(s) else 0
+            note(ax, f"no indices: {failed} failed samples" if failed else "no indices: constant metric")
         ax.set_xticks(x, list(s["parameter"]))
         ax.set_ylabel(f"{c}: index [-]")
         ax.set_ylim(bottom=min(0, ax.get_ylim()[0]))
@@ -309,9 +402,13 @@ def sobol_bars(sob, controllers, metric):
 
 
 @styled
-def convergence(conv, controllers, metric):
+def convergence(conv, controllers, metric, why: dict[str, str] | None = None):
     """Running mean of the metric over the first n samples with its 95% CI, one panel per controller
-    (each its own scale: a tight controller's band would vanish on a shared one)."""
+    (each its own scale: a tight controller's band would vanish on a shared one).
+
+    A controller without a finite mean gets an empty panel that says why (``why[controller]``, else
+    :data:`ALL_NAN`); the sample axis is logarithmic only on panels with data.
+    """
     k = len(controllers)
     ncol = min(k, 2)
     nrow = -(-k // ncol)
@@ -321,13 +418,9 @@ def convergence(conv, controllers, metric):
     _, factor, unit = display(metric)
     for idx, c in enumerate(controllers):
         ax = axes[idx // ncol, idx % ncol]
-        g = conv[conv["controller"] == c]
-        ax.plot(g["n"], g["mean"] * factor, "-o", ms=3, color=col[c])
-        ax.fill_between(g["n"], g["ci_low"] * factor, g["ci_high"] * factor, color=col[c], alpha=0.25, lw=0)
-        ax.set_xscale("log")
-        ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
-        ax.xaxis.set_major_formatter(ScalarFormatter())
-        ax.xaxis.set_minor_formatter("")
+        _convergence_panel(
+            ax, conv[conv["controller"] == c], factor, unit, col[c], (why or {}).get(c, ALL_NAN)
+        )
         ax.set_title(c, fontsize=STYLE["legend.fontsize"])
         ax.set_ylabel(f"mean [{unit}]" if unit else "mean")
         if idx // ncol == nrow - 1 or idx + ncol >= k:
@@ -338,6 +431,25 @@ def convergence(conv, controllers, metric):
         f"Mean {display(metric)[0]} over the first n samples (band: 95% CI)", fontsize=STYLE["axes.titlesize"]
     )
     return fig
+
+
+def _convergence_panel(ax, g, factor: float, unit: str, colour: str, why: str) -> None:
+    mean = g["mean"].to_numpy(float) * factor
+    if not np.isfinite(mean).any():
+        # Ticks stay: the panels share their x axis, and with it its locator.
+        ax.set_yticks([])
+        note(ax, why)
+        return
+    ax.plot(g["n"], mean, "-o", ms=3, color=colour)
+    ax.fill_between(g["n"], g["ci_low"] * factor, g["ci_high"] * factor, color=colour, alpha=0.25, lw=0)
+    ax.set_xscale("log")
+    ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.xaxis.set_minor_formatter("")
+    if not np.isfinite(g["ci_low"].to_numpy(float)).any():
+        note(ax, "fewer than 2 finite samples: no CI", y=0.85)
+    elif np.isfinite(mean).sum() > 1:  # (one point is one n, not one sample)
+        _label_constant(ax, mean[np.isfinite(mean)], unit)
 
 
 @styled
@@ -352,6 +464,8 @@ def traces(tr, worst: dict[str, tuple[int, bool]], controllers):
         g = tr[tr["controller"] == c]
         for i, a in enumerate(AXES):
             ax = axes[i, j]
+            if not g["valid"].to_numpy(bool).any():
+                note(ax, "every saved sample diverged at the start")
             for n, (s, h) in enumerate(g.groupby("sample")):
                 t = h["t_s"].to_numpy(float)
                 ok = h["valid"].to_numpy(bool)

@@ -145,6 +145,11 @@ def build_user_controller(
         ctrl = found.obj(**kwargs, **spec.option_dict)
     except Exception as e:  # noqa: BLE001 - the factory's own error, shown as it is
         raise ValueError(f"the factory {spec.factory} failed: {type(e).__name__}: {e}") from None
+    except SystemExit as e:  # would end jaxquad in silence, with the factory's exit code
+        raise ValueError(
+            f"the factory {spec.factory} called sys.exit({e.code!r}); a factory returns a controller, "
+            "or raises an exception saying what is wrong"
+        ) from None
     if check:
         check_controller(ctrl, dtype)
     if spec.leaves:

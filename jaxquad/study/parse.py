@@ -9,12 +9,14 @@ message starts with the offending key (``uncertain.inertia_x.low: must be <= hig
 from __future__ import annotations
 
 import math
+import stat
 import tomllib
 from pathlib import Path
 from typing import Any
 
-from jaxquad.params import LIMITS
-from jaxquad.simulate import DISTURBANCE_STEPS
+import numpy as np
+
+from jaxquad.choices import DISTURBANCE_STEPS, LIMITS
 from jaxquad.study.controllers import check_sampled_option, parse_controller
 from jaxquad.study.errors import (
     OptionError,
@@ -226,6 +228,29 @@ def _parse_uncertain(t: dict, scenario: ScenarioSpec, controllers: dict[str, Con
     return tuple(sorted(uncertain))
 
 
+def check_precision(key: str, v: Any, precision: str) -> None:
+    """Every number in ``v`` (a study's value or table, keys below ``key``) survives the cast to the
+    study's ``precision``: a non-zero value that would become 0 (below the smallest normal number,
+    as XLA flushes subnormals to zero) or overflow to inf is a StudyError naming its key."""
+    if isinstance(v, dict):
+        for k, x in v.items():
+            check_precision(f"{key}.{k}", x, precision)
+    elif isinstance(v, list):
+        for i, x in enumerate(v):
+            check_precision(f"{key}[{i}]", x, precision)
+    elif isinstance(v, int | float) and not isinstance(v, bool) and v != 0 and math.isfinite(v):
+        info = np.finfo(precision)
+        if not float(info.tiny) <= abs(v) <= float(info.max):
+            fits_float64 = abs(v) >= np.finfo(np.float64).tiny
+            wider = ", or precision = 'float64'" if precision != "float64" and fits_float64 else ""
+            raise StudyError(
+                key,
+                f"{v!r} is not representable in {precision} (the study's precision): it would become "
+                f"{'0' if abs(v) < 1 else 'inf'}; give 0 or a magnitude from {info.tiny:.4g} to "
+                f"{info.max:.4g}{wider}",
+            )
+
+
 def study_folder(data: dict, base: Path | None) -> Path | None:
     """The folder a study's relative file names and modules are found in: its ``root`` key (relative
     to the study file's folder ``base``), else ``base``."""
@@ -262,6 +287,7 @@ def parse_study(data: dict, *, name: str = "study", base: Path | None = None) ->
     precision = choice("precision", data.get("precision", "float32"), PRECISIONS)
     sampler = _parse_sampler(table("sampler", data.get("sampler", {})))
     scenario = _parse_scenario(table("scenario", data.get("scenario", {})), base)
+    check_precision("scenario", data.get("scenario", {}), precision)
     ctrl_table = table("controllers", data.get("controllers", {}))
     if not ctrl_table:
         raise StudyError(
@@ -269,10 +295,16 @@ def parse_study(data: dict, *, name: str = "study", base: Path | None = None) ->
         )
     controllers = {}
     for cname, t in ctrl_table.items():
-        if any(c in cname for c in "./\\ "):
-            raise StudyError(f"controllers.{cname}", "a controller name cannot contain '.', '/' or spaces")
+        if any(c in cname for c in "./\\ ") or not cname.isprintable():
+            raise StudyError(
+                f"controllers.{cname!r}",
+                "a controller name names files: printable characters, without '.', '/' or spaces",
+            )
         controllers[cname] = parse_controller(cname, table(f"controllers.{cname}", t), base, scenario.dt)
+        if not controllers[cname].user:  # a user factory casts its own options (it is given the dtype)
+            check_precision(f"controllers.{cname}", t, precision)
     uncertain = _parse_uncertain(table("uncertain", data.get("uncertain", {})), scenario, controllers)
+    check_precision("uncertain", data.get("uncertain", {}), precision)
     check_signals(scenario, dict(uncertain))
     check_saltelli(sampler, uncertain)
     timing_t = table("timing", data.get("timing", {}))
@@ -308,6 +340,10 @@ def read_study_text(path: str | Path, key: str = "study") -> str:
         raise OptionError(
             key, f"{str(path)!r} is a folder; give a study file (TOML), e.g. studies/paper-inertia.toml"
         )
+    if path.exists() and not path.is_file():  # reading a fifo would wait for a writer
+        raise OptionError(
+            key, f"{str(path)!r} is not a regular file ({_kind(path)}); give a study file (TOML)"
+        )
     if not path.is_file():
         raise OptionError(key, f"file {str(path)!r} does not exist")
     try:
@@ -324,6 +360,17 @@ def read_study_text(path: str | Path, key: str = "study") -> str:
         ) from None
 
 
+def _kind(path: Path) -> str:
+    mode = path.stat().st_mode
+    kinds = {
+        stat.S_ISCHR: "a character device",
+        stat.S_ISBLK: "a block device",
+        stat.S_ISFIFO: "a named pipe",
+        stat.S_ISSOCK: "a socket",
+    }
+    return next((name for test, name in kinds.items() if test(mode)), "not a file")
+
+
 def study_from_text(source: str, *, name: str, key: str = "study", base: Path | None = None) -> Study:
     """Parse and validate a study file's text; ``name`` is the default study name (the file stem),
     ``base`` its folder. Invalid TOML is an OptionError naming ``key``; an invalid study, a
@@ -332,6 +379,8 @@ def study_from_text(source: str, *, name: str, key: str = "study", base: Path | 
         data = tomllib.loads(source)
     except tomllib.TOMLDecodeError as e:
         raise OptionError(key, f"not valid TOML: {e}") from None
+    except RecursionError:  # tomllib parses nested arrays and tables by recursion
+        raise OptionError(key, "not valid TOML for a study: arrays or tables nested too deeply") from None
     return parse_study(data, name=name, base=base)
 
 

@@ -166,6 +166,26 @@ class Study:
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
 
+    def code(self) -> dict[str, dict[str, str]]:
+        """The user code and data the study runs, by the study-file key that names each: what it is
+        (``module:function`` or a CSV file), where it was found and the sha256 of its content. A run
+        folder records it, so that a change is named by the file that changed."""
+        out = {}
+        for c in self.controllers:
+            if c.user:
+                out[f"controllers.{c.name}"] = {"source": c.factory, "folder": c.path, "sha256": c.sha256}
+        for key in ("reference", "disturbance"):
+            sig = getattr(self.scenario, f"{key}_signal")
+            if sig is None:
+                continue
+            if sig.kind == "csv":
+                rows = json.dumps([sig.interpolation, sig.times, sig.values]).encode()
+                digest, folder = hashlib.sha256(rows).hexdigest(), self.folder  # relative to the study
+            else:
+                digest, folder = sig.sha256, sig.path
+            out[f"scenario.{key}"] = {"source": sig.source, "folder": folder, "sha256": digest}
+        return out
+
     def digest(self) -> str:
         """sha256 of the validated study (what changes results), not of its formatting."""
         d = self.to_json()
@@ -210,6 +230,7 @@ class Study:
         if seed is not None:
             sampler = dataclasses.replace(sampler, seed=integer("seed", seed, 0, MAX_SEED))
         study = dataclasses.replace(self, sampler=sampler)
+        controllers = _names("controllers", controllers)
         if controllers:
             unknown = [c for c in controllers if c not in self.controller_names]
             if unknown:
@@ -228,10 +249,36 @@ class Study:
         return study
 
 
+def _names(key: str, names) -> tuple[str, ...] | None:
+    """A list of names as a caller gives it: a string is one name or several separated by commas (as
+    on the command line), not a sequence of one-letter names."""
+    if names is None:
+        return None
+    if isinstance(names, str):
+        names = names.split(",")
+    if not isinstance(names, list | tuple) or not all(isinstance(n, str) for n in names):
+        raise StudyError(key, f"must be a list of names (strings), e.g. ['pid'], got {names!r}")
+    return tuple(n.strip() for n in names if n.strip())
+
+
+#: The longest file name most file systems take, in bytes (a run folder is named after its study).
+MAX_NAME_BYTES = 255
+
+
 def check_name(key: str, name) -> str:
-    """A study name: it names the run folder, so no spaces or slashes."""
-    if not isinstance(name, str) or not name or any(c in name for c in "/\\ "):
-        raise StudyError(key, f"must be a non-empty string without spaces or slashes, got {name!r}")
+    """A study name: it names the run folder (``runs/NAME``), so it must be one plain folder name."""
+    if (
+        not isinstance(name, str)
+        or name in ("", ".", "..")
+        or any(c in name for c in "/\\ ")
+        or not name.isprintable()
+        or len(name.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES
+    ):
+        raise StudyError(
+            key,
+            "must be a folder name: a non-empty string of printable characters without spaces or "
+            f"slashes, not '.' or '..', at most {MAX_NAME_BYTES} bytes; got {name!r}",
+        )
     return name
 
 

@@ -95,7 +95,7 @@ def resolve(reference: str, base: Path | None = None, *, path: str | None = None
     folder = (Path(path) if path else None) if path is not None else _local(module, base)
     try:
         mod = _import(module, folder)
-    except Exception as e:  # noqa: BLE001 - the user's import error, shown as it is
+    except (Exception, SystemExit) as e:  # noqa: BLE001 - the user's import error, shown as it is
         searched = dict.fromkeys(str(Path(f).resolve()) for f in (base, Path.cwd()) if f is not None)
         where = f" (from {folder})" if folder else f" (not in {', '.join(searched)} nor on sys.path)"
         raise ValueError(f"cannot import {module!r}{where}: {type(e).__name__}: {e}") from None

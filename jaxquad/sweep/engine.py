@@ -36,9 +36,11 @@ from jaxquad.sweep.runtime import usable_cores
 from jaxquad.sweep.storage import (
     LEGACY_SETTINGS,
     MANIFEST,
+    ResumeError,
     RunDir,
     check_out,
-    read_json,
+    read_manifest,
+    run_folder,
     stored_study,
     study_bytes,
 )
@@ -110,7 +112,8 @@ def run_sweep(
         resume: continue the sweep already in ``out``. Settings left as None (samples, seed,
             controllers, chunk_size, lanes, save_traces) are the run folder's; a given one must
             equal it.
-        controllers: run only these of the study's controllers.
+        controllers: run only these of the study's controllers (a list of names; a string is one
+            name, or several separated by commas).
         save_traces: keep the time series of this many samples per controller (the worst by RMSE norm,
             diverged first) in ``traces.parquet``; default 0.
         devices: local JAX devices each chunk is sharded over (default all; results do not depend
@@ -131,7 +134,7 @@ def run_sweep(
     if not isinstance(study, Study):
         path = Path(study)
         study = load_study(path)
-    out = Path(out) if out is not None else Path("runs") / study.name
+    out = run_folder(Path(out) if out is not None else Path("runs") / study.name)
     given = {
         "samples": samples,
         "seed": seed,
@@ -150,7 +153,7 @@ def resume_sweep(
     """Continue the sweep in ``run_dir`` with the study and settings it was started with (from its
     ``study.toml`` and manifest); ``devices`` and ``scheduler`` say where it runs now (results do
     not depend on them). Raises ResumeError naming what is wrong with the folder (key ``run_dir``)."""
-    out = Path(run_dir)
+    out = run_folder(Path(run_dir))
     text, study = stored_study(out, key="run_dir")
     plan = _plan(study, text, out, resume=True, given=dict.fromkeys(SETTINGS_GIVEN), key="run_dir")
     return _run(plan, devices=devices, scheduler=scheduler, progress=progress)
@@ -159,12 +162,23 @@ def resume_sweep(
 def _plan(study: Study, text: bytes, out: Path, *, resume: bool, given: dict, key: str) -> Plan:
     """Validate the caller's settings (``given``: :data:`SETTINGS_GIVEN`, None for the default; on
     resume, the run folder's) and check the folder; nothing is written."""
-    if resume and (out / MANIFEST).is_file():
-        stored = _stored(out, key)
-        given = {k: stored.get(k) if v is None else v for k, v in given.items()}
-    study = study.with_overrides(
-        samples=given["samples"], seed=given["seed"], controllers=given["controllers"]
-    )
+    stored = _stored(out, key) if resume and (out / MANIFEST).is_file() else {}
+    from_folder = {k for k, v in given.items() if v is None and k in stored}
+    given = {k: stored.get(k) if v is None else v for k, v in given.items()}
+    try:
+        study = study.with_overrides(
+            samples=given["samples"], seed=given["seed"], controllers=given["controllers"]
+        )
+    except StudyError as e:
+        if e.key not in from_folder:
+            raise
+        # A value the run folder gave, not the caller: the folder is another study's.
+        raise ResumeError(
+            key,
+            f"the sweep in {str(out)!r} was started by another study: its {e.key} {stored[e.key]!r} do "
+            f"not fit study {study.name!r} ({e.message}); resume it with its own study (jaxquad resume "
+            f"{out}), or choose another folder",
+        ) from None
     with options():
         lanes = LANES if given["lanes"] is None else integer("lanes", given["lanes"], 1, MAX_LANES)
         # Chunks are padded to whole blocks: by default a chunk is at least one block.
@@ -178,7 +192,7 @@ def _plan(study: Study, text: bytes, out: Path, *, resume: bool, given: dict, ke
 
 def _stored(out: Path, key: str) -> dict:
     """The run folder's value of every setting a caller may give (:data:`SETTINGS_GIVEN`)."""
-    manifest = read_json(out / MANIFEST, "manifest", key)
+    manifest = read_manifest(out, key)
     stored = {**LEGACY_SETTINGS, **manifest.get("settings", {}), **manifest.get("options", {})}
     if "save_traces" not in stored:  # a folder from before it was recorded: what its traces file holds
         traces_file = out / "traces.parquet"
@@ -219,8 +233,9 @@ def _run(plan: Plan, *, devices: int | None, scheduler: str | None, progress: bo
             "study_name": plan.study.name,
             "study_folder": plan.study.folder,
             "options": {"save_traces": plan.save_traces},
+            "code": plan.study.code(),
         }
-        run.open(plan.study_text, session=executor.describe(), info=info)
+        run.open(plan.study_text, session=executor.describe(), info=info, resume=plan.resume)
         results = _execute(plan, run, executor, progress)
         status = "complete"
         return results

@@ -69,6 +69,7 @@ class ProgressBar:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._ticker: threading.Thread | None = None
+        self._shown = None  # (units done, statuses) of the last plain line
 
     # -- the display ------------------------------------------------------------------------------
 
@@ -152,12 +153,15 @@ class ProgressBar:
         left = self.eta_s(part)
         return "-" if left is None else str(timedelta(seconds=round(left)))
 
+    def _state(self) -> tuple:
+        return dict(self.done), dict(self.status_of)
+
     def _plain(self, force: bool = False) -> None:
         with self._lock:
             now = time.perf_counter()
             if not force and now - self._last_line < PLAIN_INTERVAL_S:
                 return
-            self._last_line = now
+            self._last_line, self._shown = now, self._state()
             self._print(now)
 
     def _print(self, now: float) -> None:
@@ -214,6 +218,7 @@ class ProgressBar:
         elif self._live:
             self._stop.set()
             self._ticker.join()
-            self._plain(force=True)
+            if self._state() != self._shown:  # the last line may already say where it ended
+                self._plain(force=True)
         self._live = False
         return False

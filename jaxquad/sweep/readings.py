@@ -22,7 +22,13 @@ from jaxquad.study.errors import OptionError, integer, options
 from jaxquad.study.readings import READINGS, affected, variant
 from jaxquad.study.spec import Study
 from jaxquad.sweep.engine import run_sweep
-from jaxquad.sweep.storage import LEGACY_SETTINGS, MANIFEST, read_json, stored_study, write_atomic
+from jaxquad.sweep.storage import (
+    LEGACY_SETTINGS,
+    read_json,
+    read_manifest,
+    stored_study,
+    write_atomic,
+)
 
 INDEX = "index.json"
 #: Samplers whose first N samples are the N-sample design.
@@ -59,7 +65,7 @@ def run_readings(
     """
     out = Path(run_dir)
     _, study = stored_study(out, key="run_dir")
-    manifest = read_json(out / MANIFEST, "manifest", "run_dir")
+    manifest = read_manifest(out, "run_dir")
     if manifest.get("status") != "complete":
         raise OptionError("run_dir", f"the sweep in {str(out)!r} is not finished; resume it first")
     settings = {**LEGACY_SETTINGS, **manifest["settings"]}

@@ -19,12 +19,19 @@ finished chunks intact and at most a stray ``*.tmp`` file, which resume ignores 
 
 A chunk's record goes to the journal (one appended line, fsync'ed) right after its file, so the
 manifest is not rewritten per chunk; the journal's records move into the manifest when a session
-ends. A chunk file is trusted only when its bytes hash to its record's sha256; without a record
-(a chunk stored just before a kill, or a folder older than these records) its content must hold
-exactly its samples, for its controller. Any other chunk (truncated, corrupt, copied over another,
-from another run) is recomputed on resume, with a :class:`RunFolderWarning` that says so, and a
-report refuses the folder, naming it. The merge checks that the results hold exactly one row per
-(controller, sample).
+ends. A chunk is used only when its bytes hash to its record's sha256 (where it has one: a chunk
+stored just before a kill, or a folder older than these records, has none) and, recorded or not,
+its content holds exactly its samples, for its controller, with this run's design values. Any other
+chunk (truncated, corrupt, copied over another, from another seed or run) is recomputed on resume,
+with a :class:`RunFolderWarning` that says so, and a report refuses the folder, naming it. The
+merge checks that the results hold exactly one row per (controller, sample).
+
+The run's own records are checked too. The manifest carries the sha256 of its own content
+(``manifest_sha256``) and of ``study.toml`` as the sweep started it (``inputs``): a manifest or study
+file changed since is refused, by resume and report alike, naming the file. What this cannot catch
+is someone who rewrites the data and every checksum consistently; a manifest without a seal (a
+folder from before seals) is read as it is, and then its chunks' content and the results' design
+values, drawn again from the study, are what is checked.
 
 The lock (the ``filelock`` package: an ``flock`` on ``.lock``) refuses a second live sweep on the
 same folder; the operating system releases it when its process ends, however it ends, so a lock
@@ -33,6 +40,7 @@ left by a killed process is never in the way.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import io
@@ -51,14 +59,20 @@ import filelock
 import numpy as np
 import pandas as pd
 
+from jaxquad.study.design import draw_design
 from jaxquad.study.errors import OptionError, StudyError
 from jaxquad.study.parse import study_from_text
 from jaxquad.study.spec import Study
 
 MANIFEST = "manifest.json"
+STUDY = "study.toml"
+#: The manifest's sha256 of its own content (every other key), which the sweep writes with it.
+SEAL = "manifest_sha256"
 CHUNKS = "chunks"
 JOURNAL = "chunks.jsonl"
 LOCK = ".lock"
+#: What a message about a folder that holds a sweep suggests.
+_ELSEWHERE = "resume it, or choose another folder"
 #: Settings a run folder written before they existed implicitly had (the block width was fixed at 64).
 LEGACY_SETTINGS = {"lanes": 64}
 #: Versions whose change can change results in the last bits: a resume across them is said so.
@@ -83,12 +97,27 @@ def _tmp(path: Path) -> Path:
 
 
 def write_atomic(path: Path, data: bytes) -> None:
+    """``data`` into ``path`` through a temporary file, moved into place once complete. Whatever
+    stops it (a full disk, Ctrl-C) removes the temporary file; an OSError names ``path``, which a
+    failed write to an open file (ENOSPC) would not."""
     tmp = _tmp(path)
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as e:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        if isinstance(e, OSError):
+            raise naming(e, path) from None
+        raise
+
+
+def naming(e: OSError, path: Path) -> OSError:
+    """``e`` as the error of ``path`` (the file the caller was writing, not its temporary name)."""
+    return OSError(e.errno, e.strerror, str(path)) if e.errno is not None else e
 
 
 def parquet_bytes(df: pd.DataFrame) -> bytes:
@@ -189,6 +218,57 @@ def read_json(path: Path, what: str, key: str = "out") -> dict:
     return data
 
 
+def _seal(manifest: dict) -> str:
+    body = {k: v for k, v in manifest.items() if k != SEAL}
+    return sha256(json.dumps(body, sort_keys=True, default=str).encode())
+
+
+def manifest_bytes(manifest: dict) -> bytes:
+    """The manifest file's content: the JSON of ``manifest``, sealed."""
+    manifest = json.loads(json.dumps(manifest, default=str))  # the seal is of what reads back
+    manifest[SEAL] = _seal(manifest)
+    return json.dumps(manifest, indent=2).encode()
+
+
+def read_manifest(out: Path, key: str = "out") -> dict:
+    """A run folder's manifest, verified against its seal; ResumeError naming it if it is unreadable
+    or was changed after the sweep wrote it (a manifest without a seal is a folder from before seals)."""
+    path = out / MANIFEST
+    manifest = read_json(path, "manifest", key)
+    if SEAL in manifest and manifest[SEAL] != _seal(manifest):
+        raise ResumeError(
+            key,
+            f"manifest {str(path)!r} was changed after the sweep wrote it (its content does not match "
+            f"its {SEAL}); the folder's records cannot be trusted: restore the file, or start the sweep "
+            "again in another folder",
+        )
+    return manifest
+
+
+def check_study_file(out: Path, manifest: dict, key: str = "out") -> None:
+    """``study.toml`` is the file the sweep started with (the sha256 its manifest records, where it
+    records one); ResumeError naming it otherwise."""
+    rec = manifest.get("inputs", {}).get(STUDY)
+    path = out / STUDY
+    if rec is None:
+        return
+    if not path.is_file() or file_sha256(path) != rec["sha256"]:
+        raise ResumeError(
+            key,
+            f"{STUDY} in {str(out)!r} is not the study file this sweep started with (missing, or its "
+            "sha256 differs from the manifest's record); restore it, or run the changed study as a "
+            "new sweep in another folder",
+        )
+
+
+def run_folder(out: Path) -> Path:
+    """The folder ``out`` names. With a ``..`` in it, resolved as the operating system will (so
+    ``missing/..`` is the current folder, not a new one), so that every check is of the folder that
+    would be written."""
+    out = Path(out)
+    return Path(os.path.realpath(out)) if ".." in out.parts else out
+
+
 class RunDir:
     """The run folder of one sweep (created only once the study and settings are valid).
 
@@ -219,14 +299,12 @@ class RunDir:
 
     # -- opening and closing -------------------------------------------------------------------
 
-    def open(self, study_text: bytes, *, session: dict, info: dict) -> None:
-        """Create the folder, or check that this sweep continues the one in it; take the lock and
-        start a session. ``session``: this session's record (devices, executor, ...); ``info``:
-        top-level entries of the manifest (study name, options). The folder must have passed
-        :func:`check_out`."""
-        created = [
-            p for p in (self.out, self.out / LOCK, self.chunks, self.out / "study.toml") if not p.exists()
-        ]
+    def open(self, study_text: bytes, *, session: dict, info: dict, resume: bool) -> None:
+        """Create the folder, or (``resume``) check that this sweep continues the one in it; take the
+        lock and start a session. ``session``: this session's record (devices, executor, ...);
+        ``info``: top-level entries of the manifest (study name, options, ``code``: the study's user
+        code). The folder must have passed :func:`check_out`."""
+        created = [p for p in (self.out, self.out / LOCK, self.chunks, self.out / STUDY) if not p.exists()]
         self.out.mkdir(parents=True, exist_ok=True)
         self._lock = filelock.FileLock(self.out / LOCK, timeout=0)
         try:
@@ -237,10 +315,15 @@ class RunDir:
                 self.key, f"{str(self.out)!r} is in use by another sweep{_holder(self.out)}"
             ) from None
         try:
-            self.manifest = self._continued() if (self.out / MANIFEST).exists() else self._new()
+            if (self.out / MANIFEST).exists():
+                if not resume:  # another sweep began here since check_out looked
+                    raise ResumeError(self.key, f"{str(self.out)!r} already holds a sweep: {_ELSEWHERE}")
+                self.manifest = self._continued(info.get("code", {}))
+            else:
+                self.manifest = self._new()
+                write_atomic(self.out / STUDY, study_text)
+                self.manifest["inputs"] = {STUDY: {"sha256": sha256(study_text)}}
             self.chunks.mkdir(exist_ok=True)
-            if not (self.out / "study.toml").exists():
-                write_atomic(self.out / "study.toml", study_text)
             self.manifest["chunks"].update({r.key: dataclasses.asdict(r) for r in self._journal()})
             here = versions()
             self.manifest.update(versions=here, machine=machine(), status="running", **info)
@@ -268,10 +351,16 @@ class RunDir:
     def _new(self) -> dict:
         return {"settings": self.settings, "sessions": [], "chunks": {}}
 
-    def _continued(self) -> dict:
+    def _continued(self, code: dict) -> dict:
         """The manifest of the sweep this one continues: same settings, or ResumeError naming the first
-        that differs; a RunFolderWarning if the earlier session ran other versions."""
-        old = read_json(self.out / MANIFEST, "manifest", self.key)
+        that differs (and, for the study's hash, the user code that changed: ``code`` is this study's);
+        a RunFolderWarning if the earlier session ran other versions. A session still marked running
+        ended without saying so (killed): it is marked interrupted."""
+        old = read_manifest(self.out, self.key)
+        check_study_file(self.out, old, self.key)
+        for s in old.get("sessions", []):
+            if s.get("status") == "running":  # this process holds the lock: that one has ended
+                s["status"] = "interrupted"
         settings = {**LEGACY_SETTINGS, **old.get("settings", {})}
         settings.pop("save_traces", None)  # an option, not a setting, since it changes no result
         diff = [k for k, v in self.settings.items() if settings.get(k) != v]
@@ -280,10 +369,14 @@ class RunDir:
             # Named by the first option in conflict (the study's hash follows samples, seed and
             # controllers too); a changed study file or precision is the study's.
             named = [k for k in diff if k not in ("study_sha256", "precision")]
+            changed = _changed_code(old.get("code", {}), code) if "study_sha256" in diff else ""
+            if changed:
+                changed = f"; the code or data it runs has changed since: {changed}"
             raise ResumeError(
                 named[0] if named else "study",
-                f"the sweep in {str(self.out)!r} was started with other settings: {what}; resume it with the "
-                "same ones (or none: they are taken from the run folder), or choose another folder",
+                f"the sweep in {str(self.out)!r} was started with other settings: {what}{changed}; resume "
+                "it with the same ones (or none: they are taken from the run folder), or choose another "
+                "folder",
             )
         before = old.get("versions", {})
         changed = {
@@ -325,7 +418,7 @@ class RunDir:
             self._lock = None
 
     def _write_manifest(self) -> None:
-        write_atomic(self.out / MANIFEST, json.dumps(self.manifest, indent=2, default=str).encode())
+        write_atomic(self.out / MANIFEST, manifest_bytes(self.manifest))
 
     def update_session(self, **info) -> None:
         """Add to this session's record (e.g. the hardware a cluster's chunks ran on)."""
@@ -338,11 +431,19 @@ class RunDir:
         if not path.is_file():
             return []
         out = []
-        for line in path.read_text(errors="replace").splitlines():
-            try:  # a line cut short by a kill is no record
+        for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+            try:
                 out.append(ChunkRecord(**json.loads(line)))
             except (json.JSONDecodeError, TypeError):
-                continue
+                # A kill can cut the last line short; any other such line was edited. Either way the
+                # chunk it meant is verified by its content.
+                warnings.warn(
+                    RunFolderWarning(
+                        f"line {n} of {str(path)!r} is not a chunk record (cut short by a kill, or edited); "
+                        "ignored: the chunk it meant is verified by its content"
+                    ),
+                    stacklevel=3,
+                )
         return out
 
     def record(self, controller: str, index: int) -> ChunkRecord | None:
@@ -377,7 +478,7 @@ class RunDir:
                 return f"recorded for samples {rec.start}..{rec.stop - 1}, expected {start}..{stop - 1}"
             if file_sha256(path) != rec.sha256:
                 return "its bytes do not match the recorded sha256 (truncated, corrupt or replaced)"
-            return None
+        # Recorded or not: a record vouches for the bytes, not for the run they came from.
         return _content_problem(path, controller, start, stop, rows)
 
     def verified_chunks(self, names, chunks, design: dict) -> list[tuple[str, int]]:
@@ -485,18 +586,60 @@ def _holder(out: Path) -> str:
     try:
         s = json.loads((out / MANIFEST).read_text())["sessions"][-1]
     except Exception:  # noqa: BLE001 - the message is complete without it
-        return ""
+        return " (one that is starting: it has not written its manifest yet)"
     return f" (pid {s['pid']} on {s['host']}, started {s['start']})" if s.get("status") == "running" else ""
 
 
+def _source_file(source: str, folder: str) -> str:
+    """The file behind a study's ``module:function`` (its module as this process imported it) or
+    CSV file, for a message."""
+    if ":" in source:
+        file = getattr(sys.modules.get(source.split(":")[0]), "__file__", None)
+        return f"source file {file!r} ({source})" if file else f"module ({source})"
+    return f"file {str(Path(folder) / source) if folder else source!r}"
+
+
+def _changed_code(before: dict, now: dict) -> str:
+    """The user code or data whose digest is not the one recorded (``before``), for a message; ""
+    for none."""
+    return ", ".join(
+        f"{key}'s {_source_file(rec.get('source', ''), rec.get('folder', ''))}"
+        for key, rec in now.items()
+        if key in before and before[key].get("sha256") != rec.get("sha256")
+    )
+
+
 def check_out(out: Path, *, resume: bool, key: str = "out") -> None:
-    """``out`` can hold this sweep: a new or empty folder, or (``resume``) a run folder; writable."""
+    """``out`` (as :func:`run_folder` gives it) can hold this sweep: a new or empty folder, or
+    (``resume``) a run folder; not in use by a live sweep; writable."""
+    if _in_use(out):
+        raise ResumeError(key, f"{str(out)!r} is in use by another sweep{_holder(out)}")
     if (out / MANIFEST).exists():
         if not resume:
-            raise ResumeError(key, f"{str(out)!r} already holds a sweep: resume it, or choose another folder")
+            raise ResumeError(key, f"{str(out)!r} already holds a sweep: {_ELSEWHERE}")
     elif out.is_dir() and any(out.iterdir()):
-        raise ResumeError(key, f"{str(out)!r} exists and is not a jaxquad run folder")
+        raise ResumeError(
+            key,
+            f"{str(out)!r} exists and is not a jaxquad run folder (it holds other files, and a sweep "
+            "writes only into a new or empty folder): choose another folder",
+        )
     check_writable(out, key)
+
+
+def _in_use(out: Path) -> bool:
+    """Whether a live sweep holds ``out``'s lock (a lock file alone is no sweep: its process may
+    have ended)."""
+    if not (out / LOCK).is_file():
+        return False
+    lock = filelock.FileLock(out / LOCK, timeout=0)
+    try:
+        lock.acquire()
+    except filelock.Timeout:
+        return True
+    except OSError:  # cannot even open it: the writability check says why
+        return False
+    lock.release()
+    return False
 
 
 def check_writable(out: Path, key: str = "out") -> None:
@@ -521,6 +664,74 @@ def check_new_output(out: Path, marker: str, what: str) -> None:
             "out", f"{str(out)!r} already holds a {what} run; choose another folder or remove it"
         )
     check_writable(out)
+
+
+def check_records(out: Path, manifest: dict, key: str = "run_dir") -> None:
+    """A finished run folder's own records agree: ``study.toml`` as the sweep started it, and the
+    journal (empty, or the manifest's records: a kill between the two writes leaves them in both);
+    ResumeError naming the file that does not."""
+    check_study_file(out, manifest, key)
+    path = out / JOURNAL
+    recorded = manifest.get("chunks", {})
+    lines = path.read_text(errors="replace").splitlines() if path.is_file() else []
+    for n, line in enumerate(lines, 1):
+        try:
+            rec = json.loads(line)
+            same = recorded.get(chunk_key(rec["controller"], rec["index"])) == rec
+        except (json.JSONDecodeError, TypeError, KeyError):
+            same = False
+        if not same:
+            raise ResumeError(
+                key,
+                f"line {n} of {str(path)!r} is not a record of this finished sweep's manifest (the journal "
+                "was changed after the sweep ended); resume the sweep: it verifies every chunk again",
+            )
+
+
+def check_results_design(out: Path, manifest: dict, results: pd.DataFrame, key: str = "run_dir") -> str:
+    """The results are what the run folder's study produces: ``study.toml`` with the manifest's
+    settings hashes to the recorded ``study_sha256`` and draws, sample by sample, the parameter values
+    the results hold (a seed, sample count or study changed in the records would not). ResumeError
+    naming what does not agree; returns a note ("" for none) where the study cannot be checked (given
+    as a Python object, or no longer validates) or the user code it names has changed since."""
+    text = read_stored_study(out)
+    if text.startswith("# study given as a Python object"):  # study_bytes: checked by its bytes alone
+        return ""
+    name = manifest.get("study_name") or manifest.get("settings_info", {}).get("study_name") or out.name
+    settings = manifest.get("settings", {})
+    try:
+        study = study_from_text(text, name=name, base=study_folder(manifest)).with_overrides(
+            samples=settings.get("samples"),
+            seed=settings.get("seed"),
+            controllers=settings.get("controllers"),
+        )
+    except StudyError as e:
+        return f"the study could not be checked against the results: {STUDY} no longer validates ({e})"
+    if settings.get("study_sha256") not in (None, study.digest()):
+        changed = _changed_code(manifest.get("code", {}), study.code())
+        if changed:  # the study file is as it ran (its bytes, where recorded): the results are its own
+            return f"{changed} has changed since the sweep ran: the results are those of the code as it was"
+        raise ResumeError(
+            key,
+            f"{STUDY} in {str(out)!r} is not the study this sweep ran (its hash with the manifest's "
+            "settings differs from the recorded study_sha256); restore it, or run the changed study as a "
+            "new sweep in another folder",
+        )
+    design = draw_design(study)
+    controller = results["controller"].to_numpy()
+    order = np.lexsort((results["sample"].to_numpy(), controller))
+    for c in study.controller_names:
+        rows = order[controller[order] == c]
+        for param, values in design.items():
+            got = results[param].to_numpy(np.float64)[rows] if param in results else None
+            if got is None or not np.array_equal(got, values, equal_nan=True):
+                raise ResumeError(
+                    key,
+                    f"the results in {str(out)!r} do not hold the {param} values that its study and settings "
+                    f"draw (controller {c}): they were computed for another seed, sample count or study; "
+                    "resume the sweep, which recomputes every chunk that does not fit",
+                )
+    return ""
 
 
 def study_bytes(study, path: Path | None) -> bytes:
@@ -555,7 +766,8 @@ def stored_study(out: Path, key: str = "run_dir") -> tuple[bytes, Study]:
             key,
             f"{str(out)!r} " + ("does not exist" if not out.exists() else f"holds no sweep (no {MANIFEST})"),
         )
-    manifest = read_json(out / MANIFEST, "manifest", key)
+    manifest = read_manifest(out, key)
+    check_study_file(out, manifest, key)
     text = read_stored_study(out)
     if text.startswith("# study given as a Python object"):  # study_bytes
         raise ResumeError(
