@@ -27,6 +27,7 @@ nav:
   - User guide:
       - Single closed loops: simulate.md
       - Sweeps: sweeps.md
+      - A notebook session: notebook.md
       - Statistics: statistics.md
       - Reports: reports.md
       - Gain tuning: tuning.md
@@ -50,6 +51,7 @@ nav:
       - jaxquad.metrics: api/metrics.md
       - jaxquad.study: api/study.md
       - jaxquad.sweep: api/sweep.md
+      - jaxquad.errors: api/errors.md
       - jaxquad.analysis.stats: api/stats.md
       - jaxquad.report: api/report.md
       - jaxquad.search: api/search.md

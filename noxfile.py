@@ -53,11 +53,11 @@ QUICK = {
 
 @nox.session
 def bench(session: nox.Session) -> None:
-    """Issue 5's benchmarks at its sizes (about an hour on 2 cores; the 1M-sample memory case is most
-    of it), on an otherwise idle machine; results land in reports/. ``-- --quick``: small sizes."""
+    """Every benchmark at its full sizes (about an hour on 2 cores; the 1M-sample memory case is
+    most of it), on an otherwise idle machine; results land in reports/. ``-- --quick``: small sizes."""
     session.install("-e", ".[bench]")
     quick = "--quick" in session.posargs
-    # Quick figures are not the issue's: they go to nox's temporary folder, not reports/.
+    # Quick runs check the harness; their figures go to nox's temporary folder, not reports/.
     out = Path(session.create_tmp()) if quick else Path("reports")
     for script, small in QUICK.items():
         name = script.removesuffix(".py").replace("_", "-")

@@ -1,4 +1,4 @@
-"""The DO-AFMPC closed loop written as a plain Python/numpy loop: the speed baseline of issue 5.
+"""The DO-AFMPC closed loop written as a plain Python/numpy loop: the baseline of ``bench_baseline``.
 
 This is how a competent user would write the paper's loop without JAX: one plant, one Python
 ``for`` over the samples, small numpy arrays, and an established QP solver set up once and then

@@ -1,4 +1,4 @@
-"""jaxquad against a plain Python/numpy closed loop with an established QP solver (issue 5).
+"""jaxquad against a plain Python/numpy closed loop with an established QP solver.
 
 The baseline (``benchmarks/baseline_numpy.py``) is the same DO-AFMPC closed loop, one plant at a
 time, with OSQP (set up once, ``update`` + warm start per sample) and, for comparison, DAQP
@@ -11,10 +11,11 @@ device and sharded over all), compile time excluded; and the unbatched loop agai
 their own, with XLA's sequential schedule as ``jaxquad simulate`` runs it
 (:func:`jaxquad.sweep.runtime.use_sequential_schedule`) and with the single-loop compiler
 (:func:`jaxquad.sweep.runtime.use_single_loop_compiler`): XLA's flags are per process. And
-``jaxquad sweep`` itself (:func:`sweep_case`): the marginal cost per step of ``paper-inertia``'s DO-AFMPC
-loops through ``run_sweep`` on all devices (issue 16's measure: 1,000 against 11,000 samples, the
-certificate and storage included), compiled first, in this process. The ratios ``baseline us/step /
-jaxquad us/step`` go to reports/bench-baseline.json, against each solver and against the faster one.
+``jaxquad sweep`` itself (:func:`sweep_case`): the marginal cost per step of ``paper-inertia``'s
+DO-AFMPC loops through ``run_sweep`` on all devices (the sweep of the larger of ``--sweep-samples``
+less that of the smaller, per step between them, the certificate and storage included), compiled
+first, in this process. The ratios ``baseline us/step / jaxquad us/step`` go to
+reports/bench-baseline.json, against each solver and against the faster one.
 
     python benchmarks/bench_baseline.py [--steps 150] [--repeats 5] [--batch 10000] [--devices 1 2]
         [--sweep-samples 1000 11000]

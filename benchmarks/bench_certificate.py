@@ -1,4 +1,4 @@
-"""The stability certificate as the sweep computes it: 64-lane blocks in a ``lax.map`` (issue 16).
+"""The stability certificate as the sweep computes it: 64-lane blocks in a ``lax.map``.
 
 ``mpc_certificate`` of DO-AFMPC for ``--samples`` plant inertias drawn within +-10% of the model's,
 vmapped over 64-lane blocks, the blocks in a ``lax.map`` (as ``jaxquad.sweep.chunk`` does, without

@@ -1,4 +1,4 @@
-"""The chunk step under XLA's options: ``COMPILER_OPTIONS`` against the same without one entry (issue 16).
+"""The chunk step under XLA's options: ``COMPILER_OPTIONS`` against the same without one entry.
 
 One DO-AFMPC chunk of ``paper-inertia`` (float32, 64-lane blocks), compiled once with jaxquad's
 ``COMPILER_OPTIONS`` and once without the option ``--without`` names (default: the small-loop

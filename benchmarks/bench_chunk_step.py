@@ -1,4 +1,4 @@
-"""The sweep's chunk step in this source tree and, with ``--compare DIR``, in another (issue 16).
+"""The sweep's chunk step in this source tree and, with ``--compare DIR``, in another.
 
 One chunk of ``paper-inertia`` (float32, 64-lane blocks, the tree's own ``chunk_program`` with its
 own compiler options) is compiled in a fresh process per tree and round, with JAX's compilation

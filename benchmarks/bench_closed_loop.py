@@ -1,4 +1,4 @@
-"""Closed-loop throughput, latency and compile time (issue 5).
+"""Closed-loop throughput, latency and compile time.
 
 Measures:
 - throughput: a vmapped batch of DO-AFMPC closed loops (default 10,000 loops of 150 steps),

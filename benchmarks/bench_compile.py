@@ -1,5 +1,5 @@
 """Compile time of the programs a user meets first: the QP and one closed loop, unbatched, and the QP
-as the sweep batches it (issue 16).
+as the sweep batches it.
 
 Each program is compiled in a fresh process with JAX's compilation cache off, so every figure is
 XLA's whole compile (tracing and lowering are not counted: they are timed apart in
@@ -13,8 +13,8 @@ alternating with this one run by run, so that both see the same machine; medians
 - ``qp-batched``: the same under ``vmap``, 64 lanes, float32 (the sweep's batched rule);
 - ``simulate``: ``jit(simulate)`` of one DO-AFMPC loop, the tracking scenario, 150 steps, float32;
 - ``single-loop``: the same loop as ``jaxquad simulate`` compiles it (``jaxquad.sweep.single``'s
-  program, with the chunk program's compiler options; in a tree from before it had them, its plain
-  ``jit(simulate)``).
+  program, with the chunk program's compiler options; in a tree whose ``jaxquad.sweep.single``
+  has no ``single_loop``, its plain ``jit(simulate)``).
 
     python benchmarks/bench_compile.py [--repeats 3] [--compare ../old-tree]
 """

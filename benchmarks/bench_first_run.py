@@ -1,8 +1,8 @@
 """The main job's first run: `jaxquad sweep studies/paper-inertia.toml` with nothing compiled yet.
 
 Each run is a fresh process with the compilation cache off (``JAXQUAD_COMPILE_CACHE=0``), into a new
-run folder, report included: what a user's first run of the README's main job costs (issue 16's
-target: at most 30 s). ``--compare DIR`` also runs another source tree of jaxquad (e.g. a
+run folder, report included: what a user's first run of the README's main job costs (the target:
+at most 30 s). ``--compare DIR`` also runs another source tree of jaxquad (e.g. a
 ``git worktree`` of an earlier commit), through ``PYTHONPATH``, alternating with this one run by
 run, so that both see the same machine; medians of ``--repeats`` runs each.
 

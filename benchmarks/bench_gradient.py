@@ -1,4 +1,4 @@
-"""Cost of a gradient through the closed loop relative to the forward evaluation (issue 6).
+"""Cost of a gradient through the closed loop relative to the forward evaluation.
 
 A batch of ``--batch`` DO-AFMPC closed loops (default 256, 150 samples each, the paper-inertia plants,
 float32): the objective is the mean over the batch of J = sum of squared per-axis RMSE, and its
@@ -38,7 +38,7 @@ def main() -> None:
 
     from jaxquad._pytree import replace
     from jaxquad.objective import risk, tracking_cost
-    from jaxquad.search.tune import DEFAULT_GRADIENT_WINDOW
+    from jaxquad.search.options import DEFAULT_GRADIENT_WINDOW
     from jaxquad.simulate import simulate
     from jaxquad.study import draw_design, load_study
     from jaxquad.sweep import loop_inputs, precision

@@ -1,4 +1,4 @@
-"""Peak resident memory of a large sweep (issue 5: 1,000,000 samples of one controller in <= 2 GiB).
+"""Peak resident memory of a large sweep (the target: 1,000,000 samples of one controller in <= 2 GiB).
 
 Two measurements, each in a fresh process (peak RSS from ``resource.getrusage``, so it is that
 process's own, JAX and the compiled program included):
@@ -39,7 +39,7 @@ from jaxquad.sweep import run_sweep, use_cpu_devices
 use_cpu_devices()
 t0 = time.perf_counter()
 df = run_sweep({study!r}, samples={samples}, out={out!r}, chunk_size={chunk}, controllers=[{controller!r}],
-               progress=False)
+               progress=False).results
 wall = time.perf_counter() - t0
 print(json.dumps({{"wall_s": wall, "rows": len(df), "peak_rss_mib":
                    resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))

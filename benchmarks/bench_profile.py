@@ -1,4 +1,4 @@
-"""Where the time of a DO-AFMPC control step goes, and how far from the CPU's peak it runs (issue 5).
+"""Where the time of a DO-AFMPC control step goes, and how far from the CPU's peak it runs.
 
 1. Record ``--samples`` control steps (default 10,000) from real vmapped closed loops (the
    tracking scenario, inertias within +-10%): the controller state, measured state, reference

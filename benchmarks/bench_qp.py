@@ -1,4 +1,4 @@
-"""The QP as the sweep solves it: DO-AFMPC's closed-loop QPs in 64-lane blocks (issue 16).
+"""The QP as the sweep solves it: DO-AFMPC's closed-loop QPs in 64-lane blocks.
 
 1. Record the QPs of ``--plants`` closed loops of ``--steps`` steps (the tracking scenario with a
    0.05 N m disturbance, inertias within +-10%; ``bench_profile.record``), with their warm starts.

@@ -1,10 +1,10 @@
-"""The QP without a warm start: random MPC-shaped QPs with cond(H) 30-500, vmapped (issue 16).
+"""The QP without a warm start: random MPC-shaped QPs with cond(H) 30-500, vmapped.
 
 Cases, in the same run, on the same instances (``tests/qp_instances.conditioned_instances``):
 
-- ``max_iter=200, batch_tail=0``: the former default, a plain vmap (every lane runs as long as the
-  slowest one); some lanes stop unconverged;
-- ``max_iter=2000, batch_tail=0``: the new budget, plain vmap;
+- ``max_iter=200, batch_tail=0``: a tenth of the default budget, a plain vmap (every lane runs as
+  long as the slowest one); some lanes stop unconverged;
+- ``max_iter=2000, batch_tail=0``: the default budget, plain vmap;
 - ``max_iter=2000`` (defaults): every lane runs the first ``--shared`` iterations (the solver's
   constant ``_COLD_SHARED_ITERATIONS``, set here for the measurement) and the lanes still running
   finish in groups.

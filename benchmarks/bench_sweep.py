@@ -49,7 +49,7 @@ run_sweep({study!r}, samples={lanes} * {devices}, out={out!r} + "-warmup", devic
 warmup = time.perf_counter() - t0
 t0 = time.perf_counter()
 df = run_sweep({study!r}, samples={samples}, out={out!r}, chunk_size={chunk}, devices={devices},
-               lanes={lanes}, controllers=["do-afmpc"], progress=False)
+               lanes={lanes}, controllers=["do-afmpc"], progress=False).results
 wall = time.perf_counter() - t0
 self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 print(json.dumps({{"wall_s": wall, "warmup_s": warmup, "rows": len(df), "diverged": int(df["diverged"].sum()),
@@ -66,7 +66,7 @@ if __name__ == "__main__":
         cl.wait_for_workers({workers})
         t0 = time.perf_counter()
         df = run_sweep({study!r}, samples={samples}, out={out!r}, chunk_size={chunk}, lanes={lanes},
-                       scheduler=cl.scheduler_address, controllers=["do-afmpc"], progress=False)
+                       scheduler=cl.scheduler_address, controllers=["do-afmpc"], progress=False).results
         wall = time.perf_counter() - t0
     print(json.dumps({{"wall_s": wall, "rows": len(df), "diverged": int(df["diverged"].sum()),
                        "device_kind": "cpu"}}))

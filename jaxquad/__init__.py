@@ -9,7 +9,9 @@ vmap-able), re-exported here:
 The host side imports it, never the reverse: ``jaxquad.study`` (study files, the parameter
 registry, the design) -> ``jaxquad.analysis`` (statistics) -> ``jaxquad.sweep`` (running a study,
 run folders) -> ``jaxquad.report`` -> ``jaxquad.search`` (tuning, worst case) -> ``jaxquad.cli``
-(docs/layout.md).
+(docs/layout.md). Its entry points are re-exported here too: ``load_study``, ``run_sweep``,
+``resume_sweep``, ``load_run`` and ``Run``, and the errors (``jaxquad.errors``), so that
+``from jaxquad import run_sweep, load_run, simulate`` is the way in (docs/notebook.md).
 """
 
 from __future__ import annotations
@@ -43,6 +45,16 @@ _EXPORTS = {
     "plant": "jaxquad.simulate",
     "simulate": "jaxquad.simulate",
     "Trajectory": "jaxquad.trajectory",
+    "load_study": "jaxquad.study.parse",
+    "run_sweep": "jaxquad.sweep.engine",
+    "resume_sweep": "jaxquad.sweep.engine",
+    "load_run": "jaxquad.sweep.run_folder",
+    "Run": "jaxquad.sweep.run_folder",
+    "JaxquadError": "jaxquad.errors",
+    "StudyError": "jaxquad.errors",
+    "OptionError": "jaxquad.errors",
+    "RunFolderError": "jaxquad.errors",
+    "ClusterError": "jaxquad.errors",
 }
 
 if TYPE_CHECKING:  # what type checkers and documentation tools read
@@ -50,11 +62,15 @@ if TYPE_CHECKING:  # what type checkers and documentation tools read
     from jaxquad.controllers import make_controller
     from jaxquad.controllers.mpc import afmpc, do_afmpc, linear_mpc
     from jaxquad.controllers.pid import pid
+    from jaxquad.errors import ClusterError, JaxquadError, OptionError, RunFolderError, StudyError
     from jaxquad.metrics import Metrics
     from jaxquad.params import InputLimits, QuadParams, motor_limits, nominal_params, paper_limits
     from jaxquad.qp import QPSolution, solve_qp
     from jaxquad.scenario import Scenario, paper_scenario
     from jaxquad.simulate import Plant, SimResult, plant, simulate
+    from jaxquad.study.parse import load_study
+    from jaxquad.sweep.engine import resume_sweep, run_sweep
+    from jaxquad.sweep.run_folder import Run, load_run
     from jaxquad.trajectory import Trajectory
 
 
@@ -87,18 +103,26 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CONTROLLER_NAMES",
+    "ClusterError",
     "InputLimits",
+    "JaxquadError",
     "Metrics",
+    "OptionError",
     "Plant",
     "QPSolution",
     "QuadParams",
+    "Run",
+    "RunFolderError",
     "Scenario",
     "SimResult",
+    "StudyError",
     "Trajectory",
     "__version__",
     "afmpc",
     "do_afmpc",
     "linear_mpc",
+    "load_run",
+    "load_study",
     "make_controller",
     "motor_limits",
     "nominal_params",
@@ -106,6 +130,8 @@ __all__ = [
     "paper_scenario",
     "pid",
     "plant",
+    "resume_sweep",
+    "run_sweep",
     "simulate",
     "solve_qp",
 ]

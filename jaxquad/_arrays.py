@@ -1,9 +1,9 @@
 """Device arrays of concrete values, built on the host.
 
 Every ``jax.numpy`` operation outside ``jit``, ``jnp.asarray(value, dtype)`` included, runs a small
-XLA computation that is compiled the first time it meets a new shape and dtype (15-60 ms each on 2
-cores). A sweep builds its controllers and each chunk's inputs eagerly: the main job's first run
-compiled 50 of them, 1.6 s, in its first seconds, while the second core had nothing to do.
+XLA computation that is compiled the first time it meets a new shape and dtype. A sweep builds its
+controllers and each chunk's inputs eagerly, so its first run would compile dozens of them in its
+first seconds, one after another, while the other cores have nothing to do (docs/performance.md).
 Concrete values are therefore formed with numpy and copied with ``jax.device_put``, which compiles
 nothing. numpy and XLA round conversions, additions and multiplications alike (IEEE, to nearest),
 so these arrays are the same bit for bit; XLA's float32 division on CPU is not always correctly
@@ -51,9 +51,8 @@ def device_array(value: Any, dtype: Any = None) -> jax.Array | np.ndarray:
 def host_arrays():
     """:func:`device_array` gives numpy arrays while the block runs (in this thread): for values that
     are a jitted program's arguments, which jit copies to the devices itself (a sweep's chunks). The
-    same values and dtypes, so the same program; and no ``jax.device_put`` per leaf, which was most
-    of the time the host took to build a chunk's inputs (DO-AFMPC, 128 samples: 7.0-7.4 against
-    0.85 ms)."""
+    same values and dtypes, so the same program; and no ``jax.device_put`` per leaf, which would be
+    most of the time the host takes to build a chunk's inputs."""
     token = _HOST.set(True)
     try:
         yield

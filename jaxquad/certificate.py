@@ -15,7 +15,7 @@ of the 9 operating points x_i of Table 2 (rates 0, yaw 0):
   fixed-horizon controller's frozen loop is certified exactly. For the
   adaptive horizon these are the loops it starts in and saturates at;
   intermediate horizons are not checked (each costs as much again; the
-  three cost about 3% of a 150-step closed loop in a float32 sweep,
+  three are a small share of a 150-step closed loop in a float32 sweep,
   whose chunks work out a shared controller's gains once per block),
   and stable frozen loops would not prove the switched loop stable in any
   case, so this is a diagnostic, not a proof.
@@ -56,29 +56,30 @@ class Certificate:
     observer_contraction: Array
 
 
-# Batched LAPACK calls (solve, eig) under vmap deadlocked intermittently on
+# Batched LAPACK calls (solve, eig) under vmap deadlock intermittently on
 # jaxlib 0.10.2's CPU runtime (see jaxquad/qp.py), so the certificate uses only
 # matrix products and the QP module's rolled Cholesky. The 27 local loops of a
 # sample are analysed side by side with the loops in the last axis (and under
 # vmap every sample's, in groups of _GROUP): each 6 x 6 product is linalg.matmul's six
-# broadcast multiply-adds over all of them, in rolled loops. Measured in the sweep's chunk
-# program (DO-AFMPC, float32, 64-lane blocks, one core, the sweep's compiler
-# options): 128-152 us per sample with the loops batched first (linalg.matmul's
-# broadcast form per loop), 31-42 with them last (docs/performance.md).
+# broadcast multiply-adds over all of them, in rolled loops, so each multiply-add is one
+# vector operation over every loop; with the loops in the first axis each loop's products
+# are separate small operations, several times slower in the sweep's chunk program
+# (docs/performance.md).
 #
 # Squarings: the Gelfand estimate ||A^k||_F^(1/k), k = 2^j, is an upper bound on
 # rho(A) with relative bias at most (cond(V) sqrt(n))^(1/k) - 1 (V the
 # eigenvectors). j = 40 makes it ~1e-11 in float64; float32 cannot resolve
-# better than ~1e-7 anyway, and j = 24 (bias ~ 6e-8 ln(cond sqrt n); measured:
-# the same float32 certificates as j = 40 to 1e-7) with 20 doublings cuts a
-# float32 chunk's time by 15% (256 DO-AFMPC loops of paper-inertia: 1.44 -> 1.23 s).
+# better than ~1e-7 anyway, and j = 24 (bias ~ 6e-8 ln(cond sqrt n), below float32's
+# resolution; tests/test_certificate.py checks float32 certificates against a float64
+# reference) with 20 doublings is the least work float32 can resolve: the squarings are a
+# large share of a float32 chunk's time (docs/performance.md).
 # Doublings: 2^j terms of the Lyapunov series; the tail is rho^(2^(j+1)),
 # negligible in float32 for rho < 1 - 1e-5 with j = 20 (rho ~ 0.3-0.5 here).
 _SQUARINGS = {"float64": 40, "float32": 24}
 _DOUBLINGS = {"float64": 30, "float32": 20}
-#: Local loops analysed at once under vmap (a group's arrays stay in the core's first-level
-#: cache): 64 measured fastest of 16, 32, 64, 128 and 192, and all of a block's 1,728 loops at
-#: once about 3 times slower.
+#: Local loops analysed at once under vmap: a group's arrays stay in the core's first-level
+#: cache. 64 is the fastest of the sizes from 16 to 192 under benchmarks/bench_certificate.py,
+#: and all of a block's 1,728 loops at once are several times slower (docs/performance.md).
 _GROUP = 64
 
 

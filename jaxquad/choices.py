@@ -21,3 +21,5 @@ PREVIOUS_INPUTS = ("zero", "none")
 HORIZON_UPDATES = ("before-solve", "after-solve")
 INPUT_WEIGHTS = ("feedback", "applied")
 CONSTRAINTS = ("applied", "feedback")
+#: The risk measures of a batch's per-sample costs (jaxquad.objective) that gain tuning minimises.
+OBJECTIVES = ("mean", "p95", "cvar")

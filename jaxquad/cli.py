@@ -11,6 +11,7 @@ come from :mod:`jaxquad.choices`, which imports nothing).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import errno
 import functools
 import inspect
@@ -22,7 +23,7 @@ import sys
 import warnings
 from enum import Enum, StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, get_args, get_origin, get_type_hints
 
 import typer
 
@@ -36,6 +37,7 @@ from jaxquad.choices import (
     PREVIOUS_INPUTS,
     SCENARIOS,
 )
+from jaxquad.search.options import TuneOptions
 
 # Help texts: Typer shows them through rich, which reads "[cluster]" as markup and keeps a
 # docstring's line breaks, so a paragraph broke mid-sentence at any width. Every command (and the
@@ -125,12 +127,6 @@ DisturbanceStep = _choices("DisturbanceStep", DISTURBANCE_STEPS)
 class Precision(StrEnum):
     float64 = "float64"
     float32 = "float32"
-
-
-class Objective(StrEnum):
-    mean = "mean"
-    p95 = "p95"
-    cvar = "cvar"
 
 
 PLOT_FORMATS = ("png", "pdf", "svg")
@@ -474,8 +470,8 @@ def sweep(
     )
     with _report_helper(report) as helper:
         folder = functools.partial(_sweep_folder, study, out)
-        results = _sweep_or_exit(ctx, folder, run_sweep, study, **options)
-        _finish_sweep(ctx, results, report, readings, devices, progress, helper)
+        run = _sweep_or_exit(ctx, folder, run_sweep, study, **options)
+        _finish_sweep(ctx, run, report, readings, devices, progress, helper)
 
 
 @app.command("resume", cls=_Command)
@@ -514,8 +510,8 @@ def resume_command(
     use_cpu_devices()
     with _report_helper(report) as helper:
         options = dict(devices=devices, scheduler=scheduler, progress=progress)
-        results = _sweep_or_exit(ctx, lambda: run_dir, resume_sweep, run_dir, **options)
-        _finish_sweep(ctx, results, report, readings, devices, progress, helper)
+        run = _sweep_or_exit(ctx, lambda: run_dir, resume_sweep, run_dir, **options)
+        _finish_sweep(ctx, run, report, readings, devices, progress, helper)
 
 
 def _sweep_folder(study: Path, out: Path | None) -> Path | None:
@@ -539,7 +535,7 @@ def _sweep_or_exit(ctx: typer.Context, folder, fn, *args, again_with: str = "res
     """``_run(ctx, fn, ...)`` for a command that stores chunks in the run folder ``folder()``: Ctrl-C
     (code 130) and a file that cannot be written (code 2) say how to continue (``jaxquad
     {again_with} FOLDER``); a cluster's failure exits with code 1."""
-    from jaxquad.sweep.cluster import ClusterError
+    from jaxquad.errors import ClusterError
     from jaxquad.sweep.storage import MANIFEST
 
     def again(first: str = "") -> str:
@@ -561,7 +557,7 @@ def _sweep_or_exit(ctx: typer.Context, folder, fn, *args, again_with: str = "res
     except KeyboardInterrupt:
         _fail(f"interrupted: {again()}", 130)
     except ClusterError as e:
-        _fail(str(e), 1)
+        _fail(f"{_flag(ctx, e.key)}: {e.message}", 1)
 
 
 @contextlib.contextmanager
@@ -578,14 +574,15 @@ def _report_helper(report: bool):
 
 
 def _finish_sweep(
-    ctx: typer.Context, results, report: bool, readings: bool, devices, progress: bool, helper=None
+    ctx: typer.Context, run, report: bool, readings: bool, devices, progress: bool, helper=None
 ) -> None:
-    """The summary table, then the study's readings (when it enables them) and the report."""
+    """The summary table of the finished ``run``, then the study's readings (when it enables them) and
+    the report."""
     from jaxquad.analysis.summary import summarise, table
-    from jaxquad.sweep.readings import enabled, run_readings
+    from jaxquad.sweep.reading_runs import enabled, run_readings
 
-    typer.echo(table(summarise(results)))
-    out = Path(results.attrs["out"])
+    typer.echo(table(summarise(run.results)))
+    out = run.path
     typer.echo(f"results: {out}")
     if readings and enabled(out):
         runs = _sweep_or_exit(
@@ -662,7 +659,7 @@ def readings_command(
     it can change, into DIR/readings/; the report then shows each reading's paired change of the key
     metrics and every paper claim whose verdict it flips ("Which readings move the result").
     """
-    from jaxquad.sweep.readings import run_readings
+    from jaxquad.sweep.reading_runs import run_readings
     from jaxquad.sweep.runtime import use_cpu_devices
 
     use_cpu_devices()
@@ -705,46 +702,57 @@ def report_command(
     _write_report(ctx, run_dir)
 
 
+def _with_options(options: type):
+    """A command's ``**options`` as one option per field of the dataclass ``options``: its default, its
+    help (``metadata["help"]``) and choices (``metadata["choices"]``), a tuple field repeatable. They
+    come after the command's arguments and before its own keyword-only options; the command gets the
+    values as the library takes them from :func:`_option_values`."""
+
+    def decorate(command):
+        hints = get_type_hints(options)
+        fields = []
+        for f in dataclasses.fields(options):
+            kind = hints[f.name]
+            if "choices" in f.metadata:
+                kind = _choices(f.name.title(), f.metadata["choices"])
+            for arg in get_args(kind):
+                if get_origin(arg) is tuple:
+                    kind = list[get_args(arg)[0]] | None
+            option = typer.Option(help=f.metadata["help"])
+            fields.append(
+                inspect.Parameter(
+                    f.name,
+                    inspect.Parameter.KEYWORD_ONLY,
+                    default=f.default,
+                    annotation=Annotated[kind, option],
+                )
+            )
+        own = inspect.signature(command).parameters.values()
+        positional = [p for p in own if p.kind is p.POSITIONAL_OR_KEYWORD]
+        keyword = [p for p in own if p.kind is p.KEYWORD_ONLY]
+        command.__signature__ = inspect.Signature([*positional, *fields, *keyword])
+        return command
+
+    return decorate
+
+
+def _option_values(values: dict) -> dict:
+    """The options of :func:`_with_options` as the library takes them: a choice as its name, a list
+    option's values split at commas (:func:`_names`)."""
+    return {
+        k: v.value if isinstance(v, Enum) else _names(v) if isinstance(v, list) else v
+        for k, v in values.items()
+    }
+
+
 @app.command(cls=_Command)
+@_with_options(TuneOptions)
 def tune(
     ctx: typer.Context,
     study: Annotated[Path, typer.Argument(help="Study file (TOML): its plants, scenario, controllers.")],
-    params: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--params",
-            help="Parameters to tune (repeat the option, or separate names by commas): MPC family q, w, "
-            "observer_lambda, sigma_deg (default q and w); pid kp, ki, kd (default all three); a user "
-            "controller its float fields (default all but dt).",
-        ),
-    ] = None,
-    objective: Annotated[
-        Objective,
-        typer.Option(help="Risk of the per-sample cost J = sum of squared per-axis RMSE over the batch."),
-    ] = Objective.mean,
-    controller: Annotated[
-        str | None,
-        typer.Option(
-            help="The study's controller to tune, or a user factory module:function (added to the study; "
-            "docs/controllers.md). Default: do-afmpc, else the first."
-        ),
-    ] = None,
-    train_samples: Annotated[int, typer.Option(help="Plants in the training batch.")] = 64,
-    test_samples: Annotated[int, typer.Option(help="Plants in the held-out batch.")] = 256,
-    steps: Annotated[int, typer.Option(help="Optimiser (Adam) steps.")] = 40,
-    learning_rate: Annotated[
-        float,
-        typer.Option(help="Adam step, in log (or atanh) coordinates; a user field of mixed sign as it is."),
-    ] = 0.05,
-    clip: Annotated[float, typer.Option(help="Global-norm gradient clipping threshold.")] = 1.0,
-    gradient_window: Annotated[
-        int, typer.Option(help="Truncated backpropagation window, samples (docs/model.md, Gradient health).")
-    ] = 10,
-    seed: Annotated[int | None, typer.Option(help="Training design seed. Default: the study's.")] = None,
-    test_seed: Annotated[int | None, typer.Option(help="Held-out design seed. Default: seed + 1.")] = None,
-    out: Annotated[Path | None, typer.Option(help="Output folder. Default: runs/<study>/tuning.")] = None,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    *,
     report: Annotated[bool, typer.Option(help="Write the held-out sweep's report (OUT/heldout/).")] = True,
+    **options,
 ) -> None:
     """Tune controller gains by gradient descent through the closed loop, judged on held-out plants.
 
@@ -759,30 +767,14 @@ def tune(
     from jaxquad.sweep.runtime import use_cpu_devices
 
     use_cpu_devices()
-    result = _run(
-        ctx,
-        run_tune,
-        study,
-        controller=controller,
-        params=_names(params),
-        objective=Objective(objective).value,
-        train_samples=train_samples,
-        test_samples=test_samples,
-        steps=steps,
-        learning_rate=learning_rate,
-        clip=clip,
-        gradient_window=gradient_window,
-        seed=seed,
-        test_seed=test_seed,
-        out=out,
-        progress=progress,
-    )
+    options = _option_values(options)
+    result = _run(ctx, run_tune, study, **options)
     before, after = result.heldout_objective_before, result.heldout_objective_after
     typer.echo(f"tuned {result.controller} -> {result.tuned_name}")
     for p in result.before:
         typer.echo(f"  {p}: {_fmt(result.before[p])} -> {_fmt(result.after[p])}")
     change = (after / before - 1) * 100 if before else float("nan")
-    typer.echo(f"held-out {objective.value} J: {before:.6g} -> {after:.6g} rad^2 ({change:+.1f}%)")
+    typer.echo(f"held-out {options['objective']} J: {before:.6g} -> {after:.6g} rad^2 ({change:+.1f}%)")
     typer.echo(f"output: {result.out}")
     if report:
         _write_report(ctx, result.out / "heldout", after_sweep=True)

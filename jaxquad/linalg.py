@@ -1,26 +1,25 @@
 """Small dense linear algebra in plain jnp: Cholesky factorisation, triangular solves, products.
 
 The matrices are tiny (9 x 9 and 18 x 18 in the MPC) and always batched. LAPACK custom calls
-(jnp.linalg.cholesky, jax.scipy.linalg.solve_triangular) deadlocked here intermittently under
-vmap: jaxlib 0.10.2's batched LAPACK kernels park XLA:CPU's intra-op pool threads waiting for
-sub-tasks queued on that same pool (gdb on 2 cores: both pool threads in ParallelBatchMap ->
+(jnp.linalg.cholesky, jax.scipy.linalg.solve_triangular) deadlock intermittently under vmap:
+jaxlib 0.10.2's batched LAPACK kernels park XLA:CPU's intra-op pool threads waiting for sub-tasks
+queued on that same pool (gdb on 2 cores shows both pool threads in ParallelBatchMap ->
 BlockingCounter::Wait inside two concurrent dtrsm thunks). Nothing here is a custom call.
 
-The loops are rolled (``fori_loop``) on purpose. Measured alternatives: a Python-unrolled
-18 x 18 Cholesky and solves under ``vmap`` ran ~2x faster but added ~7 s of XLA compile time per
-call site; the same algorithm "lanes last" (``(n, n, L)`` arrays, unrolled, every operation a
-vector operation over the ``L`` lanes) made the QP's first polish pass 1.3x faster at 64 lanes
-(4.1 against 6.3 us per QP) for +5 s of compile time per program, which a sweep of 10,000
-samples does not earn back.
+The loops are rolled (``fori_loop``) on purpose. Unrolled forms run faster under ``vmap`` but cost
+seconds of XLA compile time per call site, which a sweep of 10,000 samples does not earn back: a
+Python-unrolled 18 x 18 Cholesky and solves, and the same algorithm "lanes last" (``(n, n, L)``
+arrays, unrolled, every operation a vector operation over the ``L`` lanes) for the QP's polish
+(docs/performance.md).
 
 :func:`matmul` is the exception that pays: a 6 x 6 product written as six broadcast multiply-adds
-is one elementwise fusion, where a ``vmap``-ed ``@`` is a batched dot of tiny matrices. Measured
-on the certificate's squarings alone (64-lane blocks, float32, one core): 1.7 against 12.8 us per
-24-squaring spectral radius; in the QP's setup (``jaxquad.qp._prepare``), for the three products
-with 9 terms per entry, 3.0 against 5.2 us per QP. It does not pay everywhere: where each entry sums
-18 terms or more (the setup's 9 x 9 ``B' B``, the condensed H's 60) or for the 9 x 9 squarings of
-the Lipschitz bound, the dot measured faster. For matrix-vector products (the Cholesky's ``r @ r[j]``)
-the dot stays: the broadcast and the multiply-and-sum forms measured 1.5-2x slower there.
+is one elementwise fusion, where a ``vmap``-ed ``@`` is a batched dot of tiny matrices. It is
+several times faster on the certificate's squarings (64-lane blocks, float32) and faster in the
+QP's setup (``jaxquad.qp._prepare``) for the three products with 9 terms per entry
+(docs/performance.md). It does not pay everywhere: where each entry sums 18 terms or more (the
+setup's 9 x 9 ``B' B``, the condensed H's 60) or for the 9 x 9 squarings of the Lipschitz bound,
+the dot is faster. For matrix-vector products (the Cholesky's ``r @ r[j]``) the dot stays: the
+broadcast and the multiply-and-sum forms are slower there.
 """
 
 from __future__ import annotations

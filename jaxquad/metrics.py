@@ -57,7 +57,7 @@ class Metrics:
 
 
 def _masked_rms(e: Array, mask: Array) -> Array:
-    n = jnp.sum(mask)
+    n = jnp.sum(mask).astype(e.dtype)
     return jnp.sqrt(jnp.sum(jnp.where(mask[:, None], e**2, 0.0), axis=0) / n)
 
 
@@ -81,7 +81,7 @@ def compute_metrics(
     outside = (jnp.linalg.norm(e_all, axis=1) >= settle_tol) | ~traj.valid
     idx = jnp.arange(n + 1)
     last_outside = jnp.max(jnp.where(outside, idx, -1))
-    settling = jnp.where(last_outside < n, (last_outside + 1) * dt, jnp.nan)
+    settling = jnp.where(last_outside < n, (last_outside + 1).astype(dt.dtype) * dt, jnp.nan)
 
     control = traj.control
     u = control.u

@@ -31,9 +31,9 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from jaxquad.choices import OBJECTIVES
 from jaxquad.metrics import Metrics
 
-OBJECTIVES = ("mean", "p95", "cvar")
 #: Tail level of the p95 and CVaR objectives.
 LEVEL = 0.95
 #: Cost of a diverged run (rad^2), above any run within its bounds (see the module docstring).

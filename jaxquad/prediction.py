@@ -20,14 +20,13 @@ of A into block-Toeplitz matrices.
 Under ``vmap`` (a sweep's 64-lane blocks) the cost has a batching rule of its own
 (:func:`_cost_lanes_last`): the lanes go last, so each step's product is six broadcast
 multiply-adds over (6, 1+3Nc, lanes) arrays, one elementwise kernel, where a ``vmap``-ed ``@`` is a
-batched dot of 6 x 6 matrices (measured in 64-lane blocks, float32, one core: 4.5 against 6.4 us
-per condensing). The same steps add their terms of H and g, ``dy_j' Q_j dy_j`` and
-``dy_j' Q_j e_j``, as broadcast multiply-adds over the lanes, so the outputs of the horizon are
-never stored and only H and g are put back lanes first. (The stored outputs, put lanes first for
-batched dots of H and g, cost more than the recursion: their transposes alone were 13% of a
-DO-AFMPC chunk step in a profile; the chunk step measured 12-17% faster without them.) Its numbers
-are the per-sample cost's but for rounding (the sums run in another order). Derivatives (the
-certificate's Jacobian, tuning's gradients) go through the per-sample cost, batched or not.
+slower batched dot of 6 x 6 matrices. The same steps add their terms of H and g, ``dy_j' Q_j dy_j``
+and ``dy_j' Q_j e_j``, as broadcast multiply-adds over the lanes, so the outputs of the horizon are
+never stored and only H and g are put back lanes first: stored outputs, put lanes first for
+batched dots of H and g, would cost more than the recursion, their transposes alone a large share
+of a DO-AFMPC chunk step (docs/performance.md). Its numbers are the per-sample cost's but for
+rounding (the sums run in another order). Derivatives (the certificate's Jacobian, tuning's
+gradients) go through the per-sample cost, batched or not.
 """
 
 from __future__ import annotations
@@ -53,7 +52,7 @@ class QPCost:
 
 def horizon_weights(horizon: Array, np_max: int, dtype) -> Array:
     """(np_max,) mask: 1 for prediction steps j = 1..Np, 0 beyond."""
-    return (jnp.arange(1, np_max + 1) <= horizon).astype(dtype)
+    return (jnp.arange(1, np_max + 1, dtype=jnp.asarray(horizon).dtype) <= horizon).astype(dtype)
 
 
 def condense(
@@ -121,8 +120,8 @@ def _predict_one(A: Array, B: Array, R: Array, x: Array, np_max: int, n_c: int) 
     """The outputs [y_j | dy_j/dU] of the prediction over np_max steps, (np_max, 3, 1 + 3Nc).
 
     The free response and its derivative side by side, [x_j | dx_j/dU] (6, 1 + 3Nc), so each step
-    is one product: under a plain vmap two tiny dots per step cost more than one (measured, 64-lane
-    blocks: 5.2 against 3.6 us per condensing, bit for bit the same numbers)."""
+    is one product: under a plain vmap two tiny dots per step cost more than one, and give the same
+    numbers bit for bit."""
     offset, masks, start = _recursion_inputs(B, R, x, np_max, n_c)
     out = jnp.array(OUTPUT_INDEX)
 

@@ -38,7 +38,7 @@ feasible set is the whole space here (two-sided rows, signed ``y``; an
 orthant for one-sided multipliers), so its "projection" is a closed-form clip
 and each iteration costs one ``m x m`` matrix-vector product.
 
-Ingredients (each measured; see ``docs/qp.md``):
+Ingredients (``docs/qp.md`` shows what each one contributes):
 
 1. Jacobi scaling of the dual: row ``i`` of ``C`` and its bounds are scaled by
    ``1 / sqrt(M_ii)`` so the scaled ``M`` has a unit diagonal. The primal
@@ -68,7 +68,7 @@ Ingredients (each measured; see ``docs/qp.md``):
    setup and the polish passes of its warm start; the lanes they do not
    solve (about 5% of DO-AFMPC's closed-loop QPs, those that need
    iterations) are gathered a few at a time and finish there, so
-   the batch no longer runs the iterations of its slowest lane in every lane.
+   the batch does not run the iterations of its slowest lane in every lane.
    Each lane's operations are those of the unbatched solve, whichever group
    it falls in: its answer does not depend on the other lanes. Without a warm
    start the same holds for the GPAD iterations: every lane runs the first
@@ -248,7 +248,7 @@ class _State(NamedTuple):
     k: Array  # GPAD iterations done
     y: Array  # scaled multipliers
     y_prev: Array
-    z: Array  # C_s x(y), while the lane iterates (a done lane no longer reads it)
+    z: Array  # C_s x(y), while the lane iterates (a done lane does not read it)
     z_prev: Array
     t: Array  # FISTA momentum parameter
     done: Array
@@ -301,8 +301,8 @@ def _criterion(d: _Scaled, y, z, tol):
     # must not inflate the scale. The floor: z = C x(y) = q - M y is a difference, so it carries
     # a rounding error of about eps (|q| + |M y|), not eps |z|. Where the unconstrained minimiser
     # lies far outside the bounds (|q| >> |z|, large multipliers) a float32 residual cannot get
-    # below that: measured on paper-disturbance's saturated steps, the exact active set's point
-    # had residuals of 1.05-2.5 times tol (1 + max |z|), and 20,000 iterations got no lower.
+    # below that: on paper-disturbance's saturated steps the exact active set's point has
+    # residuals of 1.05-2.5 times tol (1 + max |z|), and 20,000 iterations get no lower.
     return res <= jnp.maximum(tol * (1 + jnp.max(jnp.abs(z) * d.inv_d_bounded)), d.floor)
 
 
@@ -330,11 +330,11 @@ def _first_active(act: Array, n: int) -> tuple[Array, Array, Array]:
     ``k`` slots hold every active set that can be a solution's; a guess with more rows than that
     is dependent, the rows after the ``k``-th get no multiplier, and the criterion judges the
     result like any other guess. The system is gathered by index, so it is exactly ``M_AA``
-    (selection products ``S M S'`` gave the same numbers, bit for bit, at ten times the
-    arithmetic: the chunk step measured 10% slower with them).
+    (selection products ``S M S'`` give the same numbers, bit for bit, at ten times the
+    arithmetic).
     """
     pos = jnp.cumsum(act.astype(jnp.int32)) - 1
-    slots = jnp.arange(min(n, act.shape[0]))
+    slots = jnp.arange(min(n, act.shape[0]), dtype=pos.dtype)
     hit = act[None, :] & (pos[None, :] == slots[:, None])
     rows = jnp.sum(jnp.where(hit, jnp.arange(act.shape[0])[None, :], 0), axis=1)
     return rows, slots <= pos[-1], pos
@@ -355,8 +355,8 @@ def _polish(d: _Scaled, carry: _PolishCarry, tol, passes: int, until_accepted: b
     # the same input, both e_j) make M_AA singular; a pivot floor keeps the
     # Cholesky finite (ms has a unit diagonal when scaled, so the floor is
     # relative). It only acts on (near-)dependent rows, so there is no
-    # refinement step: measured, one step changed nothing in float64 and
-    # solved 0.2% more ill-conditioned instances in float32.
+    # refinement step: one step changes nothing in float64 and solves
+    # only 0.2% more ill-conditioned instances in float32.
     floor = 1e-10 if dtype == jnp.float64 else 16 * jnp.finfo(dtype).eps
 
     def one_pass(_, carry: _PolishCarry) -> _PolishCarry:
@@ -414,8 +414,8 @@ def _start(H, g, C, lower, upper, warm_start, tol, o: _Options):
     dtype = H.dtype
     m = C.shape[0]
     # Below ~64 eps the fixed-point residual of ill-conditioned instances sits
-    # on its round-off floor (measured in float32: it stagnates at 2e-6 to
-    # 3e-5 relative), so a smaller tolerance would only burn max_iter.
+    # on its round-off floor (in float32 it stagnates at 2e-6 to 3e-5
+    # relative), so a smaller tolerance would only burn max_iter.
     tol = jnp.maximum(jnp.asarray(tol, dtype), _TOL_FLOOR * jnp.finfo(dtype).eps)
     d = _prepare(H, g, C, lower, upper, scaling=o.scaling, lipschitz=o.lipschitz, squarings=o.squarings)
     if warm_start is None:
@@ -434,7 +434,7 @@ def _start(H, g, C, lower, upper, warm_start, tol, o: _Options):
 def _accept(d: _Scaled, s: _State, polish: _PolishCarry) -> _State:
     """The state with the polish's point taken where it was accepted. Its ``z`` is left as it
     was: only the GPAD iterations read ``z``, and a lane the polish solved is done, so it runs
-    none (an 18 x 18 product per lane less: 2% of DO-AFMPC's chunk step, the same numbers)."""
+    none (an 18 x 18 product per lane less, and the same numbers)."""
     acc = polish.accepted & ~s.polished
     return s._replace(
         y=jnp.where(acc, polish.best, s.y),
@@ -510,8 +510,8 @@ def _rounds(
         return ((s.k < o.max_iter) & ~s.done) | (s.rounds == 0)
 
     def outer_body(s: _State) -> _State:
-        # Where round 0 is like the others (the batched rule's rounds, a cold start) no select: the
-        # program is the one it was before round 0 could differ.
+        # Where round 0 is like the others (the batched rule's rounds, a cold start) the budget is
+        # a constant, not a select: those programs need no per-round choice.
         budget = first if first == chunk else jnp.where(s.rounds == 0, first, chunk)
         s = _iterate(d, s, tol, o, jnp.minimum(s.k + budget, o.max_iter))
         if o.polish:
@@ -550,10 +550,10 @@ def _result(H, g, C, lower, upper, d: _Scaled, s: _State) -> QPSolution:
 
 
 # Without a warm start, the iterations every lane of a batch runs before the tail takes over. On
-# 2,000 random MPC-shaped QPs with cond(H) 30-500 (benchmarks/bench_qp_cold.py, one core) a lane
-# needs 77 iterations on average and at most 530 (float64). 50, 100 and 200 cost the same within
-# the machine's noise (73-103 us/QP, against 210 for the plain vmap at max_iter 2000); after 100
-# about a quarter of the lanes are still running, after 200 3%. 100 is the middle of that range.
+# random MPC-shaped QPs with cond(H) 30-500 a lane needs 77 iterations on average and at most 530
+# (float64); 50, 100 and 200 cost the same within the machine's noise, all well below the plain
+# vmap at max_iter 2000 (benchmarks/bench_qp_cold.py); after 100 about a quarter of the lanes are
+# still running, after 200 3%. 100 is the middle of that range.
 _COLD_SHARED_ITERATIONS = 100
 
 
@@ -580,11 +580,10 @@ def _solve_batch(axis_size, in_batched, H, g, C, lower, upper, warm_start, tol, 
     :func:`_in_groups`).
 
     Under a plain vmap the GPAD iterations and the final polish would run for every lane as long
-    as the slowest lane needs them: measured on DO-AFMPC's closed-loop QPs, the first pass solves
-    about 75% of them and the second most of the rest (5% need iterations), so most of that work
-    was discarded. The second pass runs for every lane (wasted where the first one was accepted)
-    because in groups it cost more: 11.1 against 9.2 us per QP over 2,560 recorded QPs in 64-lane
-    blocks, one core.
+    as the slowest lane needs them: on DO-AFMPC's closed-loop QPs the first pass solves about 75%
+    of them and the second most of the rest (5% need iterations), so most of that work would be
+    discarded. The second pass runs for every lane (wasted where the first one is accepted)
+    because in groups it costs more on the recorded closed-loop QPs of benchmarks/bench_qp.py.
     Each lane's numbers come from the same per-lane operations as :func:`_solve_one`, whichever
     group it falls in, so they do not depend on the other lanes of the batch.
     """
@@ -595,8 +594,8 @@ def _solve_batch(axis_size, in_batched, H, g, C, lower, upper, warm_start, tol, 
     # All of round 0's passes for every lane: per lane the same operations as round 0 of the
     # unbatched solve, which stops after the first accepted pass (a pass after it changes nothing
     # that _accept takes); a fixed count of passes in one loop, since under vmap a loop would run
-    # until the last lane's acceptance anyway, and one copy of the pass code (0.8-1.4 s less compile
-    # time on one core than a first pass and then the others).
+    # until the last lane's acceptance anyway, and one copy of the pass code, which compiles in
+    # less time than a first pass and then the others (benchmarks/bench_compile.py, qp-batched).
     polish = jax.vmap(lambda d, y, t: _polish(d, _polish_start(d, y), t, o.polish_passes))(d, s.y, tol)
     s = jax.vmap(_accept)(d, s, polish)
     rest = jax.vmap(lambda d, s, t: _later_rounds(d, s, t, o))
@@ -631,7 +630,7 @@ def _in_groups(fn, operands, todo: Array, out, width: int):
     # At least an eighth of the batch per group: on wide batches (thousands of lanes) groups of a
     # few lanes would make the loop's trips, not the lanes, the cost.
     width = min(n, max(width, -(-n // 8)))
-    n_todo = jnp.sum(todo.astype(jnp.int32))
+    n_todo = jnp.sum(todo, dtype=jnp.int32)
     order = jnp.argsort(~todo, stable=True)  # the lanes to do first, in lane order
 
     def group(carry):
@@ -639,7 +638,7 @@ def _in_groups(fn, operands, todo: Array, out, width: int):
         # The last group may overlap the one before; its lanes are written once, by the group
         # that owns their position.
         start = jnp.minimum(i * width, n - width)
-        pos = start + jnp.arange(width)
+        pos = start + jnp.arange(width, dtype=jnp.int32)
         lanes = lax.dynamic_slice(order, (start,), (width,))
         new = fn(*jax.tree_util.tree_map(lambda a: a[lanes], operands))
         write = (pos >= i * width) & (pos < n_todo)

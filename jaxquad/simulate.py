@@ -141,8 +141,8 @@ def simulate(
             x, ctrl_state = jax.tree_util.tree_map(
                 lambda v: jnp.where(cut, jax.lax.stop_gradient(v), v), (x, ctrl_state)
             )
-        t = k * dt
-        preview = scenario.reference((k + preview_offsets) * dt)
+        t = k.astype(dt.dtype) * dt
+        preview = scenario.reference((k + preview_offsets).astype(dt.dtype) * dt)
         measured = scenario.measure(x, k)
         probed = None if probe is None else probe(ctrl_state, measured, preview)
         ctrl_state_new, out = controller.step(ctrl_state, measured, preview)

@@ -1,5 +1,5 @@
 """``pytest --compile-times PATH``: each test's XLA compile seconds, by program, from JAX's own compile
-events. Most of the suite's time is compiling (docs/performance.md, "seventeenth step"): which programs
+events. Most of the suite's time is compiling (docs/performance.md): which programs
 a test compiles, and for how long, says what a change of the tests changed, where whole suites' wall
 times on a shared host move by 10% from one run to the next.
 

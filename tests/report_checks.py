@@ -39,7 +39,8 @@ def check_pdf_is_the_html(out: Path) -> None:
 
     import pypdf
 
-    from jaxquad.report.content import Table, collect
+    from jaxquad.report.content import collect
+    from jaxquad.report.document import Table
 
     html = (out / "report.html").read_text()
     reader = pypdf.PdfReader(out / "report.pdf")

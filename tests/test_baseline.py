@@ -1,9 +1,9 @@
 """The numpy/QP-solver baseline of benchmarks/ computes the same closed loop as jaxquad's simulate.
 
-This is what makes issue 5's speed ratio fair: the baseline (benchmarks/baseline_numpy.py) is an
-independent numpy implementation (its own Jacobian, blend, condensing, observer and RK4) driving
-an established QP solver, and its trajectory must agree with ``jaxquad.simulate.simulate`` for the
-same controller, scenario and plant.
+This is what makes the speed ratio of benchmarks/bench_baseline.py fair: the baseline
+(benchmarks/baseline_numpy.py) is an independent numpy implementation (its own Jacobian, blend,
+condensing, observer and RK4) driving an established QP solver, and its trajectory must agree with
+``jaxquad.simulate.simulate`` for the same controller, scenario and plant.
 """
 
 import sys

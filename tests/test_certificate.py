@@ -84,7 +84,7 @@ def test_certificate_matches_numpy_and_scipy(make, scale):
 @pytest.mark.parametrize("scale", [1.1, 0.9])
 def test_float32_certificate_matches_the_float64_reference(make, scale):
     # Sweeps default to float32, where the certificate uses fewer squarings and doublings (24, 20).
-    # Measured: float32 rounding of the model and gains moves rho and lambda_min(P) by up to 4e-5
+    # float32 rounding of the model and gains moves rho and lambda_min(P) by up to 4e-5
     # relative, with 24 squarings as with 40; 1e-4 leaves a factor 2.
     inertia = NOMINAL * np.array([scale, 1.0, 1.0 / scale])
     f32 = jax.numpy.float32

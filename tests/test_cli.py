@@ -119,7 +119,7 @@ def test_core_modules_do_not_import_pandas_or_matplotlib():
 
 def test_the_horizon_update_order_is_a_reading_of_simulate():
     # An independent numpy + OSQP implementation of the loop (shared/PAPER-NOTES.md) gives these RMSEs
-    # for AFMPC on the tracking scenario under each order of Section 4.3's update (issue 13).
+    # for AFMPC on the tracking scenario under each order of Section 4.3's update.
     expected = {None: (0.0848, 0.0388, 0.1083), "after-solve": (0.0860, 0.0327, 0.1080)}
     for order, rmse in expected.items():
         args = ["simulate", "--controller", "afmpc", "--scenario", "tracking", "--json"]

@@ -37,6 +37,7 @@ EXPECTED = {
     "docs/getting-started.md": 3,
     "docs/simulate.md": 2,
     "docs/sweeps.md": 2,
+    "docs/notebook.md": 1,
     "docs/statistics.md": 1,
     "docs/model.md": 2,
     "docs/controllers.md": 4,

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from test_claims import _frame
 
-from jaxquad.analysis import readings as readings_mod
+from jaxquad.analysis import reading_effects
 from jaxquad.analysis.claims import evaluate
 from jaxquad.study import StudyError, parse_study
 from jaxquad.study.paper import Claim, Paper
 from jaxquad.study.readings import READINGS, affected, reading, variant
 from jaxquad.sweep import run_sweep
-from jaxquad.sweep.readings import read_readings, run_readings
+from jaxquad.sweep.reading_runs import read_readings, run_readings
 
 STUDY = {
     "sampler": {"method": "lhs", "samples": 12, "seed": 4},
@@ -88,7 +88,7 @@ def test_bad_readings_name_their_key(change, needle):
 def test_effects_are_the_paired_change_of_the_mean(rng):
     base = _frame({"d": 1 + 0.1 * rng.standard_normal(50), "p": np.ones(50)})
     under = _frame({"d": base.loc[base.controller == "d", "rmse_roll_rad"].to_numpy() * 1.1})
-    eff = readings_mod.effects(base, under, ["rmse_roll_rad"]).iloc[0]
+    eff = reading_effects.effects(base, under, ["rmse_roll_rad"]).iloc[0]
     by_hand = under["rmse_roll_rad"].mean() / base.loc[base.controller == "d", "rmse_roll_rad"].mean() - 1
     assert eff["controller"] == "d" and eff["rel_diff"] == pytest.approx(by_hand, rel=1e-12)
     assert eff["rel_ci_low"] == pytest.approx(0.1, abs=1e-9) and eff["rel_ci_high"] == pytest.approx(
@@ -101,12 +101,12 @@ def test_a_reading_that_reverses_a_pair_flips_its_verdict(rng):
     base = _frame({"d": 0.8 * b, "p": b})
     claim = Claim(text="d below p", kind="less", metric="rmse_roll_rad", controller="d", baseline="p")
     paper = Paper(claims=(claim,))
-    assert readings_mod.flipped(paper, base, _frame({"d": 0.9 * b})) == []  # still below
-    ((before, after),) = readings_mod.flipped(paper, base, _frame({"d": 1.2 * b}))
+    assert reading_effects.flipped(paper, base, _frame({"d": 0.9 * b})) == []  # still below
+    ((before, after),) = reading_effects.flipped(paper, base, _frame({"d": 1.2 * b}))
     assert (before.verdict, after.verdict) == ("reproduced", "not reproduced")
     # The base's verdicts computed once for several readings (as the report does) give the same flips.
     known = evaluate(paper, base)
-    assert readings_mod.flipped(paper, base, _frame({"d": 1.2 * b}), before=known) == [(before, after)]
+    assert reading_effects.flipped(paper, base, _frame({"d": 1.2 * b}), before=known) == [(before, after)]
 
 
 def test_readings_of_a_sweep_run_on_the_same_samples(tmp_path):
@@ -115,7 +115,7 @@ def test_readings_of_a_sweep_run_on_the_same_samples(tmp_path):
     path = tmp_path / "study.toml"
     path.write_text(PID_STUDY)
     out = tmp_path / "run"
-    full = run_sweep(path, out=out, devices=1, progress=False)
+    full = run_sweep(path, out=out, devices=1, progress=False).results
     runs = run_readings(out, devices=1, progress=False)
     assert [r.reading for r in runs] == ["default", "previous_input", "disturbance_step", "limits"]
     index, base, under = read_readings(out)

@@ -83,7 +83,7 @@ def _browser():
 def run(tmp_path_factory):
     from jaxquad.report import build_report
     from jaxquad.sweep import run_sweep
-    from jaxquad.sweep.readings import run_readings
+    from jaxquad.sweep.reading_runs import run_readings
 
     root = tmp_path_factory.mktemp("report")
     study = root / "tiny.toml"
@@ -392,7 +392,7 @@ def test_report_command(run, tmp_path):
 
 
 # ---------------------------------------------------------------------------
-# The helper process (jaxquad.report.helper).
+# The helper process (jaxquad.report.worker).
 
 
 def _helpers_of_this_process() -> list[int]:
@@ -404,7 +404,7 @@ def _helpers_of_this_process() -> list[int]:
             cmd = open(f"/proc/{d}/cmdline", "rb").read()
         except (OSError, ValueError):
             continue
-        if int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid() and b"jaxquad.report.helper" in cmd:
+        if int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid() and b"jaxquad.report.worker" in cmd:
             found.append(int(d))
     return found
 
@@ -440,7 +440,7 @@ def test_a_report_written_with_a_helper_process_is_the_same(run, tmp_path, monke
 
 
 def test_a_call_the_helper_cannot_run_runs_in_the_caller():
-    from jaxquad.report.helper import Helper
+    from jaxquad.report.worker import Helper
 
     with Helper() as helper:
         assert helper.call(lambda: 7) == 7 and helper.fallbacks == 1  # not picklable: never sent
@@ -457,15 +457,15 @@ def test_a_call_the_helper_cannot_run_runs_in_the_caller():
 
 
 def test_the_helper_is_off_where_it_cannot_pay(monkeypatch):
-    from jaxquad.report import helper, report_helper
+    from jaxquad.report import report_helper, worker
 
     monkeypatch.setenv("JAXQUAD_REPORT_HELPER", "0")
-    assert not helper.wanted() and report_helper() is None
+    assert not worker.wanted() and report_helper() is None
     monkeypatch.setenv("JAXQUAD_REPORT_HELPER", "1")
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
-    assert not helper.wanted()
+    assert not worker.wanted()
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
-    assert helper.wanted()
+    assert worker.wanted()
 
 
 def test_a_sweep_with_a_bad_study_stops_its_helper(tmp_path, monkeypatch):
@@ -493,7 +493,7 @@ def test_an_interrupted_wait_stops_the_helper():
     import threading
     import time
 
-    from jaxquad.report.helper import Helper
+    from jaxquad.report.worker import Helper
 
     with Helper() as helper:
         helper.submit(time.sleep, 30)

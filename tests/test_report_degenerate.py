@@ -14,7 +14,7 @@ from jaxquad.analysis import stats
 from jaxquad.analysis.claims import with_derived
 from jaxquad.report import build_report
 from jaxquad.report import figures as F
-from jaxquad.report.content import KEY_METRIC
+from jaxquad.report.sections.statistics import KEY_METRIC
 from jaxquad.sweep import run_sweep
 
 # One worker runs this module, so its module fixtures are built once.

@@ -20,11 +20,11 @@ from test_sweep import write_study
 from test_user import write as write_user_study
 from typer.testing import CliRunner
 
+from jaxquad import RunFolderError, load_run
 from jaxquad.cli import app
-from jaxquad.report import ReportError, check_run_dir
 from jaxquad.study import StudyError
-from jaxquad.sweep import ResumeError, RunFolderWarning, resume_sweep, run_sweep
-from jaxquad.sweep.storage import SEAL, manifest_bytes
+from jaxquad.sweep import RunFolderWarning, resume_sweep, run_sweep
+from jaxquad.sweep.storage import SEAL, manifest_bytes, read_manifest
 
 # One worker runs this module, so its module fixture is built once.
 pytestmark = pytest.mark.xdist_group("run-folder-faults")
@@ -38,8 +38,8 @@ def reference(tmp_path_factory):
     """A 32-sample PID sweep in 2 chunks, and the same with another seed; tests work on copies."""
     root = tmp_path_factory.mktemp("faults")
     path = write_study(root, samples=32)
-    full = run_sweep(path, out=root / "full", **KW)
-    other = run_sweep(path, out=root / "seed12", seed=12, **KW)
+    full = run_sweep(path, out=root / "full", **KW).results
+    other = run_sweep(path, out=root / "seed12", seed=12, **KW).results
     return path, root, full, other
 
 
@@ -101,14 +101,16 @@ def test_the_report_refuses_an_edited_study_file(reference, tmp_path):
     out = copy(reference, tmp_path)
     study = out / "study.toml"
     study.write_text(study.read_text().replace("high = 1.1", "high = 1.3", 1))
-    with pytest.raises(ReportError, match="study.toml in .* is not the study file this sweep started with"):
-        check_run_dir(out)
+    with pytest.raises(
+        RunFolderError, match="study.toml in .* is not the study file this sweep started with"
+    ):
+        load_run(out)
     res = runner.invoke(app, ["report", str(out)])
     assert res.exit_code == 2 and "study.toml" in res.output, res.output
     assert not (out / "report.html").exists()
     # resume refuses it as well, even an edit that changes no value (a comment)
     study.write_text(reference[0].read_text() + "# a comment\n")
-    with pytest.raises(ResumeError, match="study.toml in .* is not the study file"):
+    with pytest.raises(RunFolderError, match="study.toml in .* is not the study file"):
         resume_sweep(out, devices=1, progress=False)
 
 
@@ -119,11 +121,11 @@ def test_a_folder_without_the_study_record_is_checked_by_the_study_hash(referenc
     for key in ("inputs", SEAL):
         del manifest[key]
     (out / "manifest.json").write_text(json.dumps(manifest))
-    check_run_dir(out)  # as it is, it verifies
+    load_run(out)  # as it is, it verifies
     study = out / "study.toml"
     study.write_text(study.read_text().replace("high = 1.1", "high = 1.3", 1))
-    with pytest.raises(ReportError, match="not the study this sweep ran"):
-        check_run_dir(out)
+    with pytest.raises(RunFolderError, match="not the study this sweep ran"):
+        load_run(out)
 
 
 def test_an_edited_manifest_is_refused_by_resume_and_report(reference, tmp_path):
@@ -134,6 +136,12 @@ def test_an_edited_manifest_is_refused_by_resume_and_report(reference, tmp_path)
     manifest["settings"].update(seed=12, study_sha256=other["study_sha256"])
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     before = files(out)
+    # The seal dropped as well: a manifest with the study file's record is no folder from before seals.
+    del manifest[SEAL]
+    (tmp_path / "unsealed").mkdir()
+    (tmp_path / "unsealed" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(RunFolderError, match="was changed after the sweep wrote it"):
+        read_manifest(tmp_path / "unsealed")
     for args in (["report", str(out)], ["resume", str(out), "--no-progress", "--no-report"]):
         res = runner.invoke(app, args)
         assert res.exit_code == 2 and "manifest.json" in res.output and "was changed" in res.output, (
@@ -153,7 +161,7 @@ def test_chunks_of_another_seed_are_recomputed_whatever_their_records_say(refere
     shutil.copy(root / "seed12" / "results.parquet", out / "results.parquet")
     (out / "manifest.json").write_bytes(manifest_bytes(manifest))
     with pytest.warns(RunFolderWarning, match="chunk pid-000001 .* not this run's design"):
-        resumed = resume_sweep(out, devices=1, progress=False)
+        resumed = resume_sweep(out, devices=1, progress=False).results
     pd.testing.assert_frame_equal(resumed, other, check_exact=True)  # all of it seed 12's
 
 
@@ -163,20 +171,21 @@ def test_the_report_checks_the_results_design_against_the_study(reference, tmp_p
     _, root, _, other = reference
     out = copy(reference, tmp_path)
     manifest = manifest_of(out)
-    del manifest[SEAL]
+    for key in ("inputs", SEAL):  # as a folder from before these records
+        del manifest[key]
     manifest["settings"].update(
         seed=12, study_sha256=manifest_of(root / "seed12")["settings"]["study_sha256"]
     )
     (out / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(
-        ReportError, match="do not hold the inertia_x values that its study and settings draw"
+        RunFolderError, match="do not hold the inertia_x values that its study and settings draw"
     ):
-        check_run_dir(out)
+        load_run(out)
     # resume recomputes every chunk (none is seed 12's), saying so, and then the folder reports
     with pytest.warns(RunFolderWarning, match="not this run's design"):
-        resumed = resume_sweep(out, devices=1, progress=False)
+        resumed = resume_sweep(out, devices=1, progress=False).results
     pd.testing.assert_frame_equal(resumed, other, check_exact=True)
-    check_run_dir(out)
+    load_run(out)
 
 
 def test_an_edited_journal_is_named(reference, tmp_path):
@@ -184,16 +193,16 @@ def test_an_edited_journal_is_named(reference, tmp_path):
     rec = manifest_of(out)["chunks"]["pid-000000"]
     (out / "chunks.jsonl").write_text(json.dumps({**rec, "sha256": "0" * 64}) + "\n")
     with pytest.raises(
-        ReportError, match="line 1 of .*chunks.jsonl.* is not a record of this finished sweep"
+        RunFolderError, match="line 1 of .*chunks.jsonl.* is not a record of this finished sweep"
     ):
-        check_run_dir(out)
+        load_run(out)
     (out / "chunks.jsonl").write_text("not json\n")
-    with pytest.raises(ReportError, match="chunks.jsonl"):
-        check_run_dir(out)
+    with pytest.raises(RunFolderError, match="chunks.jsonl"):
+        load_run(out)
     with pytest.warns(RunFolderWarning, match="line 1 of .*chunks.jsonl.* is not a chunk record"):
-        resumed = resume_sweep(out, devices=1, progress=False)
+        resumed = resume_sweep(out, devices=1, progress=False).results
     pd.testing.assert_frame_equal(resumed, reference[2], check_exact=True)
-    check_run_dir(out)
+    load_run(out)
 
 
 # -- sessions ------------------------------------------------------------------------------------
@@ -219,7 +228,7 @@ def test_a_killed_session_is_marked_interrupted_on_resume(reference, tmp_path):
     (out / "manifest.json").write_bytes(manifest_bytes(manifest))
     (out / "chunks" / "pid-000001.parquet").unlink()
     pd.testing.assert_frame_equal(
-        resume_sweep(out, devices=1, progress=False), reference[2], check_exact=True
+        resume_sweep(out, devices=1, progress=False).results, reference[2], check_exact=True
     )
     assert [s["status"] for s in manifest_of(out)["sessions"]] == ["interrupted", "complete"]
 
@@ -248,7 +257,7 @@ def test_resuming_with_another_study_says_so(reference, tmp_path):
     out = copy(reference, tmp_path)
     text = reference[0].read_text().replace("[controllers.pid]", "[controllers.p2]")
     (tmp_path / "other.toml").write_text(text)
-    with pytest.raises(ResumeError, match="was started by another study: its controllers") as e:
+    with pytest.raises(RunFolderError, match="was started by another study: its controllers") as e:
         run_sweep(tmp_path / "other.toml", out=out, resume=True, devices=1, progress=False)
     assert e.value.key == "out"
     res = runner.invoke(app, ["sweep", str(tmp_path / "other.toml"), "--out", str(out), "--resume"])
@@ -267,7 +276,7 @@ def test_a_resume_after_a_user_controller_changed_names_its_file(tmp_path, monke
         run_sweep(path, out=out, devices=1, progress=False)
     monkeypatch.undo()
     (tmp_path / "toy.py").write_text((tmp_path / "toy.py").read_text() + "\n# edited\n")
-    with pytest.raises(ResumeError) as e:
+    with pytest.raises(RunFolderError) as e:
         resume_sweep(out, devices=1, progress=False)
     assert f"controllers.mine's source file {str(tmp_path / 'toy.py')!r} (toy:make)" in e.value.message
 
@@ -276,7 +285,7 @@ def test_a_resume_after_a_user_controller_changed_names_its_file(tmp_path, monke
 
 
 def test_run_sweep_reads_a_string_of_controllers_as_names(reference, tmp_path):
-    df = run_sweep(reference[0], out=tmp_path / "a", **{**KW, "controllers": "pid"})
+    df = run_sweep(reference[0], out=tmp_path / "a", **{**KW, "controllers": "pid"}).results
     assert set(df["controller"]) == {"pid"}
     with pytest.raises(StudyError, match="controllers: must be a list of names") as e:
         run_sweep(reference[0], out=tmp_path / "b", **{**KW, "controllers": 3})
@@ -286,12 +295,26 @@ def test_run_sweep_reads_a_string_of_controllers_as_names(reference, tmp_path):
 def test_a_finished_folder_still_verifies_and_reports_as_before(reference, tmp_path):
     # The records added here leave an untouched folder as it was: it verifies and resumes to itself.
     out = copy(reference, tmp_path)
-    check_run_dir(out)
+    load_run(out)
     manifest = manifest_of(out)
     expected = hashlib.sha256((out / "study.toml").read_bytes()).hexdigest()
     assert manifest["inputs"] == {"study.toml": {"sha256": expected}}
     pd.testing.assert_frame_equal(
-        resume_sweep(out, devices=1, progress=False), reference[2], check_exact=True
+        resume_sweep(out, devices=1, progress=False).results, reference[2], check_exact=True
     )
     assert os.path.getsize(out / "chunks.jsonl") == 0
     assert Path(out / "manifest.json").read_bytes() == manifest_bytes(manifest_of(out))
+
+
+def test_run_sweep_returns_the_run_that_load_run_reads_back(reference, tmp_path):
+    from jaxquad import Run
+
+    run = run_sweep(reference[0], out=tmp_path / "r", save_traces=2, **KW)
+    again = load_run(tmp_path / "r")
+    assert isinstance(run, Run) and isinstance(again, Run) and again.path == run.path
+    pd.testing.assert_frame_equal(again.results, run.results, check_exact=True)
+    assert again.manifest == run.manifest and again.study == run.study and again.note == run.note == ""
+    assert again.study.sampler.samples == 32 and again.controllers == ("pid",)
+    pd.testing.assert_frame_equal(again.summary, run.summary)
+    assert set(again.traces["sample"]) == set(run.traces["sample"]) and len(set(run.traces["sample"])) == 2
+    assert again.readings is None and again.timing is None

@@ -13,9 +13,9 @@ import pytest
 from test_sweep import write_study
 from typer.testing import CliRunner
 
+from jaxquad import RunFolderError, load_run
 from jaxquad.cli import app
-from jaxquad.report import ReportError, check_run_dir
-from jaxquad.sweep import ResumeError, RunFolderWarning, resume_sweep, run_sweep
+from jaxquad.sweep import RunFolderWarning, resume_sweep, run_sweep
 from jaxquad.sweep.storage import SEAL, check_rows, manifest_bytes
 
 # One worker runs this module, so its module fixture is built once.
@@ -30,7 +30,7 @@ def reference(tmp_path_factory):
     """A 48-sample PID sweep in 3 chunks, run once, uninterrupted; tests work on copies of it."""
     root = tmp_path_factory.mktemp("storage")
     path = write_study(root, samples=48)
-    full = run_sweep(path, out=root / "full", **KW)
+    full = run_sweep(path, out=root / "full", **KW).results
     return path, root / "full", full
 
 
@@ -56,16 +56,16 @@ def assert_same(resumed, df):
 
 def resumed_with_warning(out, match):
     with pytest.warns(RunFolderWarning, match=match):
-        return resume_sweep(out, devices=1, progress=False)
+        return resume_sweep(out, devices=1, progress=False).results
 
 
 def test_a_chunk_copied_over_another_is_recomputed(reference, tmp_path):
     path, out, df = copy(reference, tmp_path)
     shutil.copy(chunk(out, 0), chunk(out, 1))
-    with pytest.raises(ReportError, match="pid-000001"):  # the report refuses it, naming it
-        check_run_dir(out)
+    with pytest.raises(RunFolderError, match="pid-000001"):  # the report refuses it, naming it
+        load_run(out)
     assert_same(resumed_with_warning(out, "pid-000001.*do not match the recorded sha256"), df)
-    check_run_dir(out)  # and after the resume the folder verifies again
+    load_run(out)  # and after the resume the folder verifies again
 
 
 def test_a_truncated_chunk_is_recomputed(reference, tmp_path):
@@ -80,7 +80,7 @@ def test_a_truncated_chunk_is_recomputed(reference, tmp_path):
 def test_a_deleted_chunk_is_recomputed_quietly(reference, tmp_path, recwarn):
     path, out, df = copy(reference, tmp_path)
     chunk(out, 1).unlink()
-    assert_same(resume_sweep(out, devices=1, progress=False), df)
+    assert_same(resume_sweep(out, devices=1, progress=False).results, df)
     assert not [w for w in recwarn if issubclass(w.category, RunFolderWarning)]  # missing is no surprise
 
 
@@ -106,7 +106,7 @@ def test_corrupt_manifest_or_results_are_clear_errors(reference, tmp_path):
     (out / "results.parquet").write_bytes(text[:100])
     res = runner.invoke(app, ["report", str(out)])
     assert res.exit_code == 2 and "Error: DIR: results.parquet" in res.output and "resume" in res.output
-    assert_same(resume_sweep(out, devices=1, progress=False), df)  # rebuilt from the chunks
+    assert_same(resume_sweep(out, devices=1, progress=False).results, df)  # rebuilt from the chunks
     manifest = out / "manifest.json"
     manifest.write_text(manifest.read_text()[:200])
     for args in (["report", str(out)], ["resume", str(out), "--no-progress", "--no-report"]):
@@ -148,23 +148,24 @@ def test_a_second_live_sweep_on_the_same_folder_is_refused(reference, tmp_path):
     held = filelock.FileLock(out / ".lock", timeout=0)  # what a running sweep holds
     held.acquire()
     try:
-        with pytest.raises(ResumeError, match="is in use by another sweep"):
+        with pytest.raises(RunFolderError, match="is in use by another sweep"):
             resume_sweep(out, devices=1, progress=False)
     finally:
         held.release()
     assert not chunk(out, 1).exists()  # nothing ran
-    assert_same(resume_sweep(out, devices=1, progress=False), df)  # the lock file left behind is no obstacle
+    # The lock file left behind is no obstacle.
+    assert_same(resume_sweep(out, devices=1, progress=False).results, df)
 
 
 def test_the_merge_wants_exactly_one_row_per_controller_and_sample(reference):
     df = reference[2]
     check_rows(df, ["pid"], 48, where="x")
     doubled = pd.concat([df, df.iloc[[5]]])
-    with pytest.raises(ResumeError, match="1 duplicated .*pid/5"):
+    with pytest.raises(RunFolderError, match="1 duplicated .*pid/5"):
         check_rows(doubled, ["pid"], 48, where="x")
-    with pytest.raises(ResumeError, match="1 missing .*pid/7"):
+    with pytest.raises(RunFolderError, match="1 missing .*pid/7"):
         check_rows(df.drop(index=7), ["pid"], 48, where="x")
-    with pytest.raises(ResumeError, match="48 missing"):
+    with pytest.raises(RunFolderError, match="48 missing"):
         check_rows(df, ["pid", "mpc"], 48, where="x")
 
 
@@ -193,12 +194,12 @@ def test_a_folder_from_before_the_records_resumes_and_reports(reference, tmp_pat
     (out / "chunks.jsonl").unlink()
     (out / "results.parquet").unlink()
     before = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").iterdir()}
-    assert_same(resume_sweep(out, devices=1, progress=False), df)
+    assert_same(resume_sweep(out, devices=1, progress=False).results, df)
     assert {p.name: p.stat().st_mtime_ns for p in (out / "chunks").iterdir()} == before  # checked, kept
     assert set(json.loads((out / "manifest.json").read_text())["chunks"]) == {
         f"pid-{i:06d}" for i in range(3)
     }
-    check_run_dir(out)
+    load_run(out)
 
 
 def test_a_start_that_fails_leaves_no_half_made_folder(reference, tmp_path, monkeypatch):

@@ -82,7 +82,7 @@ def write_study(
 
 def sweep(path, out, **kw):
     kw.setdefault("devices", 1)
-    return sw.run_sweep(path, out=out, progress=False, **kw)
+    return sw.run_sweep(path, out=out, progress=False, **kw).results
 
 
 @pytest.mark.slow
@@ -102,8 +102,8 @@ def test_determinism_and_chunk_size_invariance_bit_for_bit(tmp_path):
 def test_a_sample_runs_in_the_same_lane_whatever_the_chunk_size(tmp_path):
     # Chunks of 100 and of 16 start inside 64-lane blocks (at samples 100, 16, 48, ...): each runs its
     # samples in the lanes they have in chunks of 64 (i % 64), since a block's lanes do not all
-    # round alike. Measured when every chunk began at lane 0: samples 127, 163 and 191 of these 200
-    # PID loops changed with chunks of 100, 127 and 191 with chunks of 16.
+    # round alike. Were every chunk to begin at lane 0, samples 127, 163 and 191 of these 200
+    # PID loops would change with chunks of 100, 127 and 191 with chunks of 16.
     path = write_study(tmp_path, samples=200)
     kw = {"controllers": ["pid"]}
     a = sweep(path, tmp_path / "a", chunk_size=64, **kw)
@@ -566,7 +566,8 @@ def test_default_chunk_is_one_block_and_run_folders_from_before_lanes_resume(tmp
     full = sweep(path, old, chunk_size=100, controllers=["pid"])
     manifest = json.loads((old / "manifest.json").read_text())
     del manifest["settings"]["lanes"]
-    del manifest["manifest_sha256"]  # nor a seal
+    for key in ("inputs", "manifest_sha256"):  # nor the records that came later
+        del manifest[key]
     (old / "manifest.json").write_text(json.dumps(manifest))
     (old / "chunks" / "pid-000001.parquet").unlink()
     (old / "results.parquet").unlink()

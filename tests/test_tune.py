@@ -240,9 +240,10 @@ def test_worst_case_search_beats_its_starts(tmp_path):
         "search_gradient": 22,
         "verification": 4,
     }
-    from jaxquad.report.content import _worst_case_section
+    from jaxquad.report.sections.search_results import worst_case_section
+    from jaxquad.report.source import read_search
 
-    section = _worst_case_section(tmp_path / "run")  # the report's section of a run folder
+    section = worst_case_section(read_search(tmp_path / "run", "worst-case"))  # the report's section
     assert section.title == "Worst-case search for mpc"
     rows = {row[0]: row for row in section.blocks[1].rows}  # the worst cases table
     assert float(rows["worst found by the search"][1]) == pytest.approx(r.worst_found["cost"], rel=1e-3)

@@ -236,7 +236,7 @@ def test_nan_from_a_user_controller_fails_those_samples_only_and_a_rerun_does_no
     high = 0.4
     """
     path = write(tmp_path, controller='factory = "toy:make"\noptions = { nan_above = 0.3 }', extra=extra)
-    res = run_sweep(path, out=tmp_path / "a", progress=False)
+    res = run_sweep(path, out=tmp_path / "a", progress=False).results
     bad = res["mine.gain"] > 0.3
     assert 0 < bad.sum() < len(res)
     assert (
@@ -275,7 +275,7 @@ def test_a_shifted_table_reference_equals_single_runs_and_a_shift_past_its_rows_
     """
     path = write(tmp_path, extra=extra)
     path.write_text(path.read_text().replace('reference = "hover"\n', ""))
-    res = run_sweep(path, samples=4, out=tmp_path / "run", progress=False).set_index("sample")
+    res = run_sweep(path, samples=4, out=tmp_path / "run", progress=False).results.set_index("sample")
     study = load_study(path)
     toy = import_file(tmp_path / "toy.py")
     rows = np.loadtxt(tmp_path / "ramp.csv", delimiter=",", skiprows=1)

@@ -114,7 +114,7 @@ def _bootstrap_ci(
     mean over hundreds of samples its bias and skewness corrections are small next to the
     interval; (3) its acceleration is 0 / 0 (NaN) when every jackknife estimate is the same, as
     for a win rate of 1, where the percentile interval is the right degenerate one ([1, 1]); and
-    (4) it is the method these CIs had before scipy drew them, so the report's numbers stay.
+    (4) the reports of run folders already written keep their CIs.
     """
     with warnings.catch_warnings(), np.errstate(divide="ignore", invalid="ignore"):
         # An infinite replicate (a ratio over a resample whose baseline mean is 0) may warn.

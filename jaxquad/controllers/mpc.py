@@ -74,10 +74,10 @@ from jaxquad.qp import box_and_rate_constraints, solve_qp
 #: AFMPC's Np_max (the paper's), the default prediction length of the whole family.
 NP_MAX = 20
 #: The closed loop's QP iteration cap. Under vmap only the lanes still running after the warm
-#: start's polish pay for it (the QP's tail in groups). At 100, ill-conditioned saturated steps
-#: (cond(H) 4e3-8e4, 175-380 iterations) stopped over tolerance; 500 solves every closed-loop QP of
-#: the paper studies, and solve_qp's 2000 was no better there and costs more on a QP that never
-#: converges (docs/performance.md, issue 16's thirteenth step).
+#: start's polish pay for it (the QP's tail in groups). Ill-conditioned saturated steps (cond(H)
+#: 4e3-8e4) need 175-380 iterations, so a cap of 100 stops them over tolerance; 500 solves every
+#: closed-loop QP of the paper studies, and solve_qp's default of 2000 solves no more of them and
+#: costs more on a QP that never converges (docs/performance.md).
 QP_MAX_ITER = 500
 
 

@@ -9,10 +9,10 @@ tracking scenario). Differentiating the measurement rather than e avoids a
 derivative kick at the start, where e jumps from 0 to r(0).
 The paper gives no gains. The defaults place each axis's poles, for the
 double integrator J theta'' = u, at natural frequency wn = 3 rad/s and
-damping zeta = 1 (Kp = J wn^2, Kd = 2 zeta wn J) with Ki = Kp wn / 4. They
-were picked from a grid (wn 1..6 rad/s, zeta 0.5..1.1, Ki = 0 or Kp wn / 16..4)
-on the nominal plant as the best balance of tracking RMSE and hover
-disturbance rejection (docs/paper-notes.md); faster poles go unstable at the
+damping zeta = 1 (Kp = J wn^2, Kd = 2 zeta wn J) with Ki = Kp wn / 4: of a
+grid (wn 1..6 rad/s, zeta 0.5..1.1, Ki = 0 or Kp wn / 16..4) on the nominal
+plant, the best balance of tracking RMSE and hover disturbance rejection
+(docs/paper-notes.md); faster poles go unstable at the
 0.2 s sample time. The tuner tunes them. Anti-windup by clamping: the integral is frozen on an axis while
 its command is saturated.
 """

@@ -1,9 +1,13 @@
 """Reports of a finished sweep: ``report.html``, ``report.pdf`` and ``figures/*.png`` in its run folder.
 
-``content`` reads the run folder into sections of tables, figures and text (statistics from
-:mod:`jaxquad.analysis.stats`, paper claims from :mod:`jaxquad.analysis.claims`); ``html`` lays it out
-as one page and ``pdf`` renders that page for print (WeasyPrint); ``figures`` draws. Host side only
-(pandas, matplotlib, jinja2, weasyprint).
+``content`` (:func:`~jaxquad.report.content.collect`) reads the run folder (verified by
+:func:`jaxquad.sweep.load_run`; ``source`` rereads its study file and searches) into a ``document``
+(sections of tables, figures and text, and how numbers are written), each section built by a module
+of ``sections`` (statistics from :mod:`jaxquad.analysis.stats`, paper claims from
+:mod:`jaxquad.analysis.claims`) and the appendix by ``markdown``; ``html`` lays it out as one page
+and ``pdf`` renders that page for print (WeasyPrint); ``figures`` draws; ``worker`` is the helper
+process that computes some sections meanwhile. Host side only (pandas, matplotlib, jinja2,
+weasyprint).
 
 Every file is rendered in memory (or to a temporary name) first and moved into place, so an
 error leaves the previous report, or none, never a half-written one.
@@ -16,13 +20,14 @@ import warnings
 from pathlib import Path
 
 from jaxquad.report import figures
-from jaxquad.report.content import Figure, ReportError, check_run_dir, collect
-from jaxquad.report.helper import Helper, wanted
+from jaxquad.report.content import collect
+from jaxquad.report.document import Figure
 from jaxquad.report.html import render_html
 from jaxquad.report.pdf import pdf_unavailable, write_pdf
+from jaxquad.report.worker import Helper, wanted
 from jaxquad.sweep.storage import naming, write_atomic
 
-__all__ = ["ReportError", "build_report", "check_run_dir", "report_helper"]
+__all__ = ["build_report", "collect", "report_helper"]
 
 
 def report_helper() -> Helper | None:
@@ -50,7 +55,8 @@ def build_report(run_dir: str | os.PathLike, *, helper: Helper | None = None) ->
         so the folder never holds a PDF that disagrees with the HTML).
 
     Raises:
-        ReportError: ``run_dir`` is not a finished run folder (the message names what is missing).
+        RunFolderError: ``run_dir`` is not a finished, intact run folder (:func:`jaxquad.sweep.load_run`;
+            the message names the file at fault).
     """
     run_dir = Path(run_dir)
     report = collect(run_dir, helper)

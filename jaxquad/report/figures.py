@@ -120,7 +120,7 @@ def png_bytes(fig, dpi: float | None = None) -> bytes:
 
 def warm_up() -> None:
     """Draw and render a small figure: matplotlib loads its fonts and backend on the first one (what a
-    helper process does ahead of the report, :mod:`jaxquad.report.helper`)."""
+    helper process does ahead of the report, :mod:`jaxquad.report.worker`)."""
     fig = new_figure(1.0, 1.0)
     fig.add_subplot().set_title("warm-up")
     png_bytes(fig)

@@ -15,7 +15,7 @@ import re
 import jinja2
 from markupsafe import Markup, escape
 
-from jaxquad.report.content import Figure, Report, Table, Text
+from jaxquad.report.document import Figure, Report, Table, Text
 
 CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'none'"
 

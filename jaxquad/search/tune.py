@@ -10,9 +10,10 @@ tracking cost over the batch. Its gradient comes from ``jax.grad`` through the v
 (the QP by implicit differentiation, :mod:`jaxquad.qp`). Each step is one jitted
 ``value_and_grad``: compiled once, reused for every step (the parameters are traced leaves).
 
-Gradients are truncated every ``gradient_window`` samples (default :data:`DEFAULT_GRADIENT_WINDOW`,
-measured below): the full derivative of a 150-sample loop of these saturated, switching controllers
-overflows for some plants, while the windowed one stays informative.
+Gradients are truncated every ``gradient_window`` samples (default
+:data:`jaxquad.search.options.DEFAULT_GRADIENT_WINDOW`,
+whose comment gives the figures): the full derivative of a 150-sample loop of these saturated,
+switching controllers overflows for some plants, while the windowed one stays informative.
 
 Parameters stay valid by construction: positive ones (Q and W diagonals, sigma, PID gains) are
 optimised as logarithms, the observer pole Lambda as ``atanh(lambda)`` so that ``|lambda| < 1``.
@@ -53,6 +54,7 @@ from jaxquad.controllers.user import UserController, float_leaves, with_leaves
 from jaxquad.dynamics import AXES
 from jaxquad.objective import OBJECTIVES, cost, risk, tracking_cost
 from jaxquad.report import figures
+from jaxquad.search.options import TuneOptions
 from jaxquad.simulate import simulate
 from jaxquad.study.controllers import build_controller, named_controller
 from jaxquad.study.design import draw_design
@@ -73,36 +75,17 @@ TUNABLE = {
     "pid": {"kp": "log", "ki": "log", "kd": "log"},
 }
 DEFAULT_PARAMS = {"mpc": ("q", "w"), "pid": ("kp", "ki", "kd")}
-#: Truncated backpropagation window, samples (2 s at dt = 0.2 s). Measured on 16 paper-inertia plants,
-#: DO-AFMPC, float32, d J / d Q over 150 samples: median / max gradient norm 2.6e-3 / inf with the
-#: full derivative, 7.8e-4 / 4.5e7 with a 50-sample window, 7.8e-4 / 122 at 25, 3.2e-4 / 2.0e-2 at
-#: 10. The loops are locally very sensitive (the implicit gradient matches central differences only
-#: for steps below ~1e-8; docs/model.md, "Gradient health"), so the full derivative says
-#: little about larger steps.
-DEFAULT_GRADIENT_WINDOW = 10
 
 
-@dataclasses.dataclass(frozen=True)
-class TuneSpec:
-    """A tuning run: every option of :func:`run_tune` (checked and completed by :func:`_checked`)."""
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TuneSpec(TuneOptions):
+    """A tuning run: the study and its text, and the options of :func:`run_tune` (checked and
+    completed by :func:`_checked`: ``controller``, ``params``, the seeds and ``out`` are filled in)."""
 
     study: Study
     study_text: str
     root: Path | None
-    controller: str
-    tuned_name: str
-    params: tuple[str, ...]
-    objective: str
-    train_samples: int
-    test_samples: int
-    steps: int
-    learning_rate: float
-    clip: float
-    gradient_window: int | None
-    seed: int
-    test_seed: int
-    out: Path
-    progress: bool
+    tuned_name: str = ""
 
     @property
     def transforms(self) -> dict[str, str]:
@@ -217,32 +200,20 @@ def tuned_study_text(text: str, name: str, fragment: str, root: Path | None = No
     return f"{head}{rest}\n# Added by `jaxquad tune` ({time.strftime('%Y-%m-%d')}).\n{fragment}"
 
 
-def run_tune(
-    study: str | Path,
-    *,
-    controller: str | None = None,
-    params: list[str] | tuple[str, ...] | None = None,
-    objective: str = "mean",
-    train_samples: int = 64,
-    test_samples: int = 256,
-    steps: int = 40,
-    learning_rate: float = 0.05,
-    clip: float = 1.0,
-    gradient_window: int | None = DEFAULT_GRADIENT_WINDOW,
-    seed: int | None = None,
-    test_seed: int | None = None,
-    out: str | Path | None = None,
-    progress: bool = True,
-) -> TuneResult:
+def run_tune(study: str | Path, **asked) -> TuneResult:
     """Tune ``params`` of one of the study's controllers; see the module docstring.
 
     Args:
         study: the study file (``tuned-study.toml`` extends its text).
+        **asked: the options, fields of :class:`jaxquad.search.options.TuneOptions` (``steps``,
+            ``seed``, ...; their defaults and help texts are the command line's).
 
     Raises:
         StudyError: a bad study (named by its key) or option (an OptionError, named by its keyword),
             before anything is written.
     """
+    given = TuneOptions(**asked)  # an unknown keyword is a TypeError, as for any function
+    controller = given.controller
     text = read_study_text(study)
     base = Path(study).resolve().parent
     parsed = study_from_text(text, name=Path(study).stem, base=base)
@@ -258,27 +229,11 @@ def run_tune(
         or parsed.scenario.disturbance_signal
     )
     root = study_folder(tomllib.loads(text), base) if own_files else None
-    asked = TuneSpec(
-        study=parsed,
-        study_text=text,
-        root=root,
-        controller=controller,
-        tuned_name="",
-        params=params,
-        objective=objective,
-        train_samples=train_samples,
-        test_samples=test_samples,
-        steps=steps,
-        learning_rate=learning_rate,
-        clip=clip,
-        gradient_window=gradient_window,
-        seed=seed,
-        test_seed=test_seed,
-        out=out,
-        progress=progress,
-    )
+    fields = {f.name: getattr(given, f.name) for f in dataclasses.fields(TuneOptions)}
     with options():
-        spec = _checked(asked)
+        spec = _checked(
+            TuneSpec(**{**fields, "controller": controller}, study=parsed, study_text=text, root=root)
+        )
     with precision(parsed.precision):
         return _tune(spec)
 
@@ -412,7 +367,7 @@ def _tune(spec: TuneSpec) -> TuneResult:
         out=out / "heldout",
         controllers=[spec.controller, spec.tuned_name],
         progress=spec.progress,
-    )
+    ).results
     before, after = (
         heldout_objective(heldout, c, spec.objective) for c in (spec.controller, spec.tuned_name)
     )

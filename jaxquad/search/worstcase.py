@@ -369,7 +369,7 @@ def _write(spec: SearchSpec, design: dict, o: Outcome) -> WorstCaseResult:
         "simulations": {
             "monte_carlo": study.sampler.samples,
             # Each step's costs come with their gradient (one program): no forward-only loops. The
-            # key stays, so the report reads run folders written before and after alike.
+            # key stays, so the report reads alike the run folders whose searches count some.
             "search_forward": 0,
             "search_gradient": spec.starts * (spec.steps + 1),
             "verification": 2 * spec.starts,

@@ -13,23 +13,7 @@ import contextlib
 import math
 from typing import Any
 
-
-class StudyError(ValueError):
-    """A study file, option or run folder that cannot be used.
-
-    Attributes:
-        key: what is at fault: a study key (``sampler.samples``), a keyword (``samples``), or "".
-        message: what is wrong and what is allowed, without the key.
-    """
-
-    def __init__(self, key: str, message: str):
-        super().__init__(f"{key}: {message}" if key else message)
-        self.key = key
-        self.message = message
-
-
-class OptionError(StudyError):
-    """A keyword argument (an option) that cannot be used; ``key`` is the keyword."""
+from jaxquad.errors import OptionError, StudyError  # the study layer raises them; re-exported
 
 
 @contextlib.contextmanager

@@ -92,7 +92,7 @@ class Bounds:
                 )
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class Parameter:
     """One uncertain parameter.
 
@@ -147,13 +147,13 @@ def _plant_inertia(i: int) -> Parameter:
 
     axis = "xyz"[i]
     return Parameter(
-        f"inertia_{axis}",
-        "plant",
-        "kg m^2",
-        f"true {AXES[i]} inertia J{axis}{axis} of the plant",
-        Bounds(low=0.0, strict_low=True),
-        apply,
-        _constant(NOMINAL_INERTIA[i]),
+        name=f"inertia_{axis}",
+        kind="plant",
+        unit="kg m^2",
+        doc=f"true {AXES[i]} inertia J{axis}{axis} of the plant",
+        bounds=Bounds(low=0.0, strict_low=True),
+        apply=apply,
+        nominal=_constant(NOMINAL_INERTIA[i]),
     )
 
 
@@ -164,7 +164,15 @@ def _disturbance(field: str, name: str, unit: str, doc: str, bounds: Bounds, sca
         leaf = _columns(getattr(d, field), (0, 1, 2), values * scale)
         return replace(inputs, scenario=replace(inputs.scenario, disturbance=replace(d, **{field: leaf})))
 
-    return Parameter(name, "scenario", unit, doc, bounds, apply, lambda s, spec, c: getattr(s, name))
+    return Parameter(
+        name=name,
+        kind="scenario",
+        unit=unit,
+        doc=doc,
+        bounds=bounds,
+        apply=apply,
+        nominal=lambda s, spec, c: getattr(s, name),
+    )
 
 
 def _state(
@@ -175,13 +183,13 @@ def _state(
         return replace(inputs, scenario=replace(inputs.scenario, **{field: leaf}))
 
     return Parameter(
-        name,
-        "scenario",
-        unit,
-        doc,
-        bounds,
-        apply,
-        lambda s, spec, c: getattr(s, field)[columns[0]],
+        name=name,
+        kind="scenario",
+        unit=unit,
+        doc=doc,
+        bounds=bounds,
+        apply=apply,
+        nominal=lambda s, spec, c: getattr(s, field)[columns[0]],
         smooth=smooth,
     )
 
@@ -197,7 +205,9 @@ def _signal(
         leaf = device_array(array_module(values).asarray(values, old.dtype).reshape(old.shape))
         return replace(inputs, scenario=replace(inputs.scenario, **{which: replace(sig, **{field: leaf})}))
 
-    return Parameter(name, "scenario", unit, doc, bounds, apply, _constant(nominal))
+    return Parameter(
+        name=name, kind="scenario", unit=unit, doc=doc, bounds=bounds, apply=apply, nominal=_constant(nominal)
+    )
 
 
 _ANY = Bounds()
@@ -318,7 +328,16 @@ def _leaf_value(field: str):
 
 
 def _option(name, unit, doc, bounds, apply, nominal, conflicts=()) -> Parameter:
-    return Parameter(name, "controller", unit, doc, bounds, apply, nominal, conflicts=conflicts)
+    return Parameter(
+        name=name,
+        kind="controller",
+        unit=unit,
+        doc=doc,
+        bounds=bounds,
+        apply=apply,
+        nominal=nominal,
+        conflicts=conflicts,
+    )
 
 
 def _spec_option(option: str, default: float):

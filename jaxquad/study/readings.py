@@ -1,9 +1,9 @@
 """The paper's open readings, each an option with a default and an alternative (docs/paper-notes.md).
 
 A study may ask (``[readings]``) how much its results hinge on them: the study is run again under each
-alternative reading, one at a time, on the same samples (:mod:`jaxquad.sweep.readings`), and the
+alternative reading, one at a time, on the same samples (:mod:`jaxquad.sweep.reading_runs`), and the
 report shows each reading's paired change and the claims whose verdict it flips
-(:mod:`jaxquad.analysis.readings`). This module says what the readings are and which of a study's
+(:mod:`jaxquad.analysis.reading_effects`). This module says what the readings are and which of a study's
 controllers each can change.
 """
 

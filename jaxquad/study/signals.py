@@ -77,8 +77,10 @@ def read_csv(key: str, path: Path, unit: str) -> tuple[tuple[float, ...], tuple[
 def check_function(key: str, fn) -> None:
     """``fn(t)`` of a scalar time traces and gives three finite numbers at t = 0."""
     try:
-        out = jax.eval_shape(fn, jax.ShapeDtypeStruct((), jnp.float32))
-        value = np.asarray(jax.jit(fn)(jnp.zeros((), jnp.float32)))
+        # A time of the default float type, as the user's own constants (``jnp.asarray(0.1)``) have.
+        t = jnp.zeros((), jnp.result_type(float))
+        out = jax.eval_shape(fn, t)
+        value = np.asarray(jax.jit(fn)(t))
     except Exception as e:  # noqa: BLE001 - the user's error, shown as it is
         raise StudyError(key, f"fn(t) does not trace with a scalar time: {type(e).__name__}: {e}") from None
     if getattr(out, "shape", None) != (3,) or value.shape != (3,):

@@ -14,16 +14,16 @@ size or the device count, bit for bit (tests/test_sweep.py).
 The certificate of a controller that every sample shares (none of its options sampled, its model
 not following the plant: :func:`jaxquad.study.parameters.controller_varies`) takes that controller
 unbatched: its 27 feedback gains, each a condensing and a solve, then cost once per block instead
-of once per sample, and only the plant's part runs per lane (DO-AFMPC, float32, 64-lane blocks,
-one core: 240 against 1,040 us per sample, of a closed loop's 2,500). The gains round as an
+of once per sample, and only the plant's part runs per lane, a fraction of the batched
+certificate's time (``benchmarks/bench_certificate.py`` times both cases). The gains round as an
 unbatched computation does, so a float32 spectral radius moves by up to 4e-3 relative against the
 batched gains (float64: 3e-12); either is float32's answer to an eigenvalue that is sensitive to
 rounding in K (both within 3e-3 of float64 on paper-inertia's 1,024 samples).
 
-Why a fixed block width: XLA's CPU kernels round differently for different batch widths (measured
-in float32: widths 8 and 16 agree bit for bit, 32 and 64 differ from them in the last bits).
-On a CPU wider blocks no longer run faster (one core, DO-AFMPC: 16.4, 15.5 and 18.5 us per
-sample-step at 64, 128 and 256 lanes; docs/performance.md) and pad small sweeps more; changing
+Why a fixed block width: XLA's CPU kernels round differently for different batch widths (in
+float32, widths 8 and 16 agree bit for bit, 32 and 64 differ from them in the last bits).
+On a CPU blocks wider than 64 lanes gain little speed (``benchmarks/bench_sweep.py --lanes``;
+docs/performance.md) and pad small sweeps more; changing
 ``lanes`` changes results in the last bits, so it is one of a run's settings. 64 suits CPUs; a GPU
 wants thousands of lanes per block.
 
@@ -54,7 +54,7 @@ from jaxquad.sweep.runtime import COMPILER_OPTIONS, precision
 LANES = 64
 #: Samples per chunk, the default. A chunk's host work (its inputs, its rows and parquet file, its
 #: journal line) is mostly per chunk, not per sample, and takes cores the devices would use: 1,024
-#: cost 0.10-0.20 us of host time per sample-step where 256 cost 0.24-0.32 (docs/performance.md).
+#: spends much less of it per sample-step than 256 (``benchmarks/bench_sweep.py --chunk-size``).
 #: The results do not depend on it.
 DEFAULT_CHUNK_SIZE = 1024
 
@@ -142,9 +142,9 @@ def padded(samples: np.ndarray, size: int, offset: int = 0) -> np.ndarray:
 
 def _on_host(tree):
     """``tree`` with its leaves as numpy arrays, but for weak-typed ones (whose type the program
-    depends on). jit splits a device array over the devices with a compiled slicing program, one
-    per leaf shape (60-100 ms each to compile on 2 cores, 7 in the main job), and a host array by
-    copying each device's part. The same values, the same program."""
+    depends on). jit splits a device array over the devices with a slicing program compiled for
+    each leaf shape, and a host array by copying each device's part, with nothing to compile. The
+    same values, the same program."""
     host = lambda v: np.asarray(v) if isinstance(v, jax.Array) and not v.weak_type else v  # noqa: E731
     return jax.tree_util.tree_map(host, tree)
 
@@ -192,8 +192,9 @@ def start_chunk(task: ChunkTask, devices: int = 1) -> StartedChunk:
     step = task.lanes * devices
     # Sample i runs in lane i % lanes of its block whatever the chunk size: a chunk that starts
     # inside a block is padded in front. A lane's last bits can differ from another's (XLA's
-    # vectorised loops do not treat all lanes alike: 23 of 200 PID samples changed between chunks
-    # of 64 and of 100 when every chunk began at lane 0), so a sample's lane is part of its result.
+    # vectorised loops do not treat all lanes alike: were every chunk to begin at lane 0, 23 of 200
+    # PID samples would differ between chunks of 64 and of 100), so a sample's lane is part of its
+    # result.
     offset = int(task.samples[0]) % task.lanes if n else 0
     pad = padded(task.samples, -(-(offset + n) // step) * step, offset)
     rows = {k: v[pad] for k, v in task.rows.items()}
@@ -202,9 +203,9 @@ def start_chunk(task: ChunkTask, devices: int = 1) -> StartedChunk:
     # Full float32 products on GPUs too (their default may be TF32); no effect on CPU.
     with precision(study.precision), jax.default_matmul_precision("highest"):
         # The whole chunk's inputs at once, each step a slice of them: every value is formed per
-        # sample, so the same values as built step by step, at a fraction of the host's time
-        # (building them was a host call per step). Host arrays (numpy, but for weak-typed leaves):
-        # jit copies them to the devices.
+        # sample, so the same values as built step by step, at a fraction of the host time that a
+        # host call per step takes. Host arrays (numpy, but for weak-typed leaves): jit copies them to
+        # the devices.
         with host_arrays():
             inputs = _on_host(loop_inputs(study, task.controller, rows, samples))
         running = []

@@ -28,7 +28,7 @@ from collections.abc import Iterator
 import jax
 import pandas as pd
 
-from jaxquad.study.errors import OptionError
+from jaxquad.errors import ClusterError, OptionError
 from jaxquad.sweep.chunk import ChunkTask, run_chunk
 from jaxquad.sweep.runtime import use_compilation_cache, use_cpu_devices
 from jaxquad.sweep.storage import versions
@@ -36,10 +36,6 @@ from jaxquad.sweep.storage import versions
 #: Extra attempts for a task that raised (a worker that died is handled by the scheduler).
 RETRIES = 2
 CONNECT_TIMEOUT_S = 20
-
-
-class ClusterError(RuntimeError):
-    """Chunks that failed on the cluster (the others are stored; resuming reruns the rest)."""
 
 
 def _versions() -> dict[str, str]:
@@ -184,9 +180,10 @@ class ClusterExecutor:
             yield task, df
         if failed:
             raise ClusterError(
+                "scheduler",
                 f"{len(failed)} chunk(s) failed on the cluster: {'; '.join(failed[:5])}"
                 f"{' ...' if len(failed) > 5 else ''}. The other chunks are stored: fix the cause and resume "
-                "the sweep."
+                "the sweep.",
             )
 
     def close(self) -> None:

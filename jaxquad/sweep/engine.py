@@ -16,6 +16,7 @@ of devices, or on the cluster.
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import jax
@@ -23,8 +24,9 @@ import numpy as np
 import pandas as pd
 
 from jaxquad.analysis.summary import summarise
+from jaxquad.errors import RunFolderError, StudyError
 from jaxquad.study.design import draw_design
-from jaxquad.study.errors import StudyError, integer, options
+from jaxquad.study.errors import integer, options
 from jaxquad.study.parse import load_study
 from jaxquad.study.spec import Study
 from jaxquad.sweep import cluster
@@ -32,13 +34,14 @@ from jaxquad.sweep.chunk import DEFAULT_CHUNK_SIZE, LANES, ChunkTask
 from jaxquad.sweep.executors import Executor, LocalExecutor
 from jaxquad.sweep.inputs import design_rows
 from jaxquad.sweep.progress import ProgressBar
+from jaxquad.sweep.run_folder import Run
 from jaxquad.sweep.runtime import usable_cores
 from jaxquad.sweep.storage import (
     LEGACY_SETTINGS,
     MANIFEST,
-    ResumeError,
     RunDir,
     check_out,
+    manifest_bytes,
     read_manifest,
     run_folder,
     stored_study,
@@ -100,8 +103,9 @@ def run_sweep(
     scheduler: str | None = None,
     lanes: int | None = None,
     progress: bool = True,
-) -> pd.DataFrame:
-    """Run a study; return its results (one row per (controller, sample)).
+) -> Run:
+    """Run a study; return the finished run (its ``results``: one row per (controller, sample)), as
+    :func:`jaxquad.sweep.load_run` reads it back.
 
     Args:
         study: a study file, or a validated :class:`~jaxquad.study.Study`.
@@ -126,7 +130,7 @@ def run_sweep(
         progress: show a progress bar (on standard error).
 
     Raises:
-        StudyError (ResumeError for the run folder): a bad study, option or folder, named by its
+        StudyError (RunFolderError for the run folder): a bad study, option or folder, named by its
             key or keyword; nothing is written.
         ClusterError: chunks failed on the cluster (the others are stored).
     """
@@ -149,10 +153,10 @@ def run_sweep(
 
 def resume_sweep(
     run_dir: str | Path, *, devices: int | None = None, scheduler: str | None = None, progress: bool = True
-) -> pd.DataFrame:
+) -> Run:
     """Continue the sweep in ``run_dir`` with the study and settings it was started with (from its
     ``study.toml`` and manifest); ``devices`` and ``scheduler`` say where it runs now (results do
-    not depend on them). Raises ResumeError naming what is wrong with the folder (key ``run_dir``)."""
+    not depend on them). Raises RunFolderError naming what is wrong with the folder (key ``run_dir``)."""
     out = run_folder(Path(run_dir))
     text, study = stored_study(out, key="run_dir")
     plan = _plan(study, text, out, resume=True, given=dict.fromkeys(SETTINGS_GIVEN), key="run_dir")
@@ -173,7 +177,7 @@ def _plan(study: Study, text: bytes, out: Path, *, resume: bool, given: dict, ke
         if e.key not in from_folder:
             raise
         # A value the run folder gave, not the caller: the folder is another study's.
-        raise ResumeError(
+        raise RunFolderError(
             key,
             f"the sweep in {str(out)!r} was started by another study: its {e.key} {stored[e.key]!r} do "
             f"not fit study {study.name!r} ({e.message}); resume it with its own study (jaxquad resume "
@@ -194,7 +198,7 @@ def _stored(out: Path, key: str) -> dict:
     """The run folder's value of every setting a caller may give (:data:`SETTINGS_GIVEN`)."""
     manifest = read_manifest(out, key)
     stored = {**LEGACY_SETTINGS, **manifest.get("settings", {}), **manifest.get("options", {})}
-    if "save_traces" not in stored:  # a folder from before it was recorded: what its traces file holds
+    if "save_traces" not in stored:  # a folder that does not record it: what its traces file holds
         traces_file = out / "traces.parquet"
         stored["save_traces"] = (
             int(pd.read_parquet(traces_file).groupby("controller")["sample"].nunique().max())
@@ -224,7 +228,7 @@ def _executor(devices: int | None, scheduler: str | None) -> Executor:
         return LocalExecutor(available if devices is None else integer("devices", devices, 1, available))
 
 
-def _run(plan: Plan, *, devices: int | None, scheduler: str | None, progress: bool) -> pd.DataFrame:
+def _run(plan: Plan, *, devices: int | None, scheduler: str | None, progress: bool) -> Run:
     executor = _executor(devices, scheduler)  # before anything is written: a bad address exits 2
     run = RunDir(plan.out, plan.settings, plan.key)
     status = "interrupted"
@@ -238,7 +242,6 @@ def _run(plan: Plan, *, devices: int | None, scheduler: str | None, progress: bo
         run.open(plan.study_text, session=executor.describe(), info=info, resume=plan.resume)
         results = _execute(plan, run, executor, progress)
         status = "complete"
-        return results
     finally:
         try:
             if run.opened:
@@ -246,6 +249,9 @@ def _run(plan: Plan, *, devices: int | None, scheduler: str | None, progress: bo
                 run.finish(status)
         finally:
             executor.close()
+    # The manifest as the file holds it: what load_run reads back.
+    manifest = json.loads(manifest_bytes(run.manifest))
+    return Run(plan.out, manifest, results, plan.study, plan.study_text.decode("utf-8-sig"))
 
 
 def _execute(plan: Plan, run: RunDir, executor: Executor, progress: bool) -> pd.DataFrame:
@@ -281,5 +287,4 @@ def _execute(plan: Plan, run: RunDir, executor: Executor, progress: bool) -> pd.
         run.write_output("timing.csv", time_per_step(study))
     if plan.save_traces:
         run.write_output("traces.parquet", traces(study, design, results, plan.save_traces, plan.lanes))
-    results.attrs["out"] = str(plan.out)
     return results

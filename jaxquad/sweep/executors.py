@@ -39,7 +39,8 @@ class LocalExecutor:
     """Chunks in this process, each sharded over ``devices`` local devices, one after another on the
     devices: the next chunk's steps are dispatched before the current one's are awaited, so the
     devices have work while the host builds a chunk's inputs, stores the rows of the one before, or
-    traces and compiles the next controller's program (2-10% faster on 2 cores: docs/performance.md).
+    traces and compiles the next controller's program (a shorter sweep on 2 cores:
+    ``benchmarks/bench_sweep.py``; docs/performance.md).
     The same programs on the same inputs: the same rows as one chunk at a time.
     """
 

@@ -87,7 +87,7 @@ def nominal_inputs(study: Study, controller: str, samples: np.ndarray) -> LoopIn
             phase=f(rows([sc.disturbance_phase] * 3)),
         )
     # A loop without noise draws none, so its keys are never read: zeros of a key's shape save
-    # compiling the PRNG (0.2-0.3 s) where no sample is noisy.
+    # compiling the PRNG where no sample is noisy.
     scenario = Scenario(
         reference=_batch(ref, n),
         disturbance=disturbance,

@@ -69,12 +69,13 @@ SMALL_LOOPS = "xla_cpu_small_while_loop_byte_threshold=1073741824"
 #: metrics move in their last digits, float32 mean RMSEs by a fraction of their standard errors,
 #: the paper's verdicts stay the same (docs/performance.md).
 COMPILER_OPTIONS = {
-    # XLA's CPU loop emitters instead of its newer MLIR fusion emitters: the MPC family's chunk
-    # program compiles in about a quarter less time and runs as fast, DO-AFMPC's single loop in
-    # about a third less.
+    # XLA's CPU loop emitters instead of its MLIR fusion emitters: the MPC family's chunk program
+    # and DO-AFMPC's single loop compile in less time, and run as fast (benchmarks/bench_compile.py,
+    # benchmarks/bench_chunk_options.py).
     "xla_cpu_use_fusion_emitters": False,
-    # Small loops as one function each (SMALL_LOOPS): a one-core chunk step about 9% faster, and
-    # the chunk program compiles no slower (docs/performance.md). A map entry of XLA's debug
+    # Small loops as one function each (SMALL_LOOPS): a faster one-core chunk step, and the chunk
+    # program compiles no slower (benchmarks/bench_chunk_options.py, whose default ``--without``
+    # leaves this out). A map entry of XLA's debug
     # options, which a jit's compiler_options reach only through backend_options.
     backend_options.KEY: SMALL_LOOPS,
 }
@@ -117,12 +118,12 @@ def use_sequential_schedule() -> bool:
 
     XLA's CPU runtime runs the independent kernels of a concurrency-ordered program on several
     threads; a single closed loop's kernels are tiny, and handing them between threads costs more
-    than it saves. Measured (docs/performance.md, DO-AFMPC, float32, 2 cores): one unbatched loop
-    52 against 89 us per step, 2,000 loops on one device 20.5 against 24.1; on two devices the
-    same within the noise in float32, about 10% slower in float64. So ``jaxquad simulate`` asks
-    for it and the sweep does not. Results are the same bit for bit (tests/test_runtime.py): the
-    schedule orders the same operations and changes none of them. For single loops in a long-running
-    program, :func:`use_single_loop_compiler` goes further.
+    than it saves. One unbatched DO-AFMPC loop runs markedly faster with it and a batch on one
+    device a little faster, but a batch sharded over two devices gains nothing in float32 and
+    loses in float64 (``benchmarks/bench_baseline.py``; docs/performance.md). So ``jaxquad
+    simulate`` asks for it and the sweep does not. Results are the same bit for bit
+    (tests/test_runtime.py): the schedule orders the same operations and changes none of them. For
+    single loops in a long-running program, :func:`use_single_loop_compiler` goes further.
 
     It is the process's ``XLA_FLAGS``, which XLA reads when JAX's backends start: so only before
     JAX's first operation, and an ``XLA_FLAGS`` that already names the flag is left to decide.
@@ -137,15 +138,15 @@ def use_single_loop_compiler() -> bool:
     loop hoisted into one compiled function instead of one runtime task per operation and
     iteration. For a program that runs one closed loop at a time, many times.
 
-    An unbatched DO-AFMPC loop is then one function of the whole simulation: measured
-    (docs/performance.md, 2 cores) about 20 us per simulated step against 57 with the sequential
-    schedule alone (float32; float64 21-29 against 57), for about 1 s more compile time per
-    program. The numbers round differently, not differently computed: float64 results agree with
+    An unbatched DO-AFMPC loop is then one function of the whole simulation, several times faster
+    per simulated step than with the sequential schedule alone, in float32 and float64, for a
+    little more compile time per program (``benchmarks/bench_baseline.py``; docs/performance.md).
+    The numbers round differently, not differently computed: float64 results agree with
     XLA's default to 1e-9 (tests/test_runtime.py) and float32 RMSEs to about 2e-5 rad (the snippet
     of docs/simulate.md, tests/test_docs_site.py). jaxquad's own programs hoist their small loops
     anyway, per program (:data:`COMPILER_OPTIONS`); what this adds, YNNPACK off (so the loops with
     its fusions are hoisted too) and the sequential schedule, the batched sweep does not gain from
-    (its kernels are large, and without YNNPACK its chunk step measured slower), so only a caller who
+    (its kernels are large, and without YNNPACK its chunk step is slower), so only a caller who
     asks gets it; ``jaxquad simulate``, whose one short run is mostly compile time, asks for the
     sequential schedule alone.
 
@@ -158,7 +159,7 @@ def use_single_loop_compiler() -> bool:
 
 def use_compilation_cache() -> Path | None:
     """Keep compiled programs on disk (JAX's persistent compilation cache), so that running a study
-    again, or another with the same controllers and sizes, skips XLA compilation (about 6 s per MPC
+    again, or another with the same controllers and sizes, skips XLA compilation (seconds per MPC
     controller's chunk function on CPU). Same program, same results: only compile time changes.
 
     The folder is ``$JAX_COMPILATION_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/jaxquad/xla``

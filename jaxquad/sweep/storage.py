@@ -30,7 +30,7 @@ The run's own records are checked too. The manifest carries the sha256 of its ow
 (``manifest_sha256``) and of ``study.toml`` as the sweep started it (``inputs``): a manifest or study
 file changed since is refused, by resume and report alike, naming the file. What this cannot catch
 is someone who rewrites the data and every checksum consistently; a manifest without a seal (a
-folder from before seals) is read as it is, and then its chunks' content and the results' design
+folder that records neither) is read as it is, and then its chunks' content and the results' design
 values, drawn again from the study, are what is checked.
 
 The lock (the ``filelock`` package: an ``flock`` on ``.lock``) refuses a second live sweep on the
@@ -59,8 +59,8 @@ import filelock
 import numpy as np
 import pandas as pd
 
+from jaxquad.errors import OptionError, RunFolderError, StudyError
 from jaxquad.study.design import draw_design
-from jaxquad.study.errors import OptionError, StudyError
 from jaxquad.study.parse import study_from_text
 from jaxquad.study.spec import Study
 
@@ -73,15 +73,10 @@ JOURNAL = "chunks.jsonl"
 LOCK = ".lock"
 #: What a message about a folder that holds a sweep suggests.
 _ELSEWHERE = "resume it, or choose another folder"
-#: Settings a run folder written before they existed implicitly had (the block width was fixed at 64).
+#: Settings a run folder that does not record them implicitly had (such folders ran 64-lane blocks).
 LEGACY_SETTINGS = {"lanes": 64}
 #: Versions whose change can change results in the last bits: a resume across them is said so.
 RESULT_VERSIONS = ("jaxquad", "jax", "jaxlib", "numpy")
-
-
-class ResumeError(OptionError):
-    """A run folder that cannot be resumed, reported on, or would be overwritten; ``key`` is the
-    keyword that named the folder (``out`` or ``run_dir``) or the setting in conflict."""
 
 
 class RunFolderWarning(UserWarning):
@@ -204,17 +199,17 @@ def chunk_key(controller: str, index: int) -> str:
 
 
 def read_json(path: Path, what: str, key: str = "out") -> dict:
-    """A JSON file of the run folder; ResumeError naming it if it is unreadable or not JSON."""
+    """A JSON file of the run folder; RunFolderError naming it if it is unreadable or not JSON."""
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ResumeError(
+        raise RunFolderError(
             key,
             f"{what} {str(path)!r} is unreadable or corrupt ({type(e).__name__}: {e}); the folder cannot be "
             "verified: start the sweep again in another folder",
         ) from None
     if not isinstance(data, dict):
-        raise ResumeError(key, f"{what} {str(path)!r} is not a jaxquad manifest (not a JSON object)")
+        raise RunFolderError(key, f"{what} {str(path)!r} is not a jaxquad manifest (not a JSON object)")
     return data
 
 
@@ -231,12 +226,14 @@ def manifest_bytes(manifest: dict) -> bytes:
 
 
 def read_manifest(out: Path, key: str = "out") -> dict:
-    """A run folder's manifest, verified against its seal; ResumeError naming it if it is unreadable
-    or was changed after the sweep wrote it (a manifest without a seal is a folder from before seals)."""
+    """A run folder's manifest, verified against its seal; RunFolderError naming it if it is unreadable
+    or was changed after the sweep wrote it (a manifest with neither a seal nor a study record is one
+    whose sweep wrote neither)."""
     path = out / MANIFEST
     manifest = read_json(path, "manifest", key)
-    if SEAL in manifest and manifest[SEAL] != _seal(manifest):
-        raise ResumeError(
+    # A sweep that seals its manifest also records its study file: a record without a seal was edited.
+    if (SEAL in manifest or "inputs" in manifest) and manifest.get(SEAL) != _seal(manifest):
+        raise RunFolderError(
             key,
             f"manifest {str(path)!r} was changed after the sweep wrote it (its content does not match "
             f"its {SEAL}); the folder's records cannot be trusted: restore the file, or start the sweep "
@@ -247,13 +244,13 @@ def read_manifest(out: Path, key: str = "out") -> dict:
 
 def check_study_file(out: Path, manifest: dict, key: str = "out") -> None:
     """``study.toml`` is the file the sweep started with (the sha256 its manifest records, where it
-    records one); ResumeError naming it otherwise."""
+    records one); RunFolderError naming it otherwise."""
     rec = manifest.get("inputs", {}).get(STUDY)
     path = out / STUDY
     if rec is None:
         return
     if not path.is_file() or file_sha256(path) != rec["sha256"]:
-        raise ResumeError(
+        raise RunFolderError(
             key,
             f"{STUDY} in {str(out)!r} is not the study file this sweep started with (missing, or its "
             "sha256 differs from the manifest's record); restore it, or run the changed study as a "
@@ -311,13 +308,13 @@ class RunDir:
             self._lock.acquire()
         except filelock.Timeout:
             self._lock = None
-            raise ResumeError(
+            raise RunFolderError(
                 self.key, f"{str(self.out)!r} is in use by another sweep{_holder(self.out)}"
             ) from None
         try:
             if (self.out / MANIFEST).exists():
                 if not resume:  # another sweep began here since check_out looked
-                    raise ResumeError(self.key, f"{str(self.out)!r} already holds a sweep: {_ELSEWHERE}")
+                    raise RunFolderError(self.key, f"{str(self.out)!r} already holds a sweep: {_ELSEWHERE}")
                 self.manifest = self._continued(info.get("code", {}))
             else:
                 self.manifest = self._new()
@@ -352,7 +349,7 @@ class RunDir:
         return {"settings": self.settings, "sessions": [], "chunks": {}}
 
     def _continued(self, code: dict) -> dict:
-        """The manifest of the sweep this one continues: same settings, or ResumeError naming the first
+        """The manifest of the sweep this one continues: same settings, or RunFolderError naming the first
         that differs (and, for the study's hash, the user code that changed: ``code`` is this study's);
         a RunFolderWarning if the earlier session ran other versions. A session still marked running
         ended without saying so (killed): it is marked interrupted."""
@@ -372,7 +369,7 @@ class RunDir:
             changed = _changed_code(old.get("code", {}), code) if "study_sha256" in diff else ""
             if changed:
                 changed = f"; the code or data it runs has changed since: {changed}"
-            raise ResumeError(
+            raise RunFolderError(
                 named[0] if named else "study",
                 f"the sweep in {str(self.out)!r} was started with other settings: {what}{changed}; resume "
                 "it with the same ones (or none: they are taken from the run folder), or choose another "
@@ -507,7 +504,7 @@ class RunDir:
         return todo
 
     def read_chunks(self, names, chunks) -> pd.DataFrame:
-        """Every chunk's rows, merged; exactly one row per (controller, sample) or ResumeError."""
+        """Every chunk's rows, merged; exactly one row per (controller, sample) or RunFolderError."""
         frames = []
         for c in names:
             for i in range(len(chunks)):
@@ -515,7 +512,7 @@ class RunDir:
                     frames.append(pd.read_parquet(self.chunk_path(c, i)))
                 except Exception as e:  # noqa: BLE001 - changed since it was verified
                     why = f"is unreadable ({type(e).__name__}); resume the sweep to recompute it"
-                    raise ResumeError(
+                    raise RunFolderError(
                         self.key, f"chunk {chunk_key(c, i)} of {str(self.out)!r} {why}"
                     ) from None
         results = pd.concat(frames, ignore_index=True)
@@ -558,7 +555,7 @@ def check_rows(results: pd.DataFrame, names, samples: int, *, where: str) -> Non
     if others:
         problems.append(f"rows of controllers not in this sweep: {', '.join(map(str, others))}")
     if problems:
-        raise ResumeError(
+        raise RunFolderError(
             "out", f"the rows in {where} are not one per controller and sample: {'; '.join(problems)}"
         )
 
@@ -613,12 +610,12 @@ def check_out(out: Path, *, resume: bool, key: str = "out") -> None:
     """``out`` (as :func:`run_folder` gives it) can hold this sweep: a new or empty folder, or
     (``resume``) a run folder; not in use by a live sweep; writable."""
     if _in_use(out):
-        raise ResumeError(key, f"{str(out)!r} is in use by another sweep{_holder(out)}")
+        raise RunFolderError(key, f"{str(out)!r} is in use by another sweep{_holder(out)}")
     if (out / MANIFEST).exists():
         if not resume:
-            raise ResumeError(key, f"{str(out)!r} already holds a sweep: {_ELSEWHERE}")
+            raise RunFolderError(key, f"{str(out)!r} already holds a sweep: {_ELSEWHERE}")
     elif out.is_dir() and any(out.iterdir()):
-        raise ResumeError(
+        raise RunFolderError(
             key,
             f"{str(out)!r} exists and is not a jaxquad run folder (it holds other files, and a sweep "
             "writes only into a new or empty folder): choose another folder",
@@ -669,7 +666,7 @@ def check_new_output(out: Path, marker: str, what: str) -> None:
 def check_records(out: Path, manifest: dict, key: str = "run_dir") -> None:
     """A finished run folder's own records agree: ``study.toml`` as the sweep started it, and the
     journal (empty, or the manifest's records: a kill between the two writes leaves them in both);
-    ResumeError naming the file that does not."""
+    RunFolderError naming the file that does not."""
     check_study_file(out, manifest, key)
     path = out / JOURNAL
     recorded = manifest.get("chunks", {})
@@ -681,37 +678,27 @@ def check_records(out: Path, manifest: dict, key: str = "run_dir") -> None:
         except (json.JSONDecodeError, TypeError, KeyError):
             same = False
         if not same:
-            raise ResumeError(
+            raise RunFolderError(
                 key,
                 f"line {n} of {str(path)!r} is not a record of this finished sweep's manifest (the journal "
                 "was changed after the sweep ended); resume the sweep: it verifies every chunk again",
             )
 
 
-def check_results_design(out: Path, manifest: dict, results: pd.DataFrame, key: str = "run_dir") -> str:
-    """The results are what the run folder's study produces: ``study.toml`` with the manifest's
-    settings hashes to the recorded ``study_sha256`` and draws, sample by sample, the parameter values
-    the results hold (a seed, sample count or study changed in the records would not). ResumeError
-    naming what does not agree; returns a note ("" for none) where the study cannot be checked (given
-    as a Python object, or no longer validates) or the user code it names has changed since."""
-    text = read_stored_study(out)
-    if text.startswith("# study given as a Python object"):  # study_bytes: checked by its bytes alone
-        return ""
-    name = manifest.get("study_name") or manifest.get("settings_info", {}).get("study_name") or out.name
+def check_results_design(
+    out: Path, manifest: dict, study: Study, results: pd.DataFrame, key: str = "run_dir"
+) -> str:
+    """The results are what the run folder's study produces: ``study`` (its ``study.toml`` with the
+    manifest's settings) hashes to the recorded ``study_sha256`` and draws, sample by sample, the
+    parameter values the results hold (a seed, sample count or study changed in the records would
+    not). RunFolderError naming what does not agree; returns a note ("" for none) where the user code
+    the study names has changed since the sweep (the results are then the code's as it was)."""
     settings = manifest.get("settings", {})
-    try:
-        study = study_from_text(text, name=name, base=study_folder(manifest)).with_overrides(
-            samples=settings.get("samples"),
-            seed=settings.get("seed"),
-            controllers=settings.get("controllers"),
-        )
-    except StudyError as e:
-        return f"the study could not be checked against the results: {STUDY} no longer validates ({e})"
     if settings.get("study_sha256") not in (None, study.digest()):
         changed = _changed_code(manifest.get("code", {}), study.code())
         if changed:  # the study file is as it ran (its bytes, where recorded): the results are its own
             return f"{changed} has changed since the sweep ran: the results are those of the code as it was"
-        raise ResumeError(
+        raise RunFolderError(
             key,
             f"{STUDY} in {str(out)!r} is not the study this sweep ran (its hash with the manifest's "
             "settings differs from the recorded study_sha256); restore it, or run the changed study as a "
@@ -725,7 +712,7 @@ def check_results_design(out: Path, manifest: dict, results: pd.DataFrame, key: 
         for param, values in design.items():
             got = results[param].to_numpy(np.float64)[rows] if param in results else None
             if got is None or not np.array_equal(got, values, equal_nan=True):
-                raise ResumeError(
+                raise RunFolderError(
                     key,
                     f"the results in {str(out)!r} do not hold the {param} values that its study and settings "
                     f"draw (controller {c}): they were computed for another seed, sample count or study; "
@@ -743,8 +730,14 @@ def study_bytes(study, path: Path | None) -> bytes:
     ).encode()
 
 
+def stored_study_name(out: Path, manifest: dict) -> str:
+    """The name the run's study had (a file's stem when it sets none), which a study file read again
+    takes by default; some folders record it in ``settings_info``."""
+    return manifest.get("study_name") or manifest.get("settings_info", {}).get("study_name") or out.name
+
+
 def study_folder(manifest: dict) -> Path | None:
-    """The folder the run's study found its files and modules in (None: folders from before)."""
+    """The folder the run's study found its files and modules in (None: a folder that does not record it)."""
     folder = manifest.get("study_folder")
     return Path(folder) if folder else None
 
@@ -760,9 +753,9 @@ def read_stored_study(out: Path) -> str:
 
 def stored_study(out: Path, key: str = "run_dir") -> tuple[bytes, Study]:
     """The study a run folder's sweep was started with (its ``study.toml``, named as its manifest
-    says), for resuming it; ResumeError naming ``key`` if the folder holds none that validates."""
+    says), for resuming it; RunFolderError naming ``key`` if the folder holds none that validates."""
     if not (out / MANIFEST).is_file():
-        raise ResumeError(
+        raise RunFolderError(
             key,
             f"{str(out)!r} " + ("does not exist" if not out.exists() else f"holds no sweep (no {MANIFEST})"),
         )
@@ -770,17 +763,16 @@ def stored_study(out: Path, key: str = "run_dir") -> tuple[bytes, Study]:
     check_study_file(out, manifest, key)
     text = read_stored_study(out)
     if text.startswith("# study given as a Python object"):  # study_bytes
-        raise ResumeError(
+        raise RunFolderError(
             key,
             f"the sweep in {str(out)!r} was given its study as a Python object; resume it with "
             "run_sweep(study, out=..., resume=True)",
         )
     if not text:
-        raise ResumeError(key, f"{str(out)!r} has no readable study.toml; the sweep cannot be resumed")
-    # The name the study had (a file's stem when it sets none); folders from before recorded it elsewhere.
-    name = manifest.get("study_name") or manifest.get("settings_info", {}).get("study_name") or out.name
+        raise RunFolderError(key, f"{str(out)!r} has no readable study.toml; the sweep cannot be resumed")
+    name = stored_study_name(out, manifest)
     try:
         study = study_from_text(text, name=name, base=study_folder(manifest))
     except StudyError as e:
-        raise ResumeError(key, f"its study.toml no longer validates ({e})") from None
+        raise RunFolderError(key, f"its study.toml no longer validates ({e})") from None
     return (out / "study.toml").read_bytes(), study

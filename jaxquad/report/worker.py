@@ -82,7 +82,7 @@ class Helper:
         path = os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
         # One BLAS thread: waiting BLAS threads spin, on the core the caller needs (docs/reports.md).
         env = {**os.environ, "PYTHONPATH": path, "OPENBLAS_NUM_THREADS": "1"}
-        code = f"from jaxquad.report.helper import _serve; _serve({to_child}, {from_child})"
+        code = f"from jaxquad.report.worker import _serve; _serve({to_child}, {from_child})"
         try:
             self._process = subprocess.Popen(
                 [sys.executable, "-c", code],

@@ -18,19 +18,14 @@ from pathlib import Path
 
 import pandas as pd
 
-from jaxquad.study.errors import OptionError, integer, options
+from jaxquad.errors import OptionError, RunFolderError
+from jaxquad.study.errors import integer, options
 from jaxquad.study.readings import READINGS, affected, variant
 from jaxquad.study.spec import Study
 from jaxquad.sweep.engine import run_sweep
-from jaxquad.sweep.storage import (
-    LEGACY_SETTINGS,
-    read_json,
-    read_manifest,
-    stored_study,
-    write_atomic,
-)
+from jaxquad.sweep.run_folder import READINGS_INDEX, load_run
+from jaxquad.sweep.storage import read_json, stored_study, write_atomic
 
-INDEX = "index.json"
 #: Samplers whose first N samples are the N-sample design.
 PREFIX_STABLE = ("random", "sobol")
 
@@ -61,17 +56,16 @@ def run_readings(
         devices: local devices each chunk is sharded over (as :func:`jaxquad.sweep.run_sweep`).
 
     Raises:
-        OptionError: naming ``run_dir`` (not a finished sweep), ``samples`` or ``names``.
+        RunFolderError: naming ``run_dir`` (not a finished, intact sweep, or one whose study cannot be
+            read again).
+        OptionError: naming ``samples`` or ``names``.
     """
-    out = Path(run_dir)
-    _, study = stored_study(out, key="run_dir")
-    manifest = read_manifest(out, "run_dir")
-    if manifest.get("status") != "complete":
-        raise OptionError("run_dir", f"the sweep in {str(out)!r} is not finished; resume it first")
-    settings = {**LEGACY_SETTINGS, **manifest["settings"]}
-    study = study.with_overrides(
-        samples=settings["samples"], seed=settings["seed"], controllers=settings["controllers"]
-    )
+    run = load_run(run_dir)
+    out, study, settings = run.path, run.study, run.settings
+    if study is None:
+        raise RunFolderError(
+            "run_dir", f"the study of the sweep in {str(out)!r} cannot be run again: {run.note}"
+        )
     with options():
         wanted = samples if samples is not None else min(study.readings.samples, study.sampler.samples)
         n = integer("samples", wanted, 1, study.sampler.samples)
@@ -95,7 +89,7 @@ def run_readings(
             runs.append(_run(alt, out, r.key, names_changed, lanes, chunk, devices, progress))
     base_folder = "." if study.sampler.method in PREFIX_STABLE else "readings/default"
     index = {"samples": n, "base": base_folder, "runs": [dataclasses.asdict(x) for x in runs]}
-    write_atomic(out / "readings" / INDEX, json.dumps(index, indent=2).encode())
+    write_atomic(out / "readings" / READINGS_INDEX, json.dumps(index, indent=2).encode())
     return runs
 
 
@@ -115,7 +109,7 @@ def enabled(run_dir: Path) -> bool:
 def read_readings(run_dir: Path) -> tuple[dict, pd.DataFrame, dict[str, pd.DataFrame]] | None:
     """(index, base results on the readings' samples, each reading's results) of ``run_dir``, or None
     when it has no readings."""
-    path = run_dir / "readings" / INDEX
+    path = run_dir / "readings" / READINGS_INDEX
     if not path.is_file():
         return None
     index = read_json(path, "readings index", "run_dir")

@@ -1,0 +1,49 @@
+"""jaxquad's errors: one root, and a key on each that names what is at fault.
+
+::
+
+    JaxquadError                  anything jaxquad refuses or cannot finish
+    ├── StudyError (ValueError)   a study file's key at fault (``uncertain.inertia_x.low``)
+    │   └── OptionError           a keyword argument (an option) at fault (``samples``)
+    │       └── RunFolderError    a run folder that cannot be used: ``key`` is the keyword naming it
+    └── ClusterError (RuntimeError)  chunks that failed on a cluster
+
+Every message starts with the key at fault; the command line shows an option's key as its flag
+(``--samples``) and exits with code 2 for every error but a cluster's (code 1: the input was fine).
+"""
+
+from __future__ import annotations
+
+
+class JaxquadError(Exception):
+    """The root of jaxquad's errors.
+
+    Attributes:
+        key: what is at fault (a study key, a keyword, a setting), or "".
+        message: what is wrong and what is allowed, without the key.
+    """
+
+    def __init__(self, key: str, message: str):
+        super().__init__(f"{key}: {message}" if key else message)
+        self.key = key
+        self.message = message
+
+
+class StudyError(JaxquadError, ValueError):
+    """A study file, option or run folder that cannot be used; ``key`` is the study file's key at fault
+    (an :class:`OptionError`'s is a keyword)."""
+
+
+class OptionError(StudyError):
+    """A keyword argument (an option) that cannot be used; ``key`` is the keyword."""
+
+
+class RunFolderError(OptionError):
+    """A run folder that cannot be resumed, read or reported on, or would be overwritten; ``key`` is the
+    keyword that named the folder (``out``, ``run_dir``) or the setting in conflict, and the message
+    names the file at fault."""
+
+
+class ClusterError(JaxquadError, RuntimeError):
+    """Chunks that failed on the cluster (the others are stored; resuming reruns the rest); ``key`` is
+    ``scheduler``."""
