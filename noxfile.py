@@ -1,4 +1,4 @@
-"""Developer sessions: `nox -s tests`, `nox -s lint`, `nox -s docs`, `nox -s bench`."""
+"""Developer sessions: `nox -s quick`, `nox -s tests`, `nox -s lint`, `nox -s docs`, `nox -s bench`."""
 
 from pathlib import Path
 
@@ -8,11 +8,24 @@ nox.options.sessions = ["lint", "tests", "docs"]
 nox.options.default_venv_backend = "venv"
 
 
+#: The fast tier's marker expression (pyproject's ``markers``): what ``nox -s quick`` runs.
+QUICK_TESTS = "quick and not slow"
+
+
 @nox.session
 def tests(session: nox.Session) -> None:
     """The test suite, on both cores."""
     session.install("-e", ".[test]")
     session.run("python", "-m", "pytest", "-n", "2", *session.posargs)
+
+
+@nox.session
+def quick(session: nox.Session) -> None:
+    """The fast tier, to run every few minutes: host-side tests and core tests that compile only small
+    programs (``pytest -m "quick and not slow"``), on both cores. ``JAXQUAD_TEST_CACHE=DIR`` keeps
+    their compiled programs in DIR for the next run (tests/conftest.py)."""
+    session.install("-e", ".[test]")
+    session.run("python", "-m", "pytest", "-n", "2", "-m", QUICK_TESTS, *session.posargs)
 
 
 @nox.session

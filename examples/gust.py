@@ -18,4 +18,5 @@ def one_minus_cosine(t, start, length):
 
 
 def gust(t):
-    return sum(one_minus_cosine(t, s, n) * jnp.asarray(a) for s, n, a in GUSTS)
+    # The torques in the time's precision (the study's), whatever JAX's default float is.
+    return sum(one_minus_cosine(t, s, n) * jnp.asarray(a, jnp.result_type(t)) for s, n, a in GUSTS)

@@ -1,5 +1,8 @@
 """The ``jaxquad`` command line. Thin: parse options, call one library function, print.
 
+Its length is the commands' declared options (each flag with its help text), one function per
+command; the logic is the library's.
+
 The library names its keywords in errors (``samples: must be >= 1``); :func:`_run` maps them to
 this command's flags (``--samples``) and exits with code 2, as it does for a file that cannot be
 written (a full disk, a read-only folder, a name too long), naming it. Ctrl-C exits with code 130 and
@@ -189,7 +192,10 @@ def _run(ctx: typer.Context, fn, *args, hint=None, **kwargs):
     from jaxquad.sweep.storage import RunFolderWarning
 
     try:
-        with warnings.catch_warnings():  # restores Python's printer afterwards
+        with warnings.catch_warnings():  # restores Python's printer and filters afterwards
+            # A run folder's warning is what the command says it does (a chunk recomputed): printed,
+            # every time, whatever filter the caller set.
+            warnings.simplefilter("always", RunFolderWarning)
             warnings.showwarning = functools.partial(_show_warning, warnings.showwarning, RunFolderWarning)
             return fn(*args, **kwargs)
     except StudyError as e:  # an OptionError names a keyword, any other a key of the study file

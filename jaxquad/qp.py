@@ -1,5 +1,9 @@
 r"""Dense QP solver in pure JAX: accelerated projected gradient on the dual.
 
+One module for one solver: its setup, iterations, polish and the batching rule that runs them in
+lanes share private state and invariants that a split would spread over several files (its length
+is the solver, not several concepts).
+
 Problem and notation
 --------------------
 For ``H`` (n x n) symmetric positive definite, ``g`` (n,), ``C`` (m x n) and

@@ -1,5 +1,5 @@
-"""Shared fixtures: float64 on for numerical tests, one compilation cache per test run, a PRNG key,
-JAX's trace counter."""
+"""Shared fixtures: float64 on for numerical tests, strict dtype promotion, one compilation cache per
+test run (or one kept across runs: ``JAXQUAD_TEST_CACHE``), a PRNG key, JAX's trace counter."""
 
 from __future__ import annotations
 
@@ -31,6 +31,10 @@ os.environ["JAXQUAD_REPORT_HELPER"] = "0"
 # Numerical tests compare against scipy / daqp in float64; tests that exercise
 # float32 ask for it explicitly with dtype arguments.
 jax.config.update("jax_enable_x64", True)
+# No implicit promotion between two dtypes (float32 with float64, int32 with int64, an int with a
+# float): each mix of precisions in jaxquad is an explicit cast, so none changes a result unseen.
+# A test that mixes them on purpose says so (``with jax.numpy_dtype_promotion("standard")``).
+jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -38,11 +42,18 @@ def compilation_cache(tmp_path_factory):
     """One JAX compilation cache for the whole test run, in pytest's folder for it (shared by both
     xdist workers, the subprocesses and the dask workers the tests start, which read the variable):
     the same programs compile once per run instead of once per process. Same program, same results
-    (tests/test_sweep.py checks that bit for bit in a cache of its own). Pytest removes old runs'."""
-    base = tmp_path_factory.getbasetemp()
-    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    path = root / "xla-cache"
-    path.mkdir(exist_ok=True)
+    (tests/test_sweep.py checks that bit for bit in a cache of its own). Pytest removes old runs'.
+
+    ``JAXQUAD_TEST_CACHE=DIR`` keeps the cache in DIR instead, across runs, for a developer's
+    repeated runs; CI never sets it, so every CI run compiles what a user's first run compiles."""
+    if os.environ.get("JAXQUAD_TEST_CACHE"):
+        path = Path(os.environ["JAXQUAD_TEST_CACHE"]).expanduser().resolve()
+        path.mkdir(parents=True, exist_ok=True)
+    else:
+        base = tmp_path_factory.getbasetemp()
+        root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+        path = root / "xla-cache"
+        path.mkdir(exist_ok=True)
     os.environ["JAX_COMPILATION_CACHE_DIR"] = str(path)
     jax.config.update("jax_compilation_cache_dir", str(path))
     return path

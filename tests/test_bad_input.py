@@ -12,6 +12,8 @@ from typer.testing import CliRunner
 from jaxquad.cli import app
 from jaxquad.study import StudyError, parse_study
 
+pytestmark = pytest.mark.quick
+
 runner = CliRunner()
 
 

@@ -21,6 +21,8 @@ from jaxquad.simulate import plant, simulate
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 from baseline_numpy import run_baseline  # noqa: E402
 
+pytestmark = pytest.mark.quick
+
 pytest.importorskip("daqp")
 
 STEPS = 30

@@ -62,6 +62,7 @@ def _reference(ctrl, inertia):
     return max(rhos), min(mins)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("make", [do_afmpc, afmpc, linear_mpc])
 @pytest.mark.parametrize("scale", [1.0, 1.1, 0.9])
 def test_certificate_matches_numpy_and_scipy(make, scale):
@@ -80,6 +81,7 @@ def test_certificate_matches_numpy_and_scipy(make, scale):
         assert np.isnan(cert.observer_contraction)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("make", [do_afmpc, linear_mpc])
 @pytest.mark.parametrize("scale", [1.1, 0.9])
 def test_float32_certificate_matches_the_float64_reference(make, scale):
@@ -96,6 +98,7 @@ def test_float32_certificate_matches_the_float64_reference(make, scale):
     assert bool(cert.lyapunov_ok) == (rho < 1)
 
 
+@pytest.mark.quick
 def test_an_unstable_local_loop_is_not_certified():
     # A plant 50x lighter than the model: the nominal gains overshoot wildly.
     cert = jax.jit(mpc_certificate)(do_afmpc(), jax.numpy.asarray(NOMINAL / 50))
@@ -129,6 +132,7 @@ def test_the_loops_figures_under_vmap_are_each_samples_own_bit_for_bit(dtype):
     np.testing.assert_array_equal(ok, rho < 1)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_the_lyapunov_doublings_stop_at_zero_powers_with_the_same_p(dtype):
     # Against every doubling of the series (20 in float32, 30 in float64) in float64 numpy, and

@@ -14,6 +14,8 @@ from jaxquad.cli import app
 from jaxquad.study import StudyError, load_study, parse_study
 from jaxquad.study.paper import Claim, Paper, parse_paper
 
+pytestmark = pytest.mark.quick
+
 AXES = ("roll", "pitch", "yaw")
 BASE = {
     "sampler": {"method": "random", "samples": 8, "seed": 1},

@@ -12,6 +12,8 @@ from typer.testing import CliRunner
 
 from jaxquad.cli import app
 
+pytestmark = pytest.mark.quick
+
 runner = CliRunner()
 
 

@@ -18,7 +18,7 @@ import jaxquad.cli
 from jaxquad.cli import app
 from jaxquad.study import StudyError, parse_study
 
-pytestmark = pytest.mark.xdist_group("cli-faults")
+pytestmark = [pytest.mark.quick, pytest.mark.xdist_group("cli-faults")]
 
 runner = CliRunner()
 PID = ["--controllers", "pid", "--devices", "1", "--no-progress", "--no-report"]

@@ -30,7 +30,9 @@ def local_cluster():
         n_workers=2,
         threads_per_worker=1,
         processes=True,
-        dashboard_address=None,
+        # Any free port: the default one may be another cluster's on this machine, which dask answers
+        # with a warning and a socket left to the garbage collector.
+        dashboard_address=":0",
         env={"JAX_NUM_CPU_DEVICES": "1"},
     )
 
@@ -189,7 +191,7 @@ def test_a_chunk_that_fails_on_every_attempt_stops_the_sweep_and_keeps_the_other
 
     monkeypatch.setattr(jq_cluster, "run_chunk", flaky)
     # Threads in this process, so the patched function is the one the workers call.
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cl:
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cl:
         with pytest.raises(
             jq_cluster.ClusterError, match="1 chunk.*chunk 2 of 'pid'.*broken worker.*resume the sweep"
         ):

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.quick
+
 HERE = Path(__file__).resolve().parent
 
 TESTS = """

@@ -66,6 +66,7 @@ def assert_limits_respected(u, limits):
     return at_limit.mean()
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)
 def test_applied_input_respects_limits_on_every_step(name):
     ctrl = make_controller(name)
@@ -88,6 +89,7 @@ def test_applied_input_respects_limits_on_every_step(name):
     assert max(hit) > 0.05, "the limit test never reached a limit"
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)
 def test_vmap_equals_python_loop(name, rng):
     ctrl = make_controller(name)
@@ -123,6 +125,7 @@ def test_jit_equals_no_jit(name):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)
 def test_second_call_with_new_values_does_not_recompile(name):
     f, traces = counted_simulate()
@@ -136,6 +139,7 @@ def test_second_call_with_new_values_does_not_recompile(name):
     assert len(traces) == 1
 
 
+@pytest.mark.quick
 def test_the_mpc_family_shares_one_compiled_program():
     """MPC, AFMPC and DO-AFMPC differ in leaves only: one trace serves all three (the first run
     of a study compiles one MPC program, not three)."""
@@ -175,6 +179,7 @@ def test_linear_mpc_in_afmpc_shapes_is_the_hover_model_at_np_10():
     np.testing.assert_allclose(np.asarray(problem.g), g, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.quick
 def test_unconstrained_long_horizon_mpc_equals_discrete_lqr(rng):
     # With Nc = Np long and no limits, the first move of the finite-horizon LQ
     # problem converges to the infinite-horizon LQR feedback u = -K x on the
@@ -199,6 +204,7 @@ def test_unconstrained_long_horizon_mpc_equals_discrete_lqr(rng):
         np.testing.assert_allclose(np.asarray(out.u), -K @ x, rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.quick
 def test_observer_removes_a_constant_matched_disturbance():
     # STEPS, as in the tests above, so it reuses their program: DO-AFMPC's steady RMSE is at most
     # 5.2e-5 rad there (2.5e-5 at 100 steps), AFMPC's 0.014-0.074 rad either way.
@@ -219,6 +225,7 @@ def law(np_prev: int, e: float, threshold: float, np_min=6, np_max=20, alpha=1) 
     return max(np_prev - alpha, np_min) if e > threshold else min(np_prev + alpha, np_max)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("order", ["before-solve", "after-solve"])
 def test_the_horizon_sequence_is_the_law_applied_to_the_run(order):
     # Threshold 0.05 rad: the tracking run's errors cross it both ways, so both branches of the law act.
@@ -239,6 +246,7 @@ def test_the_horizon_sequence_is_the_law_applied_to_the_run(order):
     assert expected[0] == (9 if order == "before-solve" else 10)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize(
     "options, field",
     [
@@ -254,6 +262,7 @@ def test_bad_options_are_rejected_by_name(options, field):
         make_controller("do-afmpc", **options)
 
 
+@pytest.mark.quick
 def test_paper_limits_are_the_default():
     lim = make_controller("do-afmpc").limits
     np.testing.assert_array_equal(lim.u_max, paper_limits().u_max)

@@ -45,6 +45,7 @@ def run_block(block: str, folder: Path) -> str:
     return r.stdout
 
 
+@pytest.mark.quick
 def test_the_page_has_the_three_commands_checked_here():
     assert [b.split()[1] for b in BLOCKS] == ["sweep", "tune", "examples"]
 

@@ -19,6 +19,8 @@ from jaxquad.params import (
 )
 from jaxquad.scenario import sine_disturbance
 
+pytestmark = pytest.mark.quick
+
 J = np.array([0.029, 0.029, 0.055])
 
 

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxquad.dynamics import attitude_rhs
 from jaxquad.fuzzy import (
@@ -13,6 +14,8 @@ from jaxquad.fuzzy import (
     memberships,
     model_at,
 )
+
+pytestmark = pytest.mark.quick
 
 J = jnp.asarray([0.029, 0.029, 0.055])
 DT = 0.2

@@ -7,6 +7,8 @@ import pytest
 from jaxquad.fuzzy import fuzzy_model, model_at
 from jaxquad.observer import estimate, observer_gain, observer_init, observer_update
 
+pytestmark = pytest.mark.quick
+
 J = jnp.asarray([0.029, 0.029, 0.055])
 
 

@@ -16,6 +16,8 @@ from jaxquad.study import CONTROLLER_OPTIONS, PLANT_AND_SCENARIO, draw_design, p
 from jaxquad.study.parameters import apply_values, controller_varies, unit_of
 from jaxquad.sweep import nominal_inputs, precision
 
+pytestmark = pytest.mark.quick
+
 V = np.array([0.031, 0.027])
 STUDY = {
     "precision": "float64",

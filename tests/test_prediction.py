@@ -13,6 +13,8 @@ from jaxquad.dynamics import OUTPUT_INDEX
 from jaxquad.fuzzy import LinearModel
 from jaxquad.prediction import condense
 
+pytestmark = pytest.mark.quick
+
 NP_MAX, N_C, LANES = 20, 3, 8
 
 

@@ -136,6 +136,7 @@ def solved(request, instances):
 # --------------------------------------------------------------------------
 
 
+@pytest.mark.quick
 def test_box_and_rate_constraints():
     C = box_and_rate_constraints(3, 3, dtype=jnp.float32)
     assert C.shape == (18, 9) and C.dtype == jnp.float32
@@ -147,6 +148,7 @@ def test_box_and_rate_constraints():
     assert box_and_rate_constraints(2, 4).shape == (16, 8)
 
 
+@pytest.mark.quick
 def test_matches_daqp(solved, instances):
     """Thousands of MPC-shaped QPs, vmapped, against DAQP one by one.
 
@@ -175,6 +177,7 @@ def test_matches_daqp(solved, instances):
     )
 
 
+@pytest.mark.quick
 def test_reported_residuals(solved, instances):
     """primal_residual, dual_residual and gap are what their docstrings say."""
     dtype, sol = solved
@@ -196,6 +199,7 @@ def conditioned():
     return conditioned_instances(seed=12, count=1000)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32], ids=["f64", "f32"])
 def test_default_settings_converge_on_conditioned_family(conditioned, dtype):
     """cond(H) 30-500, no warm start, every option at its default: every lane converges and is
@@ -214,6 +218,7 @@ def test_default_settings_converge_on_conditioned_family(conditioned, dtype):
     assert stats["frac_active"] >= 0.5, stats
 
 
+@pytest.mark.quick
 def test_float32_converges_where_the_unconstrained_minimiser_lies_far_outside_the_bounds():
     """The stopping rule's round-off floor ``64 eps (1 + max |C x0|)`` (docs/qp.md, "Stopping
     rule"): ``z = C x`` is computed as ``C x0 - C H^-1 C' y``, so where ``|C x0|`` is large its
@@ -236,6 +241,7 @@ def test_float32_converges_where_the_unconstrained_minimiser_lies_far_outside_th
     assert stats["frac_active"] >= 0.9, stats
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32], ids=["f64", "f32"])
 def test_ill_conditioned_family(dtype):
     """Step-response H, cond ~1e3 - 2e4, default settings: GPAD needs up to ~800 iterations
@@ -271,6 +277,7 @@ def test_ill_conditioned_family(dtype):
     assert stats["frac_active"] >= 0.3, stats
 
 
+@pytest.mark.quick
 def test_infinite_bounds():
     """Rows with one or both bounds infinite: no NaN anywhere, DAQP's answer."""
     H, g, C, lo, up = mpc_instances(seed=2)
@@ -288,6 +295,7 @@ def test_infinite_bounds():
     assert stats["frac_active"] >= 0.3, stats
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32], ids=["f64", "f32"])
 def test_unconstrained(dtype, instances):
     """All bounds infinite: x = -H^{-1} g, zero multipliers, no iteration."""
@@ -302,6 +310,7 @@ def test_unconstrained(dtype, instances):
     assert float(sol.gap.max()) == 0 and float(sol.primal_residual.max()) == 0
 
 
+@pytest.mark.quick
 def test_zero_and_duplicate_rows():
     """A zero row (bounds around 0) and a duplicated row do not break the
     scaling, the Lipschitz bound or the polish."""
@@ -315,6 +324,7 @@ def test_zero_and_duplicate_rows():
     assert float(sol.multipliers[18]) == 0
 
 
+@pytest.mark.quick
 def test_honest_when_not_converged():
     """With one iteration and no polish, constrained lanes report converged=False."""
     H, g, C, lo, up = mpc_instances(seed=6, count=64)
@@ -334,6 +344,7 @@ def test_honest_when_not_converged():
 # --------------------------------------------------------------------------
 
 
+@pytest.mark.quick
 def test_vmap_equals_loop(instances):
     data = [jnp.asarray(a) for a in instances]
     vm = batched(*data)
@@ -362,6 +373,7 @@ def test_jit_equals_no_jit(instances):
     assert bool(jitted.converged) == bool(eager.converged)
 
 
+@pytest.mark.quick
 def test_no_recompile_on_new_values(instances):
     """New values of the same shapes reuse the compiled programs (vmapped and
     single-instance; the single one is traced with a new float tol too)."""
@@ -377,6 +389,7 @@ def test_no_recompile_on_new_values(instances):
     assert solve_qp._cache_size() == n
 
 
+@pytest.mark.quick
 def test_each_solve_traces_as_few_copies_of_the_polish_pass_as_it_needs(instances, monkeypatch):
     """Compile time follows the copies of the code. The unbatched solve with a warm start runs
     round 0's polish with the rounds' own polish code, so it traces ``_polish`` once (three times
@@ -404,6 +417,7 @@ def test_each_solve_traces_as_few_copies_of_the_polish_pass_as_it_needs(instance
     assert len(calls) == 1
 
 
+@pytest.mark.quick
 def test_warm_start_from_solution(instances):
     """The solution's own multipliers: polish accepted before any iteration."""
     data = [jnp.asarray(a) for a in instances]
@@ -414,6 +428,7 @@ def test_warm_start_from_solution(instances):
     np.testing.assert_allclose(np.asarray(warm.x), np.asarray(cold.x), atol=1e-9)
 
 
+@pytest.mark.quick
 def test_a_warm_start_naming_more_rows_than_variables_still_solves(instances):
     """The polish gathers at most n active rows (an n x n system, not m x m: a solution's active
     set has at most n independent rows). A warm start naming every row active (2n rows, signs at
@@ -428,6 +443,7 @@ def test_a_warm_start_naming_more_rows_than_variables_still_solves(instances):
     assert_matches_daqp(H, g, C, lo, up, sol, atol=1e-5)
 
 
+@pytest.mark.quick
 def test_warm_start_after_perturbation(instances):
     """A closed-loop-like next problem (g and the previous input moved a
     little), warm-started from the last multipliers: most lanes need no

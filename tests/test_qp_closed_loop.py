@@ -14,7 +14,7 @@ from jaxquad.simulate import plant, simulate
 NOMINAL = np.array([0.029, 0.029, 0.055])
 
 # One worker runs the module, so each dtype's program compiles once, not on both workers at once.
-pytestmark = pytest.mark.xdist_group("qp-closed-loop")
+pytestmark = [pytest.mark.quick, pytest.mark.xdist_group("qp-closed-loop")]
 
 
 @jax.jit

@@ -14,7 +14,7 @@ import pytest
 from jaxquad.qp import box_and_rate_constraints, solve_qp
 
 # One worker runs the module: the cases share their programs, compiled once, not on both workers at once.
-pytestmark = pytest.mark.xdist_group("qp-grad")
+pytestmark = [pytest.mark.quick, pytest.mark.xdist_group("qp-grad")]
 
 N_C = 3
 N = 3 * N_C

@@ -16,6 +16,8 @@ from jaxquad.study.readings import READINGS, affected, reading, variant
 from jaxquad.sweep import run_sweep
 from jaxquad.sweep.reading_runs import read_readings, run_readings
 
+pytestmark = pytest.mark.quick
+
 STUDY = {
     "sampler": {"method": "lhs", "samples": 12, "seed": 4},
     "scenario": {"reference": "hover", "steps": 20, "disturbance": {"amplitude": 0.1}},

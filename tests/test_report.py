@@ -6,6 +6,7 @@ import os
 import re
 import shutil
 import subprocess
+from pathlib import Path
 
 import pytest
 from report_checks import check_pdf_is_the_html
@@ -400,8 +401,8 @@ def _helpers_of_this_process() -> list[int]:
     found = []
     for d in os.listdir("/proc"):
         try:
-            stat = open(f"/proc/{d}/stat").read()
-            cmd = open(f"/proc/{d}/cmdline", "rb").read()
+            stat = Path(f"/proc/{d}/stat").read_text()
+            cmd = Path(f"/proc/{d}/cmdline").read_bytes()
         except (OSError, ValueError):
             continue
         if int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid() and b"jaxquad.report.worker" in cmd:

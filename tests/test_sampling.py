@@ -9,6 +9,8 @@ from scipy import stats
 from jaxquad.study import Distribution, parse_study
 from jaxquad.study.design import draw_design, inverse_cdf, unit_design
 
+pytestmark = pytest.mark.quick
+
 STUDY = {
     "sampler": {"method": "random", "samples": 4000, "seed": 3},
     "controllers": {"c": {"type": "do-afmpc"}},

@@ -3,12 +3,15 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxquad._pytree import replace
 from jaxquad.controllers import do_afmpc, pid
 from jaxquad.metrics import SETTLE_TOL, STEADY_START
 from jaxquad.scenario import paper_scenario
 from jaxquad.simulate import plant, simulate
+
+pytestmark = pytest.mark.quick
 
 NOMINAL = np.array([0.029, 0.029, 0.055])
 

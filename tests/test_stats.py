@@ -12,6 +12,8 @@ from jaxquad.analysis import stats
 from jaxquad.study import StudyError, parse_study
 from jaxquad.study.design import draw_design, unit_design
 
+pytestmark = pytest.mark.quick
+
 
 def _frame(values: dict[str, np.ndarray], metric: str = "m", diverged: dict | None = None, **params):
     """A results frame: one row per (controller, sample), ``metric`` and parameter columns."""

@@ -19,7 +19,7 @@ from jaxquad.sweep import RunFolderWarning, resume_sweep, run_sweep
 from jaxquad.sweep.storage import SEAL, check_rows, manifest_bytes
 
 # One worker runs this module, so its module fixture is built once.
-pytestmark = pytest.mark.xdist_group("storage")
+pytestmark = [pytest.mark.quick, pytest.mark.xdist_group("storage")]
 
 runner = CliRunner()
 KW = {"chunk_size": 16, "controllers": ["pid"], "devices": 1, "progress": False}
@@ -169,6 +169,7 @@ def test_the_merge_wants_exactly_one_row_per_controller_and_sample(reference):
         check_rows(df, ["pid", "mpc"], 48, where="x")
 
 
+# The command line prints a run folder's warnings as lines: shown, not raised as the suite's filter would.
 def test_the_cli_says_which_chunk_it_recomputes(reference, tmp_path):
     path, out, df = copy(reference, tmp_path)
     shutil.copy(chunk(out, 2), chunk(out, 0))

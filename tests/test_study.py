@@ -7,6 +7,8 @@ import pytest
 
 from jaxquad.study import StudyError, load_study, parse_study
 
+pytestmark = pytest.mark.quick
+
 STUDIES = sorted((Path(__file__).parent.parent / "studies").glob("*.toml"))
 
 BASE = {

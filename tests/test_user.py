@@ -31,6 +31,8 @@ from jaxquad.simulate import plant, simulate
 from jaxquad.study.parse import load_study
 from jaxquad.sweep import run_sweep
 
+pytestmark = pytest.mark.quick
+
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
 

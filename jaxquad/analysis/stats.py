@@ -1,5 +1,8 @@
 """Statistics of a sweep's results: confidence intervals, paired comparisons, failures, sensitivity.
 
+One module for the statistics the report and the claims share: every function follows the
+conventions below, which a split would have to restate.
+
 Every function takes the results frame of a sweep
 (``results.parquet``: one row per (controller, sample)) and returns a tidy
 frame, one row per (controller, ...). Host side: numpy, pandas and scipy.

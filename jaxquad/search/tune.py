@@ -318,7 +318,10 @@ def _descend(spec: TuneSpec, inputs) -> tuple[pd.DataFrame, dict, dict, float]:
 
     @jax.jit
     def update(theta, grads, opt_state):
-        updates, opt_state = optimiser.update(grads, opt_state, theta)
+        # optax's bias correction raises a Python float to an int32 step count, which JAX's strict
+        # dtype promotion (a caller's setting, the tests') refuses: optax's own arithmetic, as written.
+        with jax.numpy_dtype_promotion("standard"):
+            updates, opt_state = optimiser.update(grads, opt_state, theta)
         return optax.apply_updates(theta, updates), opt_state
 
     rows, best = [], (math.inf, theta)

@@ -227,7 +227,8 @@ def _ascend(spec: SearchSpec, values_at, u0) -> tuple[np.ndarray, np.ndarray, li
 
     @jax.jit
     def update(u, g, state):
-        step, state = optimiser.update(-g, state, u)  # ascent on J
+        with jax.numpy_dtype_promotion("standard"):  # optax's own promotions (tune.py's update)
+            step, state = optimiser.update(-g, state, u)  # ascent on J
         return jnp.clip(optax.apply_updates(u, step), 0, 1), state
 
     u, state = u0, optimiser.init(u0)

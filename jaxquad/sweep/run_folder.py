@@ -13,21 +13,26 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from jaxquad.errors import RunFolderError, StudyError
+from jaxquad.study.design import draw_design
 from jaxquad.study.parse import study_from_text
 from jaxquad.study.spec import Study
 from jaxquad.sweep.storage import (
     CHUNKS,
+    JOURNAL,
     LEGACY_SETTINGS,
     MANIFEST,
     STUDY,
-    check_records,
-    check_results_design,
+    changed_code,
     check_rows,
+    check_study_file,
+    chunk_key,
     file_sha256,
     read_json,
     read_manifest,
@@ -154,7 +159,7 @@ def load_run(path: str | Path, *, key: str = "run_dir") -> Run:
         raise RunFolderError(
             key, f"the sweep in {str(out)!r} is not finished (manifest status {status!r}); resume it first"
         )
-    check_records(out, manifest, key)
+    _check_records(out, manifest, key)
     _check_files(out, manifest, key)
     try:
         results = pd.read_parquet(out / "results.parquet")
@@ -172,7 +177,7 @@ def load_run(path: str | Path, *, key: str = "run_dir") -> Run:
     text = read_stored_study(out)
     study, note = _study(out, manifest, text)
     if study is not None:
-        note = check_results_design(out, manifest, study, results, key)
+        note = _check_results_design(out, manifest, study, results, key)
     return Run(out, manifest, results, study, text, note)
 
 
@@ -213,3 +218,61 @@ def _study(out: Path, manifest: dict, text: str) -> tuple[Study | None, str]:
         ), ""
     except StudyError as e:
         return None, f"the study could not be checked against the results: {STUDY} no longer validates ({e})"
+
+
+def _check_records(out: Path, manifest: dict, key: str = "run_dir") -> None:
+    """A finished run folder's own records agree: ``study.toml`` as the sweep started it, and the
+    journal (empty, or the manifest's records: a kill between the two writes leaves them in both);
+    RunFolderError naming the file that does not."""
+    check_study_file(out, manifest, key)
+    path = out / JOURNAL
+    recorded = manifest.get("chunks", {})
+    lines = path.read_text(errors="replace").splitlines() if path.is_file() else []
+    for n, line in enumerate(lines, 1):
+        try:
+            rec = json.loads(line)
+            same = recorded.get(chunk_key(rec["controller"], rec["index"])) == rec
+        except (json.JSONDecodeError, TypeError, KeyError):
+            same = False
+        if not same:
+            raise RunFolderError(
+                key,
+                f"line {n} of {str(path)!r} is not a record of this finished sweep's manifest (the journal "
+                "was changed after the sweep ended); resume the sweep: it verifies every chunk again",
+            )
+
+
+def _check_results_design(
+    out: Path, manifest: dict, study: Study, results: pd.DataFrame, key: str = "run_dir"
+) -> str:
+    """The results are what the run folder's study produces: ``study`` (its ``study.toml`` with the
+    manifest's settings) hashes to the recorded ``study_sha256`` and draws, sample by sample, the
+    parameter values the results hold (a seed, sample count or study changed in the records would
+    not). RunFolderError naming what does not agree; returns a note ("" for none) where the user code
+    the study names has changed since the sweep (the results are then the code's as it was)."""
+    settings = manifest.get("settings", {})
+    if settings.get("study_sha256") not in (None, study.digest()):
+        changed = changed_code(manifest.get("code", {}), study.code())
+        if changed:  # the study file is as it ran (its bytes, where recorded): the results are its own
+            return f"{changed} has changed since the sweep ran: the results are those of the code as it was"
+        raise RunFolderError(
+            key,
+            f"{STUDY} in {str(out)!r} is not the study this sweep ran (its hash with the manifest's "
+            "settings differs from the recorded study_sha256); restore it, or run the changed study as a "
+            "new sweep in another folder",
+        )
+    design = draw_design(study)
+    controller = results["controller"].to_numpy()
+    order = np.lexsort((results["sample"].to_numpy(), controller))
+    for c in study.controller_names:
+        rows = order[controller[order] == c]
+        for param, values in design.items():
+            got = results[param].to_numpy(np.float64)[rows] if param in results else None
+            if got is None or not np.array_equal(got, values, equal_nan=True):
+                raise RunFolderError(
+                    key,
+                    f"the results in {str(out)!r} do not hold the {param} values that its study and settings "
+                    f"draw (controller {c}): they were computed for another seed, sample count or study; "
+                    "resume the sweep, which recomputes every chunk that does not fit",
+                )
+    return ""

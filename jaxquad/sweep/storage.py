@@ -1,5 +1,8 @@
 """A sweep's run folder: atomic files, a manifest that records every chunk, verification, a lock.
 
+One module for the run folder's format: what each record holds is written and checked here, so that
+the two cannot drift apart (reading a finished folder back is :mod:`jaxquad.sweep.run_folder`).
+
 Layout of ``OUT/``::
 
     study.toml        the study file as given (copied byte for byte)
@@ -60,7 +63,6 @@ import numpy as np
 import pandas as pd
 
 from jaxquad.errors import OptionError, RunFolderError, StudyError
-from jaxquad.study.design import draw_design
 from jaxquad.study.parse import study_from_text
 from jaxquad.study.spec import Study
 
@@ -366,7 +368,7 @@ class RunDir:
             # Named by the first option in conflict (the study's hash follows samples, seed and
             # controllers too); a changed study file or precision is the study's.
             named = [k for k in diff if k not in ("study_sha256", "precision")]
-            changed = _changed_code(old.get("code", {}), code) if "study_sha256" in diff else ""
+            changed = changed_code(old.get("code", {}), code) if "study_sha256" in diff else ""
             if changed:
                 changed = f"; the code or data it runs has changed since: {changed}"
             raise RunFolderError(
@@ -596,7 +598,7 @@ def _source_file(source: str, folder: str) -> str:
     return f"file {str(Path(folder) / source) if folder else source!r}"
 
 
-def _changed_code(before: dict, now: dict) -> str:
+def changed_code(before: dict, now: dict) -> str:
     """The user code or data whose digest is not the one recorded (``before``), for a message; ""
     for none."""
     return ", ".join(
@@ -661,64 +663,6 @@ def check_new_output(out: Path, marker: str, what: str) -> None:
             "out", f"{str(out)!r} already holds a {what} run; choose another folder or remove it"
         )
     check_writable(out)
-
-
-def check_records(out: Path, manifest: dict, key: str = "run_dir") -> None:
-    """A finished run folder's own records agree: ``study.toml`` as the sweep started it, and the
-    journal (empty, or the manifest's records: a kill between the two writes leaves them in both);
-    RunFolderError naming the file that does not."""
-    check_study_file(out, manifest, key)
-    path = out / JOURNAL
-    recorded = manifest.get("chunks", {})
-    lines = path.read_text(errors="replace").splitlines() if path.is_file() else []
-    for n, line in enumerate(lines, 1):
-        try:
-            rec = json.loads(line)
-            same = recorded.get(chunk_key(rec["controller"], rec["index"])) == rec
-        except (json.JSONDecodeError, TypeError, KeyError):
-            same = False
-        if not same:
-            raise RunFolderError(
-                key,
-                f"line {n} of {str(path)!r} is not a record of this finished sweep's manifest (the journal "
-                "was changed after the sweep ended); resume the sweep: it verifies every chunk again",
-            )
-
-
-def check_results_design(
-    out: Path, manifest: dict, study: Study, results: pd.DataFrame, key: str = "run_dir"
-) -> str:
-    """The results are what the run folder's study produces: ``study`` (its ``study.toml`` with the
-    manifest's settings) hashes to the recorded ``study_sha256`` and draws, sample by sample, the
-    parameter values the results hold (a seed, sample count or study changed in the records would
-    not). RunFolderError naming what does not agree; returns a note ("" for none) where the user code
-    the study names has changed since the sweep (the results are then the code's as it was)."""
-    settings = manifest.get("settings", {})
-    if settings.get("study_sha256") not in (None, study.digest()):
-        changed = _changed_code(manifest.get("code", {}), study.code())
-        if changed:  # the study file is as it ran (its bytes, where recorded): the results are its own
-            return f"{changed} has changed since the sweep ran: the results are those of the code as it was"
-        raise RunFolderError(
-            key,
-            f"{STUDY} in {str(out)!r} is not the study this sweep ran (its hash with the manifest's "
-            "settings differs from the recorded study_sha256); restore it, or run the changed study as a "
-            "new sweep in another folder",
-        )
-    design = draw_design(study)
-    controller = results["controller"].to_numpy()
-    order = np.lexsort((results["sample"].to_numpy(), controller))
-    for c in study.controller_names:
-        rows = order[controller[order] == c]
-        for param, values in design.items():
-            got = results[param].to_numpy(np.float64)[rows] if param in results else None
-            if got is None or not np.array_equal(got, values, equal_nan=True):
-                raise RunFolderError(
-                    key,
-                    f"the results in {str(out)!r} do not hold the {param} values that its study and settings "
-                    f"draw (controller {c}): they were computed for another seed, sample count or study; "
-                    "resume the sweep, which recomputes every chunk that does not fit",
-                )
-    return ""
 
 
 def study_bytes(study, path: Path | None) -> bytes:
