@@ -27,7 +27,7 @@ from jaxquad.sweep import RunFolderWarning, resume_sweep, run_sweep
 from jaxquad.sweep.storage import SEAL, manifest_bytes, read_manifest
 
 # One worker runs this module, so its module fixture is built once.
-pytestmark = pytest.mark.xdist_group("run-folder-faults")
+pytestmark = [pytest.mark.quick, pytest.mark.xdist_group("run-folder-faults")]
 
 runner = CliRunner()
 KW = {"chunk_size": 16, "controllers": ["pid"], "devices": 1, "progress": False}
@@ -318,3 +318,12 @@ def test_run_sweep_returns_the_run_that_load_run_reads_back(reference, tmp_path)
     pd.testing.assert_frame_equal(again.summary, run.summary)
     assert set(again.traces["sample"]) == set(run.traces["sample"]) and len(set(run.traces["sample"])) == 2
     assert again.readings is None and again.timing is None
+
+
+def test_a_recorded_output_that_is_missing_is_named(reference, tmp_path):
+    out = copy(reference, tmp_path)
+    (out / "summary.csv").unlink()
+    with pytest.raises(RunFolderError, match="summary.csv in .* is not the file the sweep wrote .missing"):
+        load_run(out)
+    assert_same(resume_sweep(out, devices=1, progress=False).results, reference[2])
+    assert load_run(out).summary.equals(pd.read_csv(reference[1] / "full" / "summary.csv"))

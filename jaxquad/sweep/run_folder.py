@@ -129,8 +129,8 @@ def read_readings(out: Path) -> Readings | None:
         return None
     index = read_json(path, "readings index", "run_dir")
     n = index["samples"]
-    base_dir = out / index["base"]
-    base = pd.read_parquet(out / "results.parquet") if index["base"] == "." else load_run(base_dir).results
+    here = index["base"] == "."  # the run's own results (a prefix-stable design), else a run of its own
+    base = pd.read_parquet(out / "results.parquet") if here else load_run(out / index["base"]).results
     base = base[base["sample"] < n].reset_index(drop=True)
     runs = {r["reading"]: load_run(out / r["folder"]).results for r in index["runs"]}
     runs.pop("default", None)
@@ -184,9 +184,11 @@ def load_run(path: str | Path, *, key: str = "run_dir") -> Run:
 def _check_files(out: Path, manifest: dict, key: str) -> None:
     """Every consolidated file and chunk the manifest records hashes to its record."""
     for name, rec in manifest.get("outputs", {}).items():
-        if (out / name).is_file() and file_sha256(out / name) != rec["sha256"]:
+        if not (out / name).is_file() or file_sha256(out / name) != rec["sha256"]:
             raise RunFolderError(
-                key, f"{name} in {str(out)!r} is not the file the sweep wrote (sha256 differs); {_RESUME}"
+                key,
+                f"{name} in {str(out)!r} is not the file the sweep wrote (missing, or its sha256 differs); "
+                f"{_RESUME}",
             )
     bad = [
         k
