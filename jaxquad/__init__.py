@@ -55,6 +55,7 @@ _EXPORTS = {
     "OptionError": "jaxquad.errors",
     "RunFolderError": "jaxquad.errors",
     "ClusterError": "jaxquad.errors",
+    "TuningError": "jaxquad.errors",
 }
 
 if TYPE_CHECKING:  # what type checkers and documentation tools read
@@ -62,7 +63,14 @@ if TYPE_CHECKING:  # what type checkers and documentation tools read
     from jaxquad.controllers import make_controller
     from jaxquad.controllers.mpc import afmpc, do_afmpc, linear_mpc
     from jaxquad.controllers.pid import pid
-    from jaxquad.errors import ClusterError, JaxquadError, OptionError, RunFolderError, StudyError
+    from jaxquad.errors import (
+        ClusterError,
+        JaxquadError,
+        OptionError,
+        RunFolderError,
+        StudyError,
+        TuningError,
+    )
     from jaxquad.metrics import Metrics
     from jaxquad.params import InputLimits, QuadParams, motor_limits, nominal_params, paper_limits
     from jaxquad.qp import QPSolution, solve_qp
@@ -117,6 +125,7 @@ __all__ = [
     "SimResult",
     "StudyError",
     "Trajectory",
+    "TuningError",
     "__version__",
     "afmpc",
     "do_afmpc",

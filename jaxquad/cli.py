@@ -20,6 +20,7 @@ import functools
 import inspect
 import json
 import math
+import re
 import shlex
 import signal
 import sys
@@ -767,20 +768,32 @@ def tune(
     (the tuned controller as a study table), OUT/tuned-study.toml (the study plus that controller,
     named <study>-tuned), OUT/curve.csv and learning-curve.png, OUT/heldout/ (a sweep of the original
     and the tuned controller on new plants, with its report) and OUT/summary.json. Bad options exit
-    with code 2.
+    with code 2; a step whose objective or gradient is not finite stops the descent, with a warning,
+    and at the first step (no step can be taken) exits with code 1, writing nothing.
     """
+    from jaxquad.errors import TuningError
     from jaxquad.search.tune import run_tune
     from jaxquad.sweep.runtime import use_cpu_devices
 
     use_cpu_devices()
     options = _option_values(options)
-    result = _run(ctx, run_tune, study, **options)
-    before, after = result.heldout_objective_before, result.heldout_objective_after
+    try:
+        result = _run(ctx, run_tune, study, **options)
+    except TuningError as e:
+        _fail(_option_flags(ctx, str(e), ("gradient_window", "params")), 1)
+    stop = result.nonfinite
+    if stop is not None:
+        typer.echo(
+            f"Warning: tuning stopped at step {stop.step} of {stop.steps}: {stop.cause}; that step was not "
+            f"taken and the {stop.not_taken} left count as non-finite (each would repeat it from the same "
+            f"gains); the tuned gains are step {result.best_step}'s, the lowest finite J up to it",
+            err=True,
+        )
     typer.echo(f"tuned {result.controller} -> {result.tuned_name}")
     for p in result.before:
         typer.echo(f"  {p}: {_fmt(result.before[p])} -> {_fmt(result.after[p])}")
-    change = (after / before - 1) * 100 if before else float("nan")
-    typer.echo(f"held-out {options['objective']} J: {before:.6g} -> {after:.6g} rad^2 ({change:+.1f}%)")
+    before, after = result.heldout_objective_before, result.heldout_objective_after
+    typer.echo(f"held-out {options['objective']} J: {before:.6g} -> {after:.6g} rad^2 ({_change(result)})")
     typer.echo(f"output: {result.out}")
     if report:
         _write_report(ctx, result.out / "heldout", after_sweep=True)
@@ -844,6 +857,23 @@ def worst_case(
         + ", ".join(f"{k} = {v:.6g}" for k, v in r.worst_found["params"].items())
     )
     typer.echo(f"output: {r.out}")
+
+
+def _option_flags(ctx: typer.Context, message: str, names: tuple[str, ...]) -> str:
+    """``message`` with the options' keywords ``names`` (``gradient_window``) written as their flags."""
+    return re.sub(rf"\b({'|'.join(names)})\b", lambda m: _flag(ctx, m[0]), message)
+
+
+def _change(result) -> str:
+    """The held-out change of a tuning, or why there is none to show."""
+    before, after = result.heldout_objective_before, result.heldout_objective_after
+    if not (math.isfinite(before) and math.isfinite(after)):
+        return "not comparable: a held-out objective is not finite"
+    if result.best_step == 0:
+        return "unchanged: no step lowered the training objective, the tuned gains are the study's"
+    if before == 0:
+        return "no relative change: the objective before is 0"
+    return f"{(after / before - 1) * 100:+.1f}%"
 
 
 def _fmt(v) -> str:

@@ -6,10 +6,12 @@
     ├── StudyError (ValueError)   a study file's key at fault (``uncertain.inertia_x.low``)
     │   └── OptionError           a keyword argument (an option) at fault (``samples``)
     │       └── RunFolderError    a run folder that cannot be used: ``key`` is the keyword naming it
-    └── ClusterError (RuntimeError)  chunks that failed on a cluster
+    ├── ClusterError (RuntimeError)  chunks that failed on a cluster
+    └── TuningError (RuntimeError)   a gain tuning that cannot take a step from the study's gains
 
 Every message starts with the key at fault; the command line shows an option's key as its flag
-(``--samples``) and exits with code 2 for every error but a cluster's (code 1: the input was fine).
+(``--samples``) and exits with code 2 for every error but a cluster's or a tuning's (code 1: the input
+was fine, the run could not finish).
 """
 
 from __future__ import annotations
@@ -47,3 +49,10 @@ class RunFolderError(OptionError):
 class ClusterError(JaxquadError, RuntimeError):
     """Chunks that failed on the cluster (the others are stored; resuming reruns the rest); ``key`` is
     ``scheduler``."""
+
+
+class TuningError(JaxquadError, RuntimeError):
+    """A gain tuning that cannot take a single step from the study's gains (a non-finite objective or
+    gradient there, or every training loop diverged): valid options, a run that cannot finish;
+    ``key`` is the tuned controller's study table (``controllers.NAME``), whose gains are at fault
+    on the study's plants, and the message says what was non-finite and what to try."""

@@ -9,9 +9,11 @@ t = k dt (dt = 0.2 s):
 
     r1 = cos(0.2 k - 0.1),  r2 = sin(0.05 pi k),  r3 = cos(0.2 k - 0.1)  [rad]
 
-are sinusoids in continuous time with angular frequencies 0.2/dt and
-0.05 pi/dt rad/s. The disturbance scenario (note 17) is hover with
-d(t) = 0.1 sin(2 pi 0.0318 t) N m on all three axes.
+are a manoeuvre in seconds: sinusoids of t with angular frequencies 0.2/0.2 = 1
+and 0.05 pi/0.2 = 0.25 pi rad/s, the paper's own, whatever a study's dt (a study
+at dt = 0.1 s flies the same manoeuvre, sampled twice as often). The disturbance
+scenario (note 17) is hover with d(t) = 0.1 sin(2 pi 0.0318 t) N m on all three
+axes. Step and doublet references (:func:`step_reference`) are in seconds too.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from jaxquad._arrays import array_module, device_array
 from jaxquad._pytree import pytree_dataclass, static_field
 from jaxquad.choices import SCENARIOS
 from jaxquad.params import default_dtype
+from jaxquad.signals import Table
 
 PAPER_DT = 0.2
 PAPER_STEPS = 150
@@ -98,16 +101,49 @@ class Scenario:
         return x + self.noise_std * noise
 
 
-def paper_reference(dt=PAPER_DT, dtype=None) -> Sinusoid:
-    """Note 15's references as continuous-time sinusoids (rad)."""
+def paper_reference(dtype=None) -> Sinusoid:
+    """Note 15's references as continuous-time sinusoids (rad), at the paper's frequencies in rad/s.
+
+    The paper writes them per sample at dt = 0.2 s; the frequencies are formed from that dt, as
+    0.2 / 0.2 and 0.05 pi / 0.2, so the sample time of a study never changes the manoeuvre.
+    """
     dtype = dtype or default_dtype()
-    w1, w2 = 0.2 / dt, 0.05 * np.pi / dt
+    w1, w2 = 0.2 / PAPER_DT, 0.05 * np.pi / PAPER_DT
     return Sinusoid(
         offset=device_array(np.zeros(3), dtype),
         amplitude=device_array(np.ones(3), dtype),
         omega=device_array([w1, w2, w1], dtype),
         # cos(a) = sin(a + pi/2): r1 = cos(0.2k - 0.1) = sin(w1 t - 0.1 + pi/2).
         phase=device_array([np.pi / 2 - 0.1, 0.0, np.pi / 2 - 0.1], dtype),
+    )
+
+
+def step_reference(amplitude, start, *, duration=None, dtype=None) -> Table:
+    """A step, or with ``duration`` a doublet, of ``amplitude`` rad per axis starting at ``start`` s.
+
+    r(t) = 0 before ``start`` and ``amplitude`` from it (a step); a doublet is ``+amplitude`` on
+    [start, start + duration), ``-amplitude`` on [start + duration, start + 2 duration), then 0.
+    A held :class:`jaxquad.signals.Table` of these breakpoints, so a sample at a breakpoint
+    already takes the new value, and the preview past the run's end sees the last one.
+
+    Args:
+        amplitude: rad, a scalar for all axes or (3,) (roll, pitch, yaw).
+        start: s, >= 0.
+        duration: s, > 0: each half of a doublet; None for a step.
+    """
+    dtype = dtype or default_dtype()
+    a = np.broadcast_to(np.asarray(amplitude, float), (3,))
+    # A row of zeros before start: a held table keeps its first row's value before its first time.
+    times, values = [start - 1.0, start], [np.zeros(3), a]
+    if duration is not None:
+        times += [start + duration, start + 2 * duration]
+        values += [-a, np.zeros(3)]
+    return Table(
+        times=device_array(np.asarray(times), dtype),
+        values=device_array(np.stack(values), dtype),
+        scale=device_array(1.0, dtype),
+        shift=device_array(0.0, dtype),
+        hold=True,
     )
 
 
@@ -145,11 +181,11 @@ def paper_scenario(
         disturbance_amplitude: N m, overrides the scenario's default amplitude
             (the paper's 0.0318 Hz sine on all three axes).
         steps: number of samples.
-        dt: sample time, s.
+        dt: sample time, s (the references stay the same functions of time).
     """
     dtype = dtype or default_dtype()
     if name == "tracking":
-        reference = paper_reference(dt, dtype)
+        reference = paper_reference(dtype)
         amplitude = 0.0 if disturbance_amplitude is None else disturbance_amplitude
     elif name == "hover-disturbance":
         reference = constant(0.0, dtype)

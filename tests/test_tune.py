@@ -6,6 +6,7 @@ every cost the searches report; the study file parser for the tuned controller t
 
 import json
 import re
+import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -17,6 +18,7 @@ from typer.testing import CliRunner
 from jaxquad._pytree import replace
 from jaxquad.cli import app
 from jaxquad.controllers import make_controller
+from jaxquad.errors import TuningError
 from jaxquad.objective import DIVERGED_COST, risk, tracking_cost
 from jaxquad.report import build_report
 from jaxquad.scenario import paper_scenario
@@ -247,3 +249,157 @@ def test_worst_case_search_beats_its_starts(tmp_path):
     assert section.title == "Worst-case search for mpc"
     rows = {row[0]: row for row in section.blocks[1].rows}  # the worst cases table
     assert float(rows["worst found by the search"][1]) == pytest.approx(r.worst_found["cost"], rel=1e-3)
+
+
+#: A user controller module: a P-D law (tests/test_user.py's TOY) whose output is NaN once its gain is
+#: above ``nan_above`` (the loop diverges: J is the penalty, its gradient zero), and whose derivative
+#: alone is NaN once the gain is above ``nan_slope_above`` (sqrt at 0: value 0, slope inf, times the
+#: zero slope of 0 * gain): a non-finite gradient with a finite J.
+SLOPE = """
+import dataclasses
+import jax, jax.numpy as jnp
+from jaxquad.controllers.base import no_qp_output
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Toy:
+    gain: jax.Array
+    nan_above: jax.Array
+    nan_slope_above: jax.Array
+    limits: object
+    dt: jax.Array
+    preview = 0
+
+    def validate(self):
+        pass
+
+    def init(self, x0):
+        return jnp.zeros((), x0.dtype)
+
+    def step(self, state, x, r):
+        e = x[jnp.array([0, 2, 4])] - r[0]
+        u = -self.gain * e - 0.1 * x[jnp.array([1, 3, 5])]
+        above = self.gain > self.nan_slope_above
+        u = u + jnp.sqrt(jnp.where(above, 0 * self.gain, 1.0)) - jnp.where(above, 0.0, 1.0)
+        u = jnp.where(self.gain > self.nan_above, jnp.nan, u)
+        return state + 1, no_qp_output(u, u)
+
+
+def make(*, dt, dtype, limits, gain=0.3, nan_above=1e9, nan_slope_above=1e9):
+    f = lambda v: jnp.asarray(v, dtype)
+    return Toy(gain=f(gain), nan_above=f(nan_above), nan_slope_above=f(nan_slope_above), limits=limits,
+               dt=f(dt))
+"""
+
+
+def slope_study(tmp_path, options: str):
+    (tmp_path / "slope.py").write_text(SLOPE)
+    return write(
+        tmp_path,
+        textwrap.dedent(f"""\
+            name = "slope"
+            precision = "float32"
+            [sampler]
+            method = "random"
+            samples = 4
+            seed = 1
+            [scenario]
+            reference = "hover"
+            steps = 20
+            x0 = [0.2, 0, -0.1, 0, 0.05, 0]
+            [controllers.mine]
+            type = "python"
+            factory = "slope:make"
+            options = {{ {options} }}
+            [uncertain.inertia_x]
+            dist = "uniform"
+            low = 0.9
+            high = 1.1
+            relative = true
+            """),
+    )
+
+
+def tune_slope(path, out, *args):
+    flags = [
+        "--params",
+        "gain",
+        "--train-samples",
+        "4",
+        "--test-samples",
+        "4",
+        "--no-progress",
+        "--no-report",
+    ]
+    return CliRunner().invoke(app, ["tune", str(path), *flags, "--out", str(out), *[str(a) for a in args]])
+
+
+def test_a_nonfinite_step_stops_the_descent_and_is_reported(tmp_path):
+    # Adam raises the gain (0.3) by about the learning rate in log coordinates per step: 0.33 at step 1,
+    # 0.37 at step 2, past 0.35, where the derivative is NaN.
+    path = slope_study(tmp_path, "nan_slope_above = 0.35")
+    res = tune_slope(path, tmp_path / "t", "--steps", "4", "--learning-rate", "0.1")
+    assert res.exit_code == 0, res.output
+    warning = [line for line in res.stderr.splitlines() if line.startswith("Warning:")]
+    assert len(warning) == 1 and re.fullmatch(
+        r"Warning: tuning stopped at step 2 of 4: d J / d gain is nan with a finite J = [0-9.e-]+ rad\^2 "
+        r"\(0 of 4 training loops diverged\); that step was not taken and the 2 left count as non-finite "
+        r"\(each would repeat it from the same gains\); the tuned gains are step 2's, the lowest finite J "
+        r"up to it",
+        warning[0],
+    ), warning
+    summary = json.loads((tmp_path / "t" / "summary.json").read_text())
+    assert summary["nonfinite_gradient_steps"] == 2 and summary["best_step"] == 2
+    assert summary["nonfinite"]["step"] == 2 and summary["nonfinite"]["part"] == "gradient"
+    after = summary["after"]["gain"][0]
+    # The tuned gain is step 2's (its J is finite and the lowest): past the threshold, but no step from it.
+    assert 0.35 < after < 0.4
+    rows = (tmp_path / "t" / "curve.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3 and rows[-1].split(",")[2] == ""  # steps 0..2; step 2's |grad| NaN
+    tuned = load_study(tmp_path / "t" / "tuned-study.toml").controller("mine-tuned").leaves_dict
+    assert float(np.asarray(tuned["gain"])) == pytest.approx(after, rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    "options,cause",
+    [
+        # The derivative is NaN at the study's gain: at step 0, so at every step.
+        (
+            "nan_slope_above = 0.2",
+            r"at step 0 d J / d gain is nan with a finite J = [0-9.e-]+ rad\^2 \(0 of 4 training loops "
+            r"diverged\)",
+        ),
+        # Every loop returns NaN at once: diverged, J the constant penalty, the gradient zero.
+        (
+            "nan_above = 0.2",
+            r"every one of the 4 training loops diverged, so J is the constant penalty \(25 rad\^2\) and "
+            r"its gradient zero",
+        ),
+    ],
+)
+def test_tuning_that_cannot_take_a_step_fails_with_one_line_and_writes_nothing(tmp_path, options, cause):
+    path = slope_study(tmp_path, options)
+    res = tune_slope(path, tmp_path / "t", "--steps", "3")
+    assert res.exit_code == 1, res.output
+    assert "+0.0%" not in res.output and "tuned mine" not in res.stdout
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and re.fullmatch(
+        rf"Error: controllers.mine: no gradient step can be taken from the study's gains: {cause}, and every "
+        r"step would repeat it \(the same gains on the same training batch\); nothing was written\. Try .*",
+        lines[0],
+    ), lines
+    assert "--gradient-window (now 10), other --params" in lines[0] or "jaxquad sweep" in lines[0]
+    assert not (tmp_path / "t").exists()
+    # The library says the same, quietly.
+    with pytest.raises(TuningError, match="no gradient step can be taken") as e:
+        tn.run_tune(
+            path,
+            params=["gain"],
+            train_samples=4,
+            test_samples=4,
+            steps=3,
+            out=tmp_path / "u",
+            progress=False,
+        )
+    assert e.value.key == "controllers.mine" and not (tmp_path / "u").exists()

@@ -21,9 +21,17 @@ A user controller's tunable parameters are its pytree's float fields (all but ``
 optimised as logarithms when every entry is positive at the start, else as they are; the tuned
 values go to the tuned table's ``leaves``.
 Optimiser: optax Adam on those coordinates, after clipping the gradient to a global norm (``clip``,
-default 1): a second guard, bounding the step whatever the gradient's size. Non-finite gradients
-skip the step (``optax.apply_if_finite``) and are counted. Every step's objective, gradient norm
-(before clipping) and parameters go to ``curve.csv``.
+default 1): a second guard, bounding the step whatever the gradient's size. Every step's objective,
+gradient norm (before clipping) and parameters go to ``curve.csv``.
+
+A non-finite step (objective or gradient; :class:`NonFiniteStep` says which, for which parameters,
+with how many training loops diverged) is not taken: the gains and Adam's state are kept. Every
+later step would then start from the same gains on the same batch and repeat it, so the descent
+stops there: the remaining steps are counted as non-finite, and the tuned gains are the best
+iterate before it (:attr:`TuneResult.nonfinite`, ``summary.json``'s ``nonfinite``). When the
+first step cannot be taken (non-finite at the study's gains, or every training loop diverged:
+a constant J, a zero gradient) no step ever could: :func:`run_tune` raises
+:class:`jaxquad.errors.TuningError` and writes nothing.
 
 Outputs in ``out`` (default ``runs/<study>/tuning``): ``tuned.toml`` (the tuned controller as a
 study table), ``tuned-study.toml`` (the study with that table added and its own name,
@@ -52,7 +60,8 @@ import pandas as pd
 from jaxquad._pytree import replace
 from jaxquad.controllers.user import UserController, float_leaves, with_leaves
 from jaxquad.dynamics import AXES
-from jaxquad.objective import OBJECTIVES, cost, risk, tracking_cost
+from jaxquad.errors import TuningError
+from jaxquad.objective import DIVERGED_COST, OBJECTIVES, cost, risk, tracking_cost
 from jaxquad.report import figures
 from jaxquad.search.options import TuneOptions
 from jaxquad.simulate import simulate
@@ -97,10 +106,56 @@ class TuneSpec(TuneOptions):
 
 
 @dataclasses.dataclass(frozen=True)
+class NonFiniteStep:
+    """The optimiser step the descent stopped at: its objective or gradient is not finite.
+
+    Attributes:
+        step: the step (0 is the study's gains).
+        steps: the run's steps; ``steps - step`` were not taken (:attr:`not_taken`).
+        part: ``"objective"`` (J itself) or ``"gradient"`` (d J / d theta, with a finite J).
+        value: J at that step (rad^2), finite or not.
+        params: the parameters whose derivative is not finite (all, when J is not).
+        kind: ``"nan"`` or ``"inf"`` (a NaN anywhere makes it ``"nan"``).
+        diverged: training loops that diverged at that step, of ``samples``.
+        nonfinite_costs: training loops whose cost J is not finite, of ``samples``.
+        samples: the training batch.
+    """
+
+    step: int
+    steps: int
+    part: str
+    value: float
+    params: tuple[str, ...]
+    kind: str
+    diverged: int
+    nonfinite_costs: int
+    samples: int
+
+    @property
+    def not_taken(self) -> int:
+        return self.steps - self.step
+
+    @property
+    def cause(self) -> str:
+        """What was not finite, in words."""
+        loops = f"{self.diverged} of {self.samples} training loops diverged"
+        if self.part == "objective":
+            costs = f"{self.nonfinite_costs} of {self.samples} costs non-finite"
+            return f"the objective J is {self.kind} ({costs}; {loops})"
+        finite = f"a finite J = {self.value:.6g} rad^2"
+        return f"d J / d {', '.join(self.params)} is {self.kind} with {finite} ({loops})"
+
+    def to_json(self) -> dict:
+        value = self.value if math.isfinite(self.value) else None  # JSON has no NaN
+        return {**dataclasses.asdict(self), "value": value, "not_taken": self.not_taken, "cause": self.cause}
+
+
+@dataclasses.dataclass(frozen=True)
 class TuneResult:
     """What :func:`run_tune` returns: ``before`` / ``after`` parameter values, the learning ``curve``,
     the held-out objective before and after, the held-out sweep ``heldout`` (both controllers), and
-    the output folder."""
+    the output folder; ``best_step``, the step whose gains are ``after`` (0: no step lowered the
+    training objective), and ``nonfinite``, the step the descent stopped at, or None."""
 
     controller: str
     tuned_name: str
@@ -111,6 +166,13 @@ class TuneResult:
     heldout_objective_after: float
     heldout: pd.DataFrame
     out: Path
+    best_step: int = 0
+    nonfinite: NonFiniteStep | None = None
+
+    @property
+    def nonfinite_steps(self) -> int:
+        """Steps not taken because the objective or its gradient was not finite."""
+        return 0 if self.nonfinite is None else self.nonfinite.not_taken
 
 
 def _forward(kind: str, value):
@@ -211,6 +273,8 @@ def run_tune(study: str | Path, **asked) -> TuneResult:
     Raises:
         StudyError: a bad study (named by its key) or option (an OptionError, named by its keyword),
             before anything is written.
+        TuningError: not one step can be taken from the study's gains (see the module docstring),
+            before anything is written.
     """
     given = TuneOptions(**asked)  # an unknown keyword is a TypeError, as for any function
     controller = given.controller
@@ -300,8 +364,46 @@ def _training_batch(spec: TuneSpec):
     return loop_inputs(study, spec.controller, draw_design(study), np.arange(spec.train_samples))
 
 
-def _descend(spec: TuneSpec, inputs) -> tuple[pd.DataFrame, dict, dict, float]:
-    """Adam from the study's values; returns (curve, start, tuned values, best training objective)."""
+@dataclasses.dataclass(frozen=True)
+class _Descent:
+    curve: pd.DataFrame
+    start: dict  # the study's values
+    tuned: dict  # the best iterate's
+    best: float  # its training objective
+    best_step: int
+    nonfinite: NonFiniteStep | None
+
+
+def _nonfinite(spec: TuneSpec, k: int, value: float, grads: dict, costs, diverged) -> NonFiniteStep | None:
+    """Step ``k``'s non-finite objective or gradient, or None when both are finite."""
+    bad = [p for p in spec.params if not np.all(np.isfinite(np.asarray(grads[p])))]
+    if math.isfinite(value) and not bad:
+        return None
+    part = "gradient" if math.isfinite(value) else "objective"
+    numbers = [value] if part == "objective" else [np.asarray(grads[p]) for p in bad]
+    return NonFiniteStep(
+        step=k,
+        steps=spec.steps,
+        part=part,
+        value=value,
+        params=tuple(spec.params if part == "objective" else bad),
+        kind="nan" if any(np.isnan(v).any() for v in numbers) else "inf",
+        diverged=int(np.sum(diverged)),
+        nonfinite_costs=int(np.sum(~np.isfinite(np.asarray(costs)))),
+        samples=spec.train_samples,
+    )
+
+
+def _cannot_start(spec: TuneSpec, why: str, tries: str) -> TuningError:
+    return TuningError(
+        f"controllers.{spec.controller}",
+        f"no gradient step can be taken from the study's gains: {why}, and every step would repeat it "
+        f"(the same gains on the same training batch); nothing was written. Try {tries}",
+    )
+
+
+def _descend(spec: TuneSpec, inputs) -> _Descent:
+    """Adam from the study's values, stopped at a non-finite step (see the module docstring)."""
     transforms = spec.transforms
     start = {p: np.asarray(_leaf(inputs.controller, p))[0] for p in spec.params}  # sample 0's: the study's
     for p, v in start.items():
@@ -311,9 +413,7 @@ def _descend(spec: TuneSpec, inputs) -> tuple[pd.DataFrame, dict, dict, float]:
             )
     theta = {p: _forward(transforms[p], jnp.asarray(v)) for p, v in start.items()}
     value_and_grad = jax.jit(jax.value_and_grad(loss_function(spec), has_aux=True))
-    optimiser = optax.apply_if_finite(
-        optax.chain(optax.clip_by_global_norm(spec.clip), optax.adam(spec.learning_rate)), 10
-    )
+    optimiser = optax.chain(optax.clip_by_global_norm(spec.clip), optax.adam(spec.learning_rate))
     opt_state = optimiser.init(theta)
 
     @jax.jit
@@ -324,11 +424,11 @@ def _descend(spec: TuneSpec, inputs) -> tuple[pd.DataFrame, dict, dict, float]:
             updates, opt_state = optimiser.update(grads, opt_state, theta)
         return optax.apply_updates(theta, updates), opt_state
 
-    rows, best = [], (math.inf, theta)
+    rows, best, stop = [], (math.inf, theta, 0), None
     with ProgressBar(spec.progress, total=spec.steps, label=f"tune {spec.controller}") as bar:
         bar.status("compiling")
         for k in range(spec.steps + 1):  # step `steps` only evaluates the final parameters
-            (value, (_, diverged)), grads = value_and_grad(theta, inputs)
+            (value, (costs, diverged)), grads = value_and_grad(theta, inputs)
             value, grad_norm = float(value), float(optax.tree.norm(grads))
             row = {"step": k, "objective": value, "grad_norm": grad_norm, "diverged": int(np.sum(diverged))}
             for p in spec.params:
@@ -336,19 +436,39 @@ def _descend(spec: TuneSpec, inputs) -> tuple[pd.DataFrame, dict, dict, float]:
                 row.update({f"{p}[{i}]" if v.size > 1 else p: float(x) for i, x in enumerate(v)})
             rows.append(row)
             if math.isfinite(value) and value < best[0]:
-                best = (value, theta)
+                best = (value, theta, k)
             if k == spec.steps:
                 break
+            stop = _nonfinite(spec, k, value, grads, costs, diverged)
+            if stop is not None and k == 0:
+                raise _cannot_start(
+                    spec,
+                    f"at step 0 {stop.cause}",
+                    f"a shorter gradient_window (now {spec.gradient_window}), other params, or check the "
+                    "study's plants with a sweep (jaxquad sweep): a diverged loop can leak a NaN into "
+                    "the gradient",
+                )
+            if stop is not None:  # the same gains would give the same step: stop (module docstring)
+                break
+            if k == 0 and row["diverged"] == spec.train_samples:
+                raise _cannot_start(
+                    spec,
+                    f"every one of the {spec.train_samples} training loops diverged, so J is the constant "
+                    f"penalty ({DIVERGED_COST:g} rad^2) and its gradient zero",
+                    "checking the study's plants with a sweep (jaxquad sweep), or starting from gains "
+                    "that keep some loops within bounds",
+                )
             theta, opt_state = update(theta, grads, opt_state)
             bar.advance(1, f"objective {value:.4g}  |grad| {grad_norm:.2g}")
     # The best training iterate (the last one is not always the lowest with a fixed step size).
     tuned = {p: np.asarray(_inverse(transforms[p], best[1][p]), np.float64) for p in spec.params}
-    return pd.DataFrame(rows), start, tuned, best[0]
+    return _Descent(pd.DataFrame(rows), start, tuned, best[0], best[2], stop)
 
 
 def _tune(spec: TuneSpec) -> TuneResult:
     t0 = time.perf_counter()
-    curve, start, tuned, best = _descend(spec, _training_batch(spec))
+    descent = _descend(spec, _training_batch(spec))
+    curve, start, tuned, best = descent.curve, descent.start, descent.tuned, descent.best
     train_s = time.perf_counter() - t0
 
     out = spec.out
@@ -401,8 +521,10 @@ def _tune(spec: TuneSpec) -> TuneResult:
         "heldout_diverged_before": diverged[spec.controller],
         "heldout_diverged_after": diverged[spec.tuned_name],
         "max_grad_norm": float(curve["grad_norm"].max()),
-        "nonfinite_gradient_steps": int((~np.isfinite(curve["grad_norm"])).sum()),
-        "closed_loop_gradient_evaluations": (spec.steps + 1) * spec.train_samples,
+        "best_step": descent.best_step,
+        "nonfinite_gradient_steps": 0 if descent.nonfinite is None else descent.nonfinite.not_taken,
+        "nonfinite": None if descent.nonfinite is None else descent.nonfinite.to_json(),
+        "closed_loop_gradient_evaluations": len(curve) * spec.train_samples,
         "train_wall_s": train_s,
         "precision": spec.study.precision,
     }
@@ -417,6 +539,8 @@ def _tune(spec: TuneSpec) -> TuneResult:
         heldout_objective_after=after,
         heldout=heldout,
         out=out,
+        best_step=descent.best_step,
+        nonfinite=descent.nonfinite,
     )
 
 

@@ -46,6 +46,7 @@ from jaxquad.study.spec import (
     Distribution,
     SamplerSpec,
     ScenarioSpec,
+    StepSpec,
     Study,
     TimingSpec,
     check_name,
@@ -55,6 +56,10 @@ from jaxquad.study.spec import (
 #: A truncated normal whose std exceeds its width this many times is uniform to within 1e-12 in
 #: density, and scipy's inverse CDF loses it to rounding (std = 1e20 puts every sample on the mean).
 TRUNCNORMAL_MAX_STD_RATIO = 1e6
+#: The references in seconds with a table of their own, ``[scenario.step]`` or ``[scenario.doublet]``,
+#: and that table's keys.
+STEP_KEYS = {"step": ("amplitude", "start"), "doublet": ("amplitude", "start", "duration")}
+STEP_REFERENCES = tuple(STEP_KEYS)
 
 
 def _parse_sampler(t: dict) -> SamplerSpec:
@@ -80,6 +85,7 @@ def _parse_scenario(t: dict, base: Path | None = None) -> ScenarioSpec:
         "substeps",
         "attitude_bound",
         "disturbance_step",
+        *STEP_REFERENCES,
     )
     check_keys("scenario", t, allowed)
     d = ScenarioSpec()
@@ -114,9 +120,18 @@ def _parse_scenario(t: dict, base: Path | None = None) -> ScenarioSpec:
     noise = vector("scenario.noise_std", t.get("noise_std", list(d.noise_std)), 6)
     if any(v < 0 for v in noise):
         raise StudyError("scenario.noise_std", f"must be >= 0, got {list(noise)}")
+    steps = integer("scenario.steps", t.get("steps", d.steps), 1, 100_000)
+    for name in STEP_REFERENCES:
+        if name in t and name != reference:
+            raise StudyError(
+                f"scenario.{name}", f"belongs to reference = '{name}'; got reference = {reference!r}"
+            )
+    reference_step = None
+    if reference in STEP_REFERENCES:
+        reference_step = _parse_step(reference, t, end=steps * dt, bound=bound)
     return ScenarioSpec(
         reference=reference,
-        steps=integer("scenario.steps", t.get("steps", d.steps), 1, 100_000),
+        steps=steps,
         dt=dt,
         limits=choice("scenario.limits", t.get("limits", d.limits), LIMITS),
         disturbance_amplitude=number(
@@ -133,7 +148,39 @@ def _parse_scenario(t: dict, base: Path | None = None) -> ScenarioSpec:
         ),
         reference_signal=reference_signal,
         disturbance_signal=disturbance_signal,
+        reference_step=reference_step,
     )
+
+
+def _parse_step(name: str, t: dict, *, end: float, bound: float) -> StepSpec:
+    """``[scenario.step]`` or ``[scenario.doublet]``: amplitude (rad, one or per axis, within the
+    attitude bound), start (s, in the run) and a doublet's duration (s, > 0)."""
+    key = f"scenario.{name}"
+    if name not in t:
+        raise StudyError(key, f"reference = '{name}' needs a [{key}] table with {', '.join(STEP_KEYS[name])}")
+    sub = table(key, t[name])
+    check_keys(key, sub, STEP_KEYS[name])
+    missing = [k for k in STEP_KEYS[name] if k not in sub]
+    if missing:
+        raise StudyError(f"{key}.{missing[0]}", f"is required ({', '.join(STEP_KEYS[name])})")
+    amplitude = vector(f"{key}.amplitude", sub["amplitude"], 3)
+    if any(abs(a) > bound for a in amplitude):
+        raise StudyError(
+            f"{key}.amplitude",
+            f"must be within the attitude bound, |a| <= {bound:g} rad ([scenario] attitude_bound); "
+            f"got {list(amplitude)}",
+        )
+    start = number(f"{key}.start", sub["start"])
+    if not 0 <= start < end:
+        raise StudyError(
+            f"{key}.start", f"must be in [0, {end:g}) s, within the run (steps x dt); got {start:g}"
+        )
+    duration = None
+    if name == "doublet":
+        duration = number(f"{key}.duration", sub["duration"])
+        if duration <= 0:
+            raise StudyError(f"{key}.duration", f"must be > 0 s, got {duration:g}")
+    return StepSpec(amplitude=amplitude, start=start, duration=duration)
 
 
 _NEEDS = {

@@ -17,7 +17,9 @@ from jaxquad.study.errors import StudyError, integer, options
 PRECISIONS = ("float32", "float64")
 SAMPLERS = ("random", "sobol", "lhs", "saltelli")
 DISTRIBUTIONS = ("uniform", "normal", "truncnormal", "loguniform", "choice", "grid")
-REFERENCES = ("tracking", "hover")  # or a [scenario.reference] table: "user"
+#: The built-in references (note 15's tracking, r = 0, and a step or doublet of a [scenario.step] or
+#: [scenario.doublet] table); a [scenario.reference] table gives "user".
+REFERENCES = ("tracking", "hover", "step", "doublet")
 MODELS = ("nominal", "sampled")
 #: Bounds of ``sampler.samples`` (and of a ``samples`` override): the design is drawn up front in
 #: float64, samples x parameters, so a larger count needs more memory than a sweep's chunks do.
@@ -28,6 +30,7 @@ LATER_KEYS = (
     ("scenario", "disturbance_step", "continuous"),
     ("scenario", "reference_signal", None),
     ("scenario", "disturbance_signal", None),
+    ("scenario", "reference_step", None),
 )
 #: The same for every ``controllers`` entry.
 LATER_CONTROLLER_KEYS = (("factory", ""), ("sha256", ""), ("leaves", ()))
@@ -72,6 +75,17 @@ class SignalSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class StepSpec:
+    """A step or doublet reference (:func:`jaxquad.scenario.step_reference`): ``amplitude`` rad per
+    axis (roll, pitch, yaw) from ``start`` s; a doublet's halves last ``duration`` s each (None: a
+    step)."""
+
+    amplitude: tuple[float, float, float]
+    start: float
+    duration: float | None = None
+
+
+@dataclasses.dataclass(frozen=True)
 class ScenarioSpec:
     reference: str = "tracking"
     steps: int = 150
@@ -87,6 +101,7 @@ class ScenarioSpec:
     disturbance_step: str = "continuous"
     reference_signal: SignalSpec | None = None
     disturbance_signal: SignalSpec | None = None
+    reference_step: StepSpec | None = None
 
 
 @dataclasses.dataclass(frozen=True)

@@ -15,7 +15,7 @@ import numpy as np
 
 from jaxquad._arrays import device_array
 from jaxquad.params import NOMINAL_INERTIA, make_limits
-from jaxquad.scenario import Scenario, Sinusoid, constant, paper_reference
+from jaxquad.scenario import Scenario, Sinusoid, constant, paper_reference, step_reference
 from jaxquad.simulate import DEFAULT_YAW_ERROR_BOUND, Plant
 from jaxquad.study.controllers import build_controller
 from jaxquad.study.parameters import LoopInputs, apply_values
@@ -75,8 +75,11 @@ def nominal_inputs(study: Study, controller: str, samples: np.ndarray) -> LoopIn
     rows = lambda v: np.tile(np.asarray(v, float), (n, 1))  # noqa: E731
     if sc.reference_signal is not None:
         ref = build_signal(sc.reference_signal, dtype)
+    elif sc.reference_step is not None:
+        step = sc.reference_step
+        ref = step_reference(step.amplitude, step.start, duration=step.duration, dtype=dtype)
     else:
-        ref = paper_reference(sc.dt, dtype) if sc.reference == "tracking" else constant(0.0, dtype)
+        ref = paper_reference(dtype) if sc.reference == "tracking" else constant(0.0, dtype)
     if sc.disturbance_signal is not None:
         disturbance = _batch(build_signal(sc.disturbance_signal, dtype), n)
     else:
