@@ -522,20 +522,21 @@ def resume_command(
 
 
 def _sweep_folder(study: Path, out: Path | None) -> Path | None:
-    """The run folder ``jaxquad sweep`` writes in: ``--out``, else (as :func:`jaxquad.sweep.run_sweep`
-    names it) ``runs/`` and the study's name; None when the study file does not say."""
+    """The run folder ``jaxquad sweep`` writes in: ``--out``, else ``run_sweep``'s default for the
+    study's name; None when the study file does not say."""
     if out is not None:
         return out
     import tomllib
 
     from jaxquad.study.errors import StudyError
     from jaxquad.study.parse import read_study_text
+    from jaxquad.sweep.storage import default_out
 
     try:
         name = tomllib.loads(read_study_text(study)).get("name", study.stem)
     except (StudyError, tomllib.TOMLDecodeError, RecursionError):
         return None
-    return Path("runs") / name if isinstance(name, str) else None
+    return default_out(name) if isinstance(name, str) else None
 
 
 def _sweep_or_exit(ctx: typer.Context, folder, fn, *args, again_with: str = "resume", **kwargs):
@@ -768,8 +769,8 @@ def tune(
     (the tuned controller as a study table), OUT/tuned-study.toml (the study plus that controller,
     named <study>-tuned), OUT/curve.csv and learning-curve.png, OUT/heldout/ (a sweep of the original
     and the tuned controller on new plants, with its report) and OUT/summary.json. Bad options exit
-    with code 2; a step whose objective or gradient is not finite stops the descent, with a warning,
-    and at the first step (no step can be taken) exits with code 1, writing nothing.
+    with code 2. A step whose objective or gradient is not finite stops the descent, with a warning;
+    where the study's own gains give one (no step can be taken), it exits with code 1, writing nothing.
     """
     from jaxquad.errors import TuningError
     from jaxquad.search.tune import run_tune

@@ -90,7 +90,8 @@ def run(tmp_path_factory):
     study = root / "tiny.toml"
     study.write_text(STUDY)
     out = root / "run"
-    run_sweep(study, out=out, save_traces=2, progress=False)
+    # One device whatever an earlier test of this worker set up (the CLI asks for one per core).
+    run_sweep(study, out=out, save_traces=2, devices=1, progress=False)
     run_readings(out, progress=False)
     return out, build_report(out)
 

@@ -14,7 +14,7 @@ import pandas as pd
 from jaxquad.errors import StudyError
 from jaxquad.study.paper import parse_paper
 from jaxquad.study.parse import parse_study
-from jaxquad.sweep.storage import read_stored_study
+from jaxquad.sweep.storage import PYTHON_OBJECT_STUDY, read_stored_study
 
 
 def load_study_file(run_dir: Path, name: str, folder: Path | None = None):
@@ -22,7 +22,7 @@ def load_study_file(run_dir: Path, name: str, folder: Path | None = None):
     written (not the run's overrides of samples, seed and controllers, so that its ``[paper]`` table
     reads as it was written); ``folder`` is where the study found its files and modules."""
     text = read_stored_study(run_dir)
-    if text.startswith("# study given as a Python object"):  # storage.study_bytes
+    if text.startswith(PYTHON_OBJECT_STUDY):
         return text, None, None, "the study was given as a Python object; study.toml holds its validated form"
     try:
         data = tomllib.loads(text)

@@ -41,6 +41,7 @@ from jaxquad.sweep.storage import (
     MANIFEST,
     RunDir,
     check_out,
+    default_out,
     manifest_bytes,
     read_manifest,
     run_folder,
@@ -138,7 +139,7 @@ def run_sweep(
     if not isinstance(study, Study):
         path = Path(study)
         study = load_study(path)
-    out = run_folder(Path(out) if out is not None else Path("runs") / study.name)
+    out = run_folder(Path(out) if out is not None else default_out(study.name))
     given = {
         "samples": samples,
         "seed": seed,

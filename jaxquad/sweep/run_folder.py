@@ -28,6 +28,7 @@ from jaxquad.sweep.storage import (
     JOURNAL,
     LEGACY_SETTINGS,
     MANIFEST,
+    PYTHON_OBJECT_STUDY,
     STUDY,
     changed_code,
     check_rows,
@@ -207,7 +208,7 @@ def _check_files(out: Path, manifest: dict, key: str) -> None:
 def _study(out: Path, manifest: dict, text: str) -> tuple[Study | None, str]:
     """The study as it ran: ``study.toml`` with the manifest's samples, seed and controllers; or None
     and why it cannot be read again."""
-    if text.startswith("# study given as a Python object"):  # storage.study_bytes
+    if text.startswith(PYTHON_OBJECT_STUDY):
         return None, "the study was given as a Python object; study.toml holds its validated form"
     name = stored_study_name(out, manifest)
     settings = manifest.get("settings", {})

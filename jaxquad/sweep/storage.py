@@ -73,6 +73,11 @@ SEAL = "manifest_sha256"
 CHUNKS = "chunks"
 JOURNAL = "chunks.jsonl"
 LOCK = ".lock"
+#: How ``study.toml`` starts where the study was given as a Python object (:func:`study_bytes`): it
+#: holds the validated form, which no study file reads back.
+PYTHON_OBJECT_STUDY = "# study given as a Python object"
+#: Where a sweep writes by default: ``RUNS / <study name>`` (:func:`default_out`).
+RUNS = Path("runs")
 #: What a message about a folder that holds a sweep suggests.
 _ELSEWHERE = "resume it, or choose another folder"
 #: Settings a run folder that does not record them implicitly had (such folders ran 64-lane blocks).
@@ -665,13 +670,16 @@ def check_new_output(out: Path, marker: str, what: str) -> None:
     check_writable(out)
 
 
+def default_out(study_name: str) -> Path:
+    """The run folder of a sweep given no ``out``."""
+    return RUNS / study_name
+
+
 def study_bytes(study, path: Path | None) -> bytes:
     """What goes into ``study.toml``: the file itself, or the validated study for a Study object."""
     if path is not None:
         return Path(path).read_bytes()
-    return (
-        "# study given as a Python object; validated form:\n# " + json.dumps(study.to_json(), default=str)
-    ).encode()
+    return (f"{PYTHON_OBJECT_STUDY}; validated form:\n# " + json.dumps(study.to_json(), default=str)).encode()
 
 
 def stored_study_name(out: Path, manifest: dict) -> str:
@@ -706,7 +714,7 @@ def stored_study(out: Path, key: str = "run_dir") -> tuple[bytes, Study]:
     manifest = read_manifest(out, key)
     check_study_file(out, manifest, key)
     text = read_stored_study(out)
-    if text.startswith("# study given as a Python object"):  # study_bytes
+    if text.startswith(PYTHON_OBJECT_STUDY):
         raise RunFolderError(
             key,
             f"the sweep in {str(out)!r} was given its study as a Python object; resume it with "
