@@ -33,6 +33,7 @@ nav:
       - Gain tuning: tuning.md
       - Worst-case search: worst-case.md
       - Your own controller: controllers.md
+      - Your airframe: airframe.md
   - Inside jaxquad:
       - The model and its Python API: model.md
       - The QP solver: qp.md

@@ -74,12 +74,29 @@ def lqr_gains(inertia, dt, q_angle, q_rate, q_int, r) -> np.ndarray:
     return np.array(gains)
 
 
+#: Section 6's torque limits, N m: the input weight r is written for them (as the MPC family's W).
+PAPER_U_MAX = np.array([1.182, 1.182, 0.131])
+
+
 def make_controller(
-    *, dt, dtype, limits, q_angle=1.0, q_rate=0.05, q_int=0.2, r=1.0, inertia=NOMINAL_INERTIA
+    *, dt, dtype, limits, airframe=None, q_angle=1.0, q_rate=0.05, q_int=0.2, r=1.0, inertia=None
 ) -> LQRIntegral:
-    """The factory a study names. jaxquad passes dt, dtype and limits; the rest are the study's
-    ``options`` (the LQR weights, and the model inertia, kg m^2)."""
-    k = lqr_gains(inertia, float(dt), q_angle, q_rate, q_int, r)
+    """The factory a study names. jaxquad passes dt, dtype and limits, and the study's airframe
+    (``[plant]``) because the factory names ``airframe``; the rest are the study's ``options`` (the
+    LQR weights, and the model inertia, kg m^2: by default the airframe's, else Table 1's).
+
+    The input weight is normalised as the built-in MPCs' is (docs/airframe.md): r weighs the torque
+    as a fraction of the airframe's limits, so on an airframe with limits u_max it is r (u_ref /
+    u_max)^2 per axis, u_ref Section 6's limits; on the paper's airframe exactly r."""
+    if inertia is None:
+        inertia = NOMINAL_INERTIA if airframe is None else airframe.inertia
+    u_max = PAPER_U_MAX if airframe is None else airframe.torque_limits("paper")[0]
+    k = np.stack(
+        [
+            lqr_gains([j], float(dt), q_angle, q_rate, q_int, r * (u_ref / u) ** 2)[0]
+            for j, u_ref, u in zip(inertia, PAPER_U_MAX, u_max, strict=True)
+        ]
+    )
     as_array = lambda v: jnp.asarray(v, dtype)  # noqa: E731
     return LQRIntegral(
         k_angle=as_array(k[:, 0]),

@@ -11,6 +11,9 @@ CONTROLLER_NAMES = ("pid", "mpc", "afmpc", "do-afmpc")
 SCENARIOS = ("tracking", "hover-disturbance")
 #: The input-limit readings (note 7): Section 6's numbers, or derived from the rotor speeds (X or plus frame).
 LIMITS = ("paper", "motor-x", "motor-plus")
+#: The airframes a study's ``[plant] preset`` names (jaxquad.params.PRESETS), and the rotor layouts.
+PLANT_PRESETS = ("paper", "nano")
+FRAMES = ("x", "plus")
 #: The disturbance inside the plant step: a function of continuous time, evaluated at every RK4 stage,
 #: or held at its value at the sample time.
 DISTURBANCE_STEPS = ("continuous", "held")

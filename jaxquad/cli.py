@@ -38,6 +38,7 @@ from jaxquad.choices import (
     HORIZON_UPDATES,
     INPUT_WEIGHTS,
     LIMITS,
+    PLANT_PRESETS,
     PREVIOUS_INPUTS,
     SCENARIOS,
 )
@@ -189,6 +190,7 @@ def _run(ctx: typer.Context, fn, *args, hint=None, **kwargs):
     the key shown as the command's flag, and so does a file that cannot be written (:func:`_os_error`,
     followed by ``hint(error)`` when given); a run folder's warnings print as plain lines while it
     runs."""
+    from jaxquad.errors import StudyWarning
     from jaxquad.study.errors import OptionError, StudyError
     from jaxquad.sweep.storage import RunFolderWarning
 
@@ -197,7 +199,9 @@ def _run(ctx: typer.Context, fn, *args, hint=None, **kwargs):
             # A run folder's warning is what the command says it does (a chunk recomputed): printed,
             # every time, whatever filter the caller set.
             warnings.simplefilter("always", RunFolderWarning)
-            warnings.showwarning = functools.partial(_show_warning, warnings.showwarning, RunFolderWarning)
+            warnings.simplefilter("always", StudyWarning)
+            plain = (RunFolderWarning, StudyWarning)
+            warnings.showwarning = functools.partial(_show_warning, warnings.showwarning, plain)
             return fn(*args, **kwargs)
     except StudyError as e:  # an OptionError names a keyword, any other a key of the study file
         key = _flag(ctx, e.key) if isinstance(e, OptionError) else e.key
@@ -271,11 +275,23 @@ def simulate(
             "Default: 0 for tracking, 0.1 for hover-disturbance."
         ),
     ] = None,
-    steps: Annotated[int, typer.Option(help="Number of control samples (dt = 0.2 s).")] = 150,
+    steps: Annotated[int, typer.Option(help="Number of control samples.")] = 150,
+    dt: Annotated[
+        float,
+        typer.Option(help="Sample time, s; the built-in controllers are designed for it (docs/airframe.md)."),
+    ] = 0.2,
+    plant: Annotated[
+        str,
+        typer.Option(
+            help=f"The airframe: a preset ({', '.join(PLANT_PRESETS)}) or a TOML file with a [plant] table, "
+            "e.g. a study file; the built-in controllers are designed for its nominal description."
+        ),
+    ] = "paper",
     limits: Annotated[
         LimitsName,
         typer.Option(
-            help="Input limits: Section 6's numbers, or derived from the rotor speeds (X or plus frame)."
+            help="Input limits: the airframe's own (the paper preset: Section 6's numbers), or derived from "
+            "the rotor speeds (X or plus frame)."
         ),
     ] = "paper",
     precision: Annotated[Precision, typer.Option(help="Floating-point precision.")] = "float64",
@@ -363,7 +379,9 @@ def simulate(
         inertia_scale=inertia_scale,
         disturbance=disturbance,
         steps=steps,
+        dt=dt,
         limits=LimitsName(limits).value,
+        plant=plant,
         precision=Precision(precision).value,
         readings={k: v.value for k, v in given.items() if v is not None},
         disturbance_step=DisturbanceStep(disturbance_step).value,

@@ -56,3 +56,8 @@ class TuningError(JaxquadError, RuntimeError):
     gradient there, or every training loop diverged): valid options, a run that cannot finish;
     ``key`` is the tuned controller's study table (``controllers.NAME``), whose gains are at fault
     on the study's plants, and the message says what was non-finite and what to try."""
+
+
+class StudyWarning(UserWarning):
+    """A study that runs, but whose results a user should doubt before reading them (the message says
+    why: a plant far from a controller's model, a controller whose every loop failed)."""

@@ -14,6 +14,18 @@ pitch and pi on yaw: J < 2 * 2.5^2 + pi^2 = 22.4). Optimisers are thereby
 pushed away from divergence, never towards it, and the count of diverged
 samples is reported beside the value.
 
+With a chatter weight w (rad^2 s^2 / (N m)^2, so that J stays in rad^2) the
+cost adds ``w * sum over the axes of chatter^2``, the total variation of the
+applied input per second (:mod:`jaxquad.metrics`, N m/s): it trades some
+tracking for smoother inputs. An input within its rate limit du_max moves at most
+du_max per sample, so its chatter is below du_max / dt per axis; a diverged
+run's penalty adds w times :func:`chatter_bound`, that bound squared and
+summed, to stay above every such run. A zero weight (the default) leaves the
+tracking cost as it is, bit for bit. The other metrics of a controller's
+behaviour are not offered: the time at a limit counts samples (no gradient),
+and overshoot and rise time exist only on a step reference, where their
+gradient flows through one sample or two.
+
 Risk measures over a batch of J (``kind``):
 
 - ``mean``;
@@ -40,18 +52,47 @@ LEVEL = 0.95
 DIVERGED_COST = 25.0
 
 
-def cost(rmse_rad: Array, diverged: Array) -> Array:
+def chatter_bound(du_max: Array, dt: Array) -> Array:
+    """The largest ``sum over the axes of chatter^2`` of an input within its rate limit, (N m/s)^2:
+    ``du_max`` (..., 3) N m per sample, ``dt`` (...) s (see the module docstring)."""
+    return jnp.sum((du_max / dt[..., None]) ** 2, axis=-1)
+
+
+def cost(
+    rmse_rad: Array,
+    diverged: Array,
+    *,
+    chatter_nmps: Array | None = None,
+    chatter_weight: float = 0.0,
+    bound: Array | None = None,
+) -> Array:
     """Per-sample cost J (rad^2) from the per-axis RMSEs (..., 3) and the divergence flags (...);
     :data:`DIVERGED_COST` for a diverged run. The one definition of J: the closed loop's metrics
-    (:func:`tracking_cost`) and a results table's columns both go through it."""
+    (:func:`tracking_cost`) and a results table's columns both go through it.
+
+    Args:
+        chatter_nmps: (..., 3) the input's chatter, N m/s; needed with a weight.
+        chatter_weight: w of the module docstring, a Python float (static): 0 adds nothing.
+        bound: (...) :func:`chatter_bound` of the run's limits, for the diverged run's penalty.
+    """
     j = jnp.sum(rmse_rad**2, axis=-1)
     penalty = jnp.asarray(DIVERGED_COST, j.dtype)
+    if chatter_weight:  # a Python branch: without a weight J is the tracking cost's operations alone
+        j = j + chatter_weight * jnp.sum(chatter_nmps**2, axis=-1)
+        penalty = penalty + chatter_weight * jax.lax.stop_gradient(bound)
     return jnp.where(diverged | ~jnp.isfinite(j), penalty, j)
 
 
-def tracking_cost(metrics: Metrics) -> Array:
-    """Per-sample cost J (rad^2) of a closed loop's metrics; :data:`DIVERGED_COST` for a diverged run."""
-    return cost(metrics.rmse_rad, metrics.diverged)
+def tracking_cost(metrics: Metrics, *, chatter_weight: float = 0.0, bound: Array | None = None) -> Array:
+    """Per-sample cost J (rad^2) of a closed loop's metrics (:func:`cost`); :data:`DIVERGED_COST`
+    (plus the chatter's bound with a weight) for a diverged run."""
+    return cost(
+        metrics.rmse_rad,
+        metrics.diverged,
+        chatter_nmps=metrics.chatter_nmps,
+        chatter_weight=chatter_weight,
+        bound=bound,
+    )
 
 
 def risk(costs: Array, kind: str) -> Array:

@@ -11,6 +11,7 @@ speed range through the motor mixer instead, for either frame layout.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Literal
 
 import jax
@@ -181,3 +182,119 @@ def saturate(u: Array, u_prev: Array, limits: InputLimits) -> Array:
     lo = jnp.maximum(-limits.u_max, jnp.where(known, u_prev - limits.du_max, -jnp.inf))
     hi = jnp.minimum(limits.u_max, jnp.where(known, u_prev + limits.du_max, jnp.inf))
     return jnp.clip(u, lo, hi)
+
+
+@dataclasses.dataclass(frozen=True)
+class Airframe:
+    """A quadrotor as a study describes it: plain numbers (hashable, JSON-ready), from which the
+    plant's :class:`QuadParams`, its input limits and every built-in controller's design are derived.
+
+    Attributes:
+        preset: the preset it is (:data:`PRESETS`), or ``custom``.
+        inertia: (3,) principal inertias, kg m^2.
+        mass: kg. arm_length: m (centre to rotor). k_thrust: N / (rad/s)^2. k_drag: N m / (rad/s)^2.
+        omega_min, omega_max: rotor speed range, rad/s.
+        frame: ``x`` or ``plus`` (:func:`mixer_matrix`).
+        u_max: (3,) torque limits, N m, or None: derived from the rotors (:func:`motor_limits`).
+        du_max: (3,) torque-rate limit, N m per sample.
+        actuator_lag: (3,) first-order time constant between commanded and applied torque, s (0: none).
+        input_delay: whole control samples between a command and its application (0: none).
+        sensor_bias: (6,) constant bias on the measured state [phi, p, theta, q, psi, r], rad and rad/s.
+        source: where the numbers come from.
+    """
+
+    preset: str
+    inertia: tuple[float, float, float]
+    mass: float
+    arm_length: float
+    k_thrust: float
+    k_drag: float
+    omega_min: float
+    omega_max: float
+    frame: str = "x"
+    u_max: tuple[float, float, float] | None = None
+    du_max: tuple[float, float, float] = (0.709, 0.709, 0.709)
+    actuator_lag: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    input_delay: int = 0
+    sensor_bias: tuple[float, ...] = (0.0,) * 6
+    source: str = ""
+
+    def quad_params(self, dtype=None) -> QuadParams:
+        dtype = dtype or default_dtype()
+        f = lambda v: device_array(v, dtype)  # noqa: E731
+        return QuadParams(
+            inertia=f(self.inertia),
+            mass=f(self.mass),
+            arm_length=f(self.arm_length),
+            k_thrust=f(self.k_thrust),
+            k_drag=f(self.k_drag),
+            omega_min=f(self.omega_min),
+            omega_max=f(self.omega_max),
+        )
+
+    def torque_limits(self, reading: str = "paper") -> tuple[np.ndarray, np.ndarray]:
+        """(u_max, du_max), (3,) float64 each, N m and N m per sample, of the limits a reading puts in
+        force (note 7): ``paper``, the airframe's own (its ``u_max``, else derived from its rotors and
+        frame); ``motor-x`` / ``motor-plus``, derived from its rotors for that frame."""
+        if reading not in LIMITS:
+            raise ValueError(f"limits must be one of {', '.join(LIMITS)}; got {reading!r}")
+        du_max = np.asarray(self.du_max, float)
+        if reading == "paper" and self.u_max is not None:
+            return np.asarray(self.u_max, float), du_max
+        frame = self.frame if reading == "paper" else reading.removeprefix("motor-")
+        with jax.enable_x64(True):  # the rotors' numbers, not their float32 rounding
+            derived = motor_limits(self.quad_params(np.float64), frame, du_max=du_max)
+        return np.asarray(derived.u_max, float), du_max
+
+    def input_limits(self, reading: str = "paper", dtype=None) -> InputLimits:
+        """:meth:`torque_limits` in ``dtype``; the paper preset's are :func:`make_limits`' (Section
+        6's numbers, or the rotors' formed in ``dtype``), as before there were airframes."""
+        dtype = dtype or default_dtype()
+        if self.preset == "paper":
+            return make_limits(reading, dtype)
+        u_max, du_max = self.torque_limits(reading)
+        return InputLimits(u_max=device_array(u_max, dtype), du_max=device_array(du_max, dtype))
+
+    @property
+    def effects(self) -> bool:
+        """Whether any actuator or sensor effect is on (otherwise the loop is today's, bit for bit)."""
+        return any(self.actuator_lag) or self.input_delay > 0 or any(self.sensor_bias)
+
+
+#: The airframes a study names by ``[plant] preset`` (docs/airframe.md gives their sources).
+PRESETS: dict[str, Airframe] = {
+    "paper": Airframe(
+        preset="paper",
+        inertia=NOMINAL_INERTIA,
+        mass=1.545,
+        arm_length=0.255,
+        k_thrust=5.84e-6,
+        k_drag=1.168e-7,
+        omega_min=805.0,
+        omega_max=1100.0,
+        frame="x",
+        u_max=(1.182, 1.182, 0.131),
+        du_max=(0.709, 0.709, 0.709),
+        source="the paper's Table 1 and Section 6's limits",
+    ),
+    # A Crazyflie 2.x-class nano quadrotor: inertia from Foerster (2015, ETH, system identification
+    # of the Crazyflie 2.0), mass and arm from Bitcraze's datasheet (27 g, 92 mm motor to motor),
+    # thrust coefficient from Luis & Le Ny (2016; 3.16e-10 N/rpm^2), yaw torque per thrust 0.00596 m
+    # (Foerster), rotor speeds 0..2300 rad/s (about 60 g of thrust in all). Limits from the rotors:
+    # 9.9e-3 N m roll and pitch, 1.8e-3 N m yaw; no rate limit beyond the amplitude's (the rotors'
+    # dynamics are the actuator lag's to model).
+    "nano": Airframe(
+        preset="nano",
+        inertia=(1.66e-5, 1.66e-5, 2.93e-5),
+        mass=0.027,
+        arm_length=0.046,
+        k_thrust=2.88e-8,
+        k_drag=1.72e-10,
+        omega_min=0.0,
+        omega_max=2300.0,
+        frame="x",
+        u_max=None,
+        du_max=(0.02, 0.02, 0.004),
+        source="Crazyflie 2.x class: Foerster 2015, Luis & Le Ny 2016, Bitcraze datasheet",
+    ),
+}

@@ -82,6 +82,9 @@ class Scenario:
             sample's key and k only, never on batching.
         steps: static number of control samples N.
         noisy: static; False skips the noise generation altogether.
+        sensor_bias: (6,) constant bias on the measured state [phi, p, theta, q, psi, r] (rad,
+            rad/s); used only when ``biased`` (None is fine without it).
+        biased: static; False adds no bias, not even a zero one (the program of a loop without it).
     """
 
     reference: Sinusoid
@@ -92,13 +95,19 @@ class Scenario:
     noise_key: Array = None
     steps: int = static_field(default=PAPER_STEPS)
     noisy: bool = static_field(default=False)
+    sensor_bias: Array = None
+    biased: bool = static_field(default=False)
 
     def measure(self, x: Array, k: Array) -> Array:
-        """What the controller sees at sample k: the state, plus noise if ``noisy``."""
-        if not self.noisy:
-            return x
-        noise = jax.random.normal(jax.random.fold_in(self.noise_key, k), x.shape, x.dtype)
-        return x + self.noise_std * noise
+        """What the controller sees at sample k: the state, plus noise if ``noisy``, plus the bias
+        if ``biased``."""
+        measured = x
+        if self.noisy:
+            noise = jax.random.normal(jax.random.fold_in(self.noise_key, k), x.shape, x.dtype)
+            measured = measured + self.noise_std * noise
+        if self.biased:
+            measured = measured + self.sensor_bias
+        return measured
 
 
 def paper_reference(dtype=None) -> Sinusoid:

@@ -40,9 +40,11 @@ def applied(values: dict, controller: str = "d"):
 
 
 SIGNALS = ("reference_scale", "reference_shift_s", "disturbance_scale", "disturbance_shift_s")
+#: The actuator and sensor effects add leaves the nominal loop does not have: tests/test_effects.py.
+EFFECTS = tuple(n for n in PLANT_AND_SCENARIO if n.startswith(("actuator_lag", "input_delay", "sensor_bias")))
 
 
-@pytest.mark.parametrize("name", [n for n in PLANT_AND_SCENARIO if n not in SIGNALS])
+@pytest.mark.parametrize("name", [n for n in PLANT_AND_SCENARIO if n not in SIGNALS + EFFECTS])
 def test_plant_and_scenario_entries_set_their_leaf_and_nothing_else(name):
     base, new = applied({name: V})
     where = {

@@ -247,7 +247,9 @@ def test_the_report_opens_with_its_results_and_shows_no_markup_or_paths(run):
     change = wide.loc[both, "pid"].mean() / wide.loc[both, "do-afmpc"].mean() - 1
     assert rows["pid"][2].startswith(f"{100 * change:+.1f}% [")
     assert rows["do-afmpc"][2] == "(baseline)"
-    assert rows["pid"][4] == f"{int((~ok['pid']).sum())} / 16"
+    # Beside the mean, the samples it is over: pid's valid ones, of 16, and the diverged.
+    used, failed = int((ok["pid"] & np.isfinite(wide["pid"])).sum()), int((~ok["pid"]).sum())
+    assert used == 16 - failed and rows["pid"][4] == f"{used} of 16 ({failed} diverged)"
     # No literal markdown, no file of the development tree.
     visible = re.sub(r"<(style|script)[^>]*>.*?</\1>", " ", html, flags=re.S)
     for literal in ("\\|", "**", "`", "docs/", "shared/", "README"):

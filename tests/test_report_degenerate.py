@@ -5,6 +5,7 @@ failures."""
 
 import html as html_mod
 import re
+import warnings
 
 import numpy as np
 import pandas as pd
@@ -107,19 +108,22 @@ def root(tmp_path_factory):
 @pytest.fixture(scope="module")
 def all_failed(root):
     """x0 beyond the attitude bound (1.5 rad): every sample diverges at its first step. One controller
-    of the two, a Saltelli design (Sobol' indices) and saved traces."""
-    return _sweep(
-        root,
-        "all-failed",
-        method="saltelli",
-        samples=16,
-        reference="tracking",
-        x0="x0 = [1.7, 0.0, 0.0, 0.0, 0.0, 0.0]",
-        noise=NOISY,
-        claims="",
-        controllers=["pid"],
-        save_traces=2,
-    )
+    of the two, a Saltelli design (Sobol' indices) and saved traces. The sweep may warn that every loop
+    diverged: here that is the point."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r".*every one of its \d+ loops diverged")
+        return _sweep(
+            root,
+            "all-failed",
+            method="saltelli",
+            samples=16,
+            reference="tracking",
+            x0="x0 = [1.7, 0.0, 0.0, 0.0, 0.0, 0.0]",
+            noise=NOISY,
+            claims="",
+            controllers=["pid"],
+            save_traces=2,
+        )
 
 
 def test_every_sample_failed(all_failed):
@@ -134,10 +138,15 @@ def test_every_sample_failed(all_failed):
     # The failures are counted, in the sentence and in the table.
     assert "Every sample failed: pid 16 of 16 (16 diverged)." in text
     assert "pid 16 16 (100.0%) 0 (0.0%) 0 (0.0%) 16 (100.0%)" in text
+    # Beside every mean, how many samples it is over and how many failed.
     assert (
-        "failed samples 16" in text
-        and "RMSE norm (3 axes) of pid controller mean [95% CI] [deg] failed pid - 16 / 16" in text
+        "mean over 0 of 16 (16 diverged)" in text
+        and "RMSE norm (3 axes) of pid controller mean [95% CI] [deg] mean over pid - 0 of 16 (16 diverged)"
+        in text
     )
+    # The new metrics, NaN or not, are '-'; the tracking reference has no settling time at all.
+    assert re.search(r"chatter roll \[N m/s ?\] - ", text) and "saturation time yaw [s] - " in text
+    assert "settling time [s] n/a (reference does not settle)" in text and "overshoot roll" not in text
     assert "pid inertia_x no sample survived - - 0" in text
     assert "pid inertia_x - -" in text  # the Sobol' indices of a study where nothing survived
     assert not NAN_PRINTED.search(text)
@@ -180,7 +189,9 @@ def test_one_sample(one_sample):
     assert f"0 of 1 steps hold: pid-slow < pid: {one_pair}" in text
     # A relative difference of one pair is shown, without a CI, and says why.
     assert re.search(
-        r"pid-slow 23\.\d+ [+-]\d+\.\d% \(1 pair: not enough finite samples for a CI\) 0% 0 / 1", text
+        r"pid-slow 23\.\d+ [+-]\d+\.\d% \(1 pair: not enough finite samples for a CI\) 0% "
+        r"1 of 1 \(0 diverged\)",
+        text,
     )
     # The steady-state RMSE needs more than 25 steps: NaN for every sample, so no pair.
     assert "pid-slow steady-state RMSE, mean of 3 axes 0 - no finite pair -" in text
@@ -213,11 +224,13 @@ def test_constant_metric(constant):
     assert (
         "pid inertia_x constant: 0 deg - - 16" in text and "pid-slow inertia_x constant: 0 deg - - 16" in text
     )
-    assert "pid-slow 0 [0, 0] undefined: baseline mean 0 50% 0 / 16" in text
+    assert "pid-slow 0 [0, 0] undefined: baseline mean 0 50% 16 of 16 (0 diverged)" in text
     assert "relative change undefined (pid's mean is 0), win rate 50%, n = 16 pairs" in text
     assert "pid-slow < pid not significant (relative change undefined)" in text
     assert "pid inertia_x - -" in text
     assert "Failed samples: pid 0 of 16 (0 diverged); pid-slow 0 of 16 (0 diverged)." in text
+    # Hover settles: a settling time, but no step to overshoot.
+    assert "settling time [s] " in text and "does not settle" not in text and "overshoot roll" not in text
     assert not NAN_PRINTED.search(text)
     assert np.isfinite(stats.describe(res, [KEY_METRIC])["mean_ci_low"]).all()  # a real CI: [0, 0]
     # Nothing to apportion: no Sobol' index, rather than scipy's 0 from 0 / 0.

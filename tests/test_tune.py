@@ -11,6 +11,7 @@ import textwrap
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pandas as pd
 import pytest
 from conftest import traced
 from typer.testing import CliRunner
@@ -19,7 +20,7 @@ from jaxquad._pytree import replace
 from jaxquad.cli import app
 from jaxquad.controllers import make_controller
 from jaxquad.errors import TuningError
-from jaxquad.objective import DIVERGED_COST, risk, tracking_cost
+from jaxquad.objective import DIVERGED_COST, chatter_bound, cost, risk, tracking_cost
 from jaxquad.report import build_report
 from jaxquad.scenario import paper_scenario
 from jaxquad.search import tune as tn
@@ -106,6 +107,32 @@ def test_tracking_cost_penalises_divergence():
     assert float(tracking_cost(good)) == pytest.approx(float(jnp.sum(good.rmse_rad**2)))
 
 
+def test_the_chatter_term_adds_its_weighted_squares_and_keeps_the_penalty_above():
+    rng = np.random.default_rng(2)
+    rmse, chatter = rng.uniform(0, 0.3, (6, 3)), rng.uniform(0, 2, (6, 3))
+    diverged = np.array([False, True, False, False, True, False])
+    du_max, dt = np.array([0.709, 0.709, 0.2]), 0.2
+    bound = float(chatter_bound(jnp.asarray(du_max), jnp.asarray(dt)))
+    assert bound == pytest.approx(np.sum((du_max / dt) ** 2), rel=1e-15)
+    # No weight: the tracking cost, bit for bit, whatever chatter is given.
+    plain = cost(jnp.asarray(rmse), jnp.asarray(diverged))
+    np.testing.assert_array_equal(
+        plain, cost(jnp.asarray(rmse), jnp.asarray(diverged), chatter_nmps=jnp.asarray(chatter))
+    )
+    w = 0.05
+
+    def weighted(c):
+        return cost(jnp.asarray(rmse), jnp.asarray(diverged), chatter_nmps=c, chatter_weight=w, bound=bound)
+
+    expected = np.where(diverged, DIVERGED_COST + w * bound, (rmse**2).sum(-1) + w * (chatter**2).sum(-1))
+    np.testing.assert_allclose(weighted(jnp.asarray(chatter)), expected, rtol=1e-14)
+    grad = jax.grad(lambda c: jnp.sum(weighted(c)))(jnp.asarray(chatter))
+    np.testing.assert_allclose(grad, np.where(diverged[:, None], 0.0, 2 * w * chatter), rtol=1e-14)
+    # Any input within its rate limit chatters less than the bound, so a diverged run costs more.
+    moves = rng.uniform(-1, 1, (1000, 3)) * du_max
+    assert np.sum((np.abs(moves).sum(0) / (1000 * dt)) ** 2) < bound
+
+
 @pytest.mark.slow
 def test_gradient_window_keeps_values_and_is_exact_when_longer_than_the_run():
     # The window is simulate's, the same for every controller: PID (its integral carries the state
@@ -177,6 +204,7 @@ def test_tuning_lowers_the_held_out_objective_without_recompiling(tmp_path):
         ({"seed": 2, "test_seed": 2}, "test_seed: must differ from seed"),
         ({"learning_rate": -1.0}, "learning_rate: must be a positive number"),
         ({"train_samples": 1}, "train_samples: must be >= 2"),
+        ({"chatter_weight": -1.0}, "chatter_weight: must be >= 0, got -1.0"),
     ],
 )
 def test_tune_rejects_bad_options_before_writing(tmp_path, kwargs, message):
@@ -359,6 +387,29 @@ def test_a_nonfinite_step_stops_the_descent_and_is_reported(tmp_path):
     assert len(rows) == 1 + 3 and rows[-1].split(",")[2] == ""  # steps 0..2; step 2's |grad| NaN
     tuned = load_study(tmp_path / "t" / "tuned-study.toml").controller("mine-tuned").leaves_dict
     assert float(np.asarray(tuned["gain"])) == pytest.approx(after, rel=1e-12)
+
+
+def test_a_chatter_weight_joins_the_objective_in_training_and_on_the_held_out_batch(tmp_path):
+    path = slope_study(tmp_path, "")
+    res = tune_slope(path, tmp_path / "t", "--steps", "2", "--chatter-weight", "0.5")
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "t" / "summary.json").read_text())
+    assert summary["chatter_weight"] == 0.5
+    # The held-out objective, by hand from the held-out sweep's columns (no loop diverges here: the
+    # penalty and its bound do not enter, test_the_chatter_term_... checks them).
+    held = pd.read_parquet(tmp_path / "t" / "heldout" / "results.parquet")
+    assert not held["diverged"].any()
+    for c, key in (("mine", "before"), ("mine-tuned", "after")):
+        g = held[held.controller == c]
+        rmse = g[[f"rmse_{a}_rad" for a in ("roll", "pitch", "yaw")]].to_numpy(np.float64)
+        chatter = g[[f"chatter_{a}_nmps" for a in ("roll", "pitch", "yaw")]].to_numpy(np.float64)
+        j = (rmse**2).sum(1) + 0.5 * (chatter**2).sum(1)
+        assert summary[f"heldout_objective_{key}"] == pytest.approx(j.mean(), rel=1e-12)
+    # The same tuning without a weight minimises the tracking cost alone: a lower objective.
+    res = tune_slope(path, tmp_path / "u", "--steps", "2")
+    plain = json.loads((tmp_path / "u" / "summary.json").read_text())
+    assert plain["chatter_weight"] == 0.0
+    assert plain["train_objective_before"] < summary["train_objective_before"]
 
 
 @pytest.mark.parametrize(

@@ -37,6 +37,7 @@ from jaxquad.report.sections.statistics import (
     traces_section,
 )
 from jaxquad.report.source import load_study_file, read_search
+from jaxquad.study.mismatch import all_failed, model_mismatch
 from jaxquad.study.parameters import unit_of
 from jaxquad.sweep.run_folder import Run, load_run, read_readings, read_traces
 from jaxquad.sweep.storage import study_folder
@@ -141,6 +142,7 @@ def collect(run_dir: Path, helper=None) -> Report:
         inp.shared.params,
         # Where the study cannot be read again, the study file's own note says why.
         (inp.load_note, run.note if run.study is not None else ""),
+        warnings=(*(model_mismatch(study) if study is not None else ()), *all_failed(res)),
     )
     baseline = inp.baseline
     source = paper.source if paper is not None and paper.source else "paper"

@@ -57,7 +57,9 @@ def display(metric: str) -> tuple[str, float, str]:
     """(label, factor, unit) to show a metric: rad values become deg."""
     label = _LABELS.get(metric)
     if label is None:
-        stem = metric.removesuffix("_rad").removesuffix("_s").removesuffix("_fraction")
+        stem = metric
+        for unit in ("_rad", "_s", "_fraction", "_nmps"):
+            stem = stem.removesuffix(unit)
         for prefix, name in (
             ("rmse_steady_", "steady RMSE "),
             ("rmse_", "RMSE "),
@@ -74,6 +76,8 @@ def display(metric: str) -> tuple[str, float, str]:
         return label, math.degrees(1.0), "deg"
     if metric.endswith("_s"):
         return label, 1.0, "s"
+    if metric.endswith("_nmps"):
+        return label, 1.0, "N m/s"
     if metric == "control_effort":
         return label, 1.0, "N^2 m^2 s"
     if metric == "us_per_step":

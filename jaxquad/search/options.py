@@ -40,8 +40,13 @@ class TuneOptions:
     )
     objective: str = _option(
         "mean",
-        "Risk of the per-sample cost J = sum of squared per-axis RMSE over the batch.",
+        "Risk over the batch of the per-sample cost J = sum of squared per-axis RMSE (+ the chatter term).",
         choices=OBJECTIVES,
+    )
+    chatter_weight: float = _option(
+        0.0,
+        "Weight w of the input's chatter in J: J += w * sum of squared per-axis chatter (total variation "
+        "of u per second, N m/s), w in rad^2 s^2/(N m)^2; 0 (default): tracking alone.",
     )
     controller: str | None = _option(
         None,

@@ -6,9 +6,10 @@ another seed (``test_seed``, default ``seed + 1``), so the reported improvement 
 training fit.
 
 The objective is a risk measure (mean, p95 or CVaR, :mod:`jaxquad.objective`) of the per-sample
-tracking cost over the batch. Its gradient comes from ``jax.grad`` through the vmapped closed loop
-(the QP by implicit differentiation, :mod:`jaxquad.qp`). Each step is one jitted
-``value_and_grad``: compiled once, reused for every step (the parameters are traced leaves).
+tracking cost over the batch, with ``chatter_weight`` times the input's squared chatter added
+(:func:`jaxquad.objective.cost`; 0 by default: tracking alone). Its gradient comes from ``jax.grad``
+through the vmapped closed loop (the QP by implicit differentiation, :mod:`jaxquad.qp`). Each step is
+one jitted ``value_and_grad``: compiled once, reused for every step (the parameters are traced leaves).
 
 Gradients are truncated every ``gradient_window`` samples (default
 :data:`jaxquad.search.options.DEFAULT_GRADIENT_WINDOW`,
@@ -61,13 +62,13 @@ from jaxquad._pytree import replace
 from jaxquad.controllers.user import UserController, float_leaves, with_leaves
 from jaxquad.dynamics import AXES
 from jaxquad.errors import TuningError
-from jaxquad.objective import DIVERGED_COST, OBJECTIVES, cost, risk, tracking_cost
+from jaxquad.objective import OBJECTIVES, chatter_bound, cost, risk, tracking_cost
 from jaxquad.report import figures
 from jaxquad.search.options import TuneOptions
 from jaxquad.simulate import simulate
 from jaxquad.study.controllers import build_controller, named_controller
 from jaxquad.study.design import draw_design
-from jaxquad.study.errors import OptionError, StudyError, integer, options, positive
+from jaxquad.study.errors import OptionError, StudyError, integer, number, options, positive
 from jaxquad.study.parameters import family
 from jaxquad.study.parse import load_study, read_study_text, study_folder, study_from_text
 from jaxquad.study.spec import MAX_SEED, ControllerSpec, Study
@@ -310,6 +311,8 @@ def _checked(asked: TuneSpec) -> TuneSpec:
         raise StudyError("objective", f"must be one of {', '.join(OBJECTIVES)}; got {asked.objective!r}")
     if asked.gradient_window is not None:
         integer("gradient_window", asked.gradient_window, 1, 100_000)
+    if number("chatter_weight", asked.chatter_weight) < 0:
+        raise StudyError("chatter_weight", f"must be >= 0, got {asked.chatter_weight!r}")
     seed = study.sampler.seed if asked.seed is None else integer("seed", asked.seed, 0, MAX_SEED)
     test_seed = seed + 1 if asked.test_seed is None else integer("test_seed", asked.test_seed, 0, MAX_SEED)
     if test_seed == seed:
@@ -336,6 +339,7 @@ def _checked(asked: TuneSpec) -> TuneSpec:
         out=out,
         learning_rate=positive("learning_rate", asked.learning_rate),
         clip=positive("clip", asked.clip),
+        chatter_weight=float(asked.chatter_weight),
     )
 
 
@@ -353,7 +357,9 @@ def loss_function(spec: TuneSpec):
         )
         run = functools.partial(simulate, gradient_window=spec.gradient_window)
         metrics = jax.vmap(run)(ctrl, inputs.scenario, inputs.plant).metrics
-        costs = tracking_cost(metrics)
+        weighted = spec.chatter_weight  # the bound only with a weight: the default loss is as before
+        bound = chatter_bound(inputs.controller.limits.du_max, inputs.scenario.dt) if weighted else None
+        costs = tracking_cost(metrics, chatter_weight=spec.chatter_weight, bound=bound)
         return risk(costs, spec.objective), (costs, metrics.diverged)
 
     return loss
@@ -454,7 +460,7 @@ def _descend(spec: TuneSpec, inputs) -> _Descent:
                 raise _cannot_start(
                     spec,
                     f"every one of the {spec.train_samples} training loops diverged, so J is the constant "
-                    f"penalty ({DIVERGED_COST:g} rad^2) and its gradient zero",
+                    f"penalty ({float(np.max(costs)):g} rad^2) and its gradient zero",
                     "checking the study's plants with a sweep (jaxquad sweep), or starting from gains "
                     "that keep some loops within bounds",
                 )
@@ -491,8 +497,9 @@ def _tune(spec: TuneSpec) -> TuneResult:
         controllers=[spec.controller, spec.tuned_name],
         progress=spec.progress,
     ).results
+    weighted = {"chatter_weight": spec.chatter_weight, "bound": _chatter_bound(spec.study)}
     before, after = (
-        heldout_objective(heldout, c, spec.objective) for c in (spec.controller, spec.tuned_name)
+        heldout_objective(heldout, c, spec.objective, **weighted) for c in (spec.controller, spec.tuned_name)
     )
     diverged = {
         c: int(heldout.loc[heldout.controller == c, "diverged"].sum())
@@ -504,6 +511,7 @@ def _tune(spec: TuneSpec) -> TuneResult:
         "tuned_controller": spec.tuned_name,
         "params": list(spec.params),
         "objective": spec.objective,
+        "chatter_weight": spec.chatter_weight,
         "train_samples": spec.train_samples,
         "test_samples": spec.test_samples,
         "seed": spec.seed,
@@ -544,13 +552,33 @@ def _tune(spec: TuneSpec) -> TuneResult:
     )
 
 
-def heldout_objective(results: pd.DataFrame, controller: str, objective: str) -> float:
+def _chatter_bound(study: Study) -> float:
+    """:func:`jaxquad.objective.chatter_bound` of the study's input limits and sample time."""
+    sc = study.scenario
+    du_max = np.asarray(sc.airframe.input_limits(sc.limits).du_max, np.float64)
+    return float(chatter_bound(du_max, np.asarray(sc.dt, np.float64)))
+
+
+def heldout_objective(
+    results: pd.DataFrame, controller: str, objective: str, *, chatter_weight: float = 0.0, bound: float = 0.0
+) -> float:
     """The objective of ``controller`` on a sweep's results, by the cost and risk of training (in
-    float64: the stored metrics are exact in it, whatever the study's precision)."""
+    float64: the stored metrics are exact in it, whatever the study's precision); ``chatter_weight``
+    and ``bound`` as :func:`jaxquad.objective.cost` takes them."""
     g = results[results.controller == controller].sort_values("sample")
-    rmse = np.stack([g[f"rmse_{a}_rad"].to_numpy(np.float64) for a in AXES], axis=-1)
+    per_axis = lambda stem, unit: np.stack(  # noqa: E731
+        [g[f"{stem}_{a}_{unit}"].to_numpy(np.float64) for a in AXES], axis=-1
+    )
+    chatter = per_axis("chatter", "nmps") if chatter_weight else None
     with precision("float64"):
-        return float(risk(cost(jnp.asarray(rmse), jnp.asarray(g["diverged"].to_numpy(bool))), objective))
+        costs = cost(
+            jnp.asarray(per_axis("rmse", "rad")),
+            jnp.asarray(g["diverged"].to_numpy(bool)),
+            chatter_nmps=None if chatter is None else jnp.asarray(chatter),
+            chatter_weight=chatter_weight,
+            bound=jnp.asarray(bound),
+        )
+        return float(risk(costs, objective))
 
 
 def user_table(spec, name: str, leaves: dict | None = None) -> str:

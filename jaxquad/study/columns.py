@@ -18,11 +18,21 @@ from jaxquad.dynamics import AXES
 from jaxquad.metrics import Metrics
 
 #: Metrics fields with one value per axis, (3,) per sample.
-PER_AXIS = ("rmse_rad", "rmse_steady_rad", "max_abs_error_rad", "time_at_limit_fraction")
+PER_AXIS = (
+    "rmse_rad",
+    "rmse_steady_rad",
+    "max_abs_error_rad",
+    "time_at_limit_fraction",
+    "chatter_nmps",
+    "saturation_time_s",
+    "overshoot_fraction",
+    "rise_time_s",
+)
 
 
 def axis_columns(field: str) -> tuple[str, ...]:
-    """``rmse_rad`` -> (``rmse_roll_rad``, ``rmse_pitch_rad``, ``rmse_yaw_rad``)."""
+    """``rmse_rad`` -> (``rmse_roll_rad``, ``rmse_pitch_rad``, ``rmse_yaw_rad``): the axis goes before
+    the unit, the field's last word (one word: ``chatter_nmps`` is in N m/s)."""
     stem, _, unit = field.rpartition("_")
     return tuple(f"{stem}_{a}_{unit}" for a in AXES)
 
@@ -42,7 +52,10 @@ def flatten(metrics: Metrics, cert: Certificate) -> dict[str, np.ndarray]:
     return out
 
 
-#: Metrics summarised per controller (summary.csv, the report's statistics), in this order.
+#: Metrics summarised per controller (summary.csv, the report's statistics), in this order. New ones
+#: go at the end: ``benchmarks/compare_studies.py`` holds the rows an old record has to their bits and
+#: reports the others as added. ``reference_settles`` is a flag, its mean the share of the samples
+#: whose reference settles (a settling time means something only there, :mod:`jaxquad.metrics`).
 SUMMARY_METRICS = (
     *axis_columns("rmse_rad"),
     *axis_columns("rmse_steady_rad"),
@@ -54,6 +67,11 @@ SUMMARY_METRICS = (
     "qp_nonconverged_fraction",
     "cert_spectral_radius",
     "cert_observer_contraction",
+    *axis_columns("chatter_nmps"),
+    *axis_columns("saturation_time_s"),
+    *axis_columns("overshoot_fraction"),
+    *axis_columns("rise_time_s"),
+    "reference_settles",
 )
 #: Metrics computed from the per-axis columns (:func:`jaxquad.analysis.claims.with_derived`).
 DERIVED = {
@@ -63,5 +81,10 @@ DERIVED = {
 }
 #: Per-controller figures from timing.csv rather than results.parquet.
 TIMING_METRICS = ("us_per_step",)
-#: What a ``[paper]`` claim or table column may name.
-METRICS = (*SUMMARY_METRICS, *axis_columns("time_at_limit_fraction"), *DERIVED, *TIMING_METRICS)
+#: What a ``[paper]`` claim or table column may name: the metrics, not the flag of the reference.
+METRICS = (
+    *(m for m in SUMMARY_METRICS if m != "reference_settles"),
+    *axis_columns("time_at_limit_fraction"),
+    *DERIVED,
+    *TIMING_METRICS,
+)

@@ -9,6 +9,7 @@ may also sample (``sigma_deg``, ``wn``, ...) take their bounds from the paramete
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from typing import Any
 
 import jax
@@ -17,11 +18,12 @@ import numpy as np
 
 from jaxquad._arrays import device_array
 from jaxquad._pytree import replace
-from jaxquad.controllers import CONTROLLER_NAMES, make_controller
+from jaxquad.controllers import CONTROLLER_NAMES
 from jaxquad.controllers.base import PREVIOUS_INPUTS
+from jaxquad.controllers.design import MODEL_INERTIA, design
 from jaxquad.controllers.mpc import CONSTRAINTS, HORIZON_UPDATES, INPUT_WEIGHTS
 from jaxquad.controllers.user import check_controller, float_leaves, wrap
-from jaxquad.params import default_dtype, make_limits
+from jaxquad.params import PRESETS, Airframe, default_dtype
 from jaxquad.study.errors import StudyError, boolean, choice, integer, number, table, text, vector
 from jaxquad.study.parameters import CONTROLLER_OPTIONS, Bounds, family, user_field
 from jaxquad.study.spec import ControllerSpec
@@ -47,7 +49,10 @@ def _sampled(fam: str, name: str, kind: str = "float") -> Option:
 
 _INT = Option("int", Bounds(1, MAX_STATIC))
 _PREVIOUS_INPUT = Option("choice", values=PREVIOUS_INPUTS)
+#: A deliberately wrong model: the inertia the controller is designed for, instead of the airframe's.
+_MODEL_INERTIA = Option("vector3", Bounds(low=0.0, strict_low=True))
 _MPC_OPTIONS = {
+    MODEL_INERTIA: _MODEL_INERTIA,
     "q": Option("vector3", Bounds(low=0.0)),
     "w": Option("vector3", Bounds(low=0.0, strict_low=True)),
     "sigma_deg": _sampled("mpc", "sigma_deg"),
@@ -70,6 +75,7 @@ _MPC_OPTIONS = {
 #: Fixed options per controller type.
 OPTIONS: dict[str, dict[str, Option]] = {
     "pid": {
+        MODEL_INERTIA: _MODEL_INERTIA,
         "wn": _sampled("pid", "wn"),
         "zeta": _sampled("pid", "zeta"),
         "kp": Option("vector3", Bounds(low=0.0)),
@@ -98,22 +104,31 @@ def parse_option(key: str, option: Option, v: Any):
     return value
 
 
-def build_controller(spec: ControllerSpec, *, dtype=None, limits=None, dt: float = 0.2, check: bool = True):
-    """The controller of ``spec`` with its fixed options (unbatched); sampled options are applied to
-    a batch of it by the parameter registry (:func:`jaxquad.study.parameters.apply_values`). A user
-    controller is checked (:func:`jaxquad.controllers.user.check_controller`) unless ``check`` is
-    False (a validated study's, built again for each chunk).
+def build_controller(
+    spec: ControllerSpec,
+    *,
+    dtype=None,
+    limits=None,
+    dt: float = 0.2,
+    check: bool = True,
+    airframe: Airframe | None = None,
+):
+    """The controller of ``spec`` with its fixed options (unbatched), designed for ``airframe`` (the
+    paper preset by default; :func:`jaxquad.controllers.design.design`) with the ``limits`` in force
+    (default: the airframe's own); sampled options are applied to a batch of it by the parameter
+    registry (:func:`jaxquad.study.parameters.apply_values`). A user controller is checked
+    (:func:`jaxquad.controllers.user.check_controller`) unless ``check`` is False (a validated
+    study's, built again for each chunk).
 
     Raises:
         ValueError: the controller's own checks failed (e.g. ``np_min > np_max``).
     """
+    airframe = airframe if airframe is not None else PRESETS["paper"]
     if spec.user:
-        return build_user_controller(spec, dtype=dtype, limits=limits, dt=dt, check=check)
+        return build_user_controller(spec, dtype=dtype, limits=limits, dt=dt, check=check, airframe=airframe)
     opts = spec.option_dict
     after = {k: opts.pop(k) for k in _AFTER_BUILD if k in opts}
-    if limits is not None:
-        opts["limits"] = limits
-    ctrl = make_controller(spec.type, dt=dt, dtype=dtype, **opts)
+    ctrl = design(spec.type, airframe, dt=dt, limits=limits, dtype=dtype, **opts)
     if "adaptive" in after:
         ctrl = replace(ctrl, adaptive=device_array(after.pop("adaptive"), bool))
     if after:  # fixed PID gains replace the pole-placement ones
@@ -122,25 +137,37 @@ def build_controller(spec: ControllerSpec, *, dtype=None, limits=None, dt: float
     return ctrl
 
 
-#: Keywords every user factory receives from jaxquad (the study's own options come on top).
+#: Keywords every user factory receives from jaxquad (the study's own options come on top), and
+#: the one a factory receives if it names it: the study's :class:`jaxquad.params.Airframe`.
 USER_KEYWORDS = ("dt", "dtype", "limits")
+AIRFRAME_KEYWORD = "airframe"
 
 
 def build_user_controller(
-    spec: ControllerSpec, *, dtype=None, limits=None, dt: float = 0.2, check: bool = True
+    spec: ControllerSpec,
+    *,
+    dtype=None,
+    limits=None,
+    dt: float = 0.2,
+    check: bool = True,
+    airframe: Airframe | None = None,
 ):
     """A user controller: ``factory(dt=, dtype=, limits=, **options)`` imported from where the study
-    found it, its ``leaves`` set, wrapped so that the loop saturates its input
-    (:class:`jaxquad.controllers.user.UserController`). ValueError saying what failed."""
+    found it (and ``airframe=`` too if the factory has that keyword), its ``leaves`` set, wrapped so
+    that the loop saturates its input (:class:`jaxquad.controllers.user.UserController`). ValueError
+    saying what failed."""
     dtype = dtype or default_dtype()
+    airframe = airframe if airframe is not None else PRESETS["paper"]
     found = resolve(spec.factory, path=spec.path)
     if spec.sha256 and found.sha256 != spec.sha256:
         raise ValueError(f"{spec.factory}: its source file changed since the study was validated")
     kwargs = {
         "dt": dt,
         "dtype": dtype,
-        "limits": limits if limits is not None else make_limits("paper", dtype),
+        "limits": limits if limits is not None else airframe.input_limits("paper", dtype),
     }
+    if _takes(found.obj, AIRFRAME_KEYWORD):
+        kwargs[AIRFRAME_KEYWORD] = airframe
     try:
         ctrl = found.obj(**kwargs, **spec.option_dict)
     except Exception as e:  # noqa: BLE001 - the factory's own error, shown as it is
@@ -168,6 +195,14 @@ def build_user_controller(
     return wrap(ctrl)
 
 
+def _takes(factory, keyword: str) -> bool:
+    """Whether ``factory`` has a parameter named ``keyword`` (not merely ``**kwargs``)."""
+    try:
+        return keyword in inspect.signature(factory).parameters
+    except (TypeError, ValueError):  # a builtin or C callable without a signature
+        return False
+
+
 def _frozen(v):
     """A TOML value with its arrays as tuples, as a study's own options hold them."""
     if isinstance(v, list):
@@ -178,7 +213,7 @@ def _frozen(v):
 
 
 def _parse_user(
-    name: str, t: dict, ctype: str, base, key: str | None = None, dt: float = 0.2
+    name: str, t: dict, ctype: str, base, key: str | None = None, dt: float = 0.2, airframe=None
 ) -> ControllerSpec:
     """``[controllers.NAME]`` of ``type = "python"`` (``factory``, ``options``) or of an installed
     entry point (its options as keys), checked by building it (:func:`check_controller`); errors
@@ -200,12 +235,12 @@ def _parse_user(
     else:
         factory = entry_points()[ctype]
         opts = {k: v for k, v in t.items() if k not in ("type", "leaves")}
-    clash = [k for k in opts if k in USER_KEYWORDS]
+    clash = [k for k in opts if k in (*USER_KEYWORDS, AIRFRAME_KEYWORD)]
     if clash:
         raise StudyError(
             f"{key}.options.{clash[0]}" if ctype == "python" else f"{key}.{clash[0]}",
-            f"is given by jaxquad ({', '.join(USER_KEYWORDS)}: the scenario's dt and limits, the study's "
-            "precision)",
+            f"is given by jaxquad ({', '.join((*USER_KEYWORDS, AIRFRAME_KEYWORD))}: the scenario's dt and "
+            "limits, the study's precision and [plant])",
         )
     leaves = table(f"{key}.leaves", t.get("leaves", {}))
     try:
@@ -225,7 +260,7 @@ def _parse_user(
     for dtype in (np.float32, np.float64):  # both precisions trace: a study may run either
         try:
             with jax.enable_x64(dtype == np.float64):
-                build_controller(spec, dtype=dtype, dt=dt)
+                build_controller(spec, dtype=dtype, dt=dt, airframe=airframe)
         except ValueError as e:
             raise StudyError(key, str(e)) from None
     return spec
@@ -249,7 +284,7 @@ def named_controller(key: str, given: str, base=None) -> ControllerSpec:
     return _parse_user(name, {"type": "python", "factory": given}, "python", base, key=key)
 
 
-def parse_controller(name: str, t: dict, base=None, dt: float = 0.2) -> ControllerSpec:
+def parse_controller(name: str, t: dict, base=None, dt: float = 0.2, airframe=None) -> ControllerSpec:
     """Validate ``[controllers.NAME]``; the controller's own checks run on its nominal build (a user
     controller's module is looked for in ``base``, the study file's folder, first)."""
     key = f"controllers.{name}"
@@ -260,7 +295,7 @@ def parse_controller(name: str, t: dict, base=None, dt: float = 0.2) -> Controll
     if ctype not in types:
         raise StudyError(f"{key}.type", f"must be one of {', '.join(types)}; got {ctype!r}")
     if ctype not in CONTROLLER_NAMES:
-        return _parse_user(name, t, ctype, base, dt=dt)
+        return _parse_user(name, t, ctype, base, dt=dt, airframe=airframe)
     allowed = OPTIONS[ctype]
     options = {}
     for k, v in t.items():
@@ -277,6 +312,12 @@ def parse_controller(name: str, t: dict, base=None, dt: float = 0.2) -> Controll
     np_min, np_max = options.get("np_min"), options.get("np_max")
     if np_min is not None and np_max is not None and np_min > np_max:
         raise StudyError(f"{key}.np_min", f"must be <= np_max (got {np_min} > {np_max})")
+    if model == "sampled" and MODEL_INERTIA in options:
+        raise StudyError(
+            f"{key}.{MODEL_INERTIA}",
+            "gives the controller a fixed model; it cannot be combined with model = 'sampled' (the model is "
+            "each sample's true plant)",
+        )
     fixed_gains = [g for g in ("kp", "ki", "kd") if g in options]
     if model == "sampled" and fixed_gains:
         raise StudyError(
@@ -286,7 +327,7 @@ def parse_controller(name: str, t: dict, base=None, dt: float = 0.2) -> Controll
         )
     spec = ControllerSpec(name=name, type=ctype, model=model, options=tuple(sorted(options.items())))
     try:
-        build_controller(spec)
+        build_controller(spec, dt=dt, airframe=airframe)
     except (ValueError, TypeError) as e:
         raise StudyError(key, str(e)) from None
     return spec

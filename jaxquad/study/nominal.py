@@ -23,4 +23,8 @@ def nominal_value(name: str, scenario: ScenarioSpec, controllers: dict[str, Cont
     # Read off the controller built in float64: the number the study or the factory gives (0.01, not
     # its float32 rounding), whatever the process's precision.
     with jax.enable_x64(True):
-        return entry.nominal(scenario, spec, build_controller(spec, dt=scenario.dt, dtype=np.float64))
+        return entry.nominal(
+            scenario,
+            spec,
+            build_controller(spec, dt=scenario.dt, dtype=np.float64, airframe=scenario.airframe),
+        )

@@ -15,7 +15,8 @@ search, which passes traced values and differentiates through it.
 
 Three kinds of entries:
 
-- plant: the true inertias;
+- plant: the true inertias, the actuator's lag, the input delay and the sensor bias (the airframe's
+  effects, :class:`jaxquad.params.Airframe`; their nominal value is the study's airframe's);
 - scenario: disturbance amplitude, frequency and phase, initial attitude, sensor noise; their
   nominal value is the study's ``[scenario]`` value;
 - controller options, per controller family (``CONTROLLER.OPTION`` in a study): their nominal value
@@ -37,12 +38,12 @@ import numpy as np
 from jaxquad._arrays import array_module, concrete, device_array
 from jaxquad._pytree import pytree_dataclass, replace
 from jaxquad.controllers import MPC, PID
-from jaxquad.controllers.pid import DEFAULT_WN, DEFAULT_ZETA, pole_placement
+from jaxquad.controllers.design import default_wn
+from jaxquad.controllers.pid import DEFAULT_ZETA, pole_placement
 from jaxquad.controllers.user import float_leaves, with_leaves
 from jaxquad.dynamics import AXES
-from jaxquad.params import NOMINAL_INERTIA
 from jaxquad.scenario import Scenario
-from jaxquad.simulate import Plant
+from jaxquad.simulate import Plant, delay_samples
 from jaxquad.study.errors import StudyError
 from jaxquad.study.spec import ControllerSpec, ScenarioSpec
 
@@ -112,6 +113,8 @@ class Parameter:
         smooth: values enter the closed loop smoothly (the worst-case search may move them); sensor
             noise scales random draws and is searched no more than a grid is.
         conflicts: fixed options of the controller that this parameter cannot be sampled with.
+        integer: its values must be whole numbers (a count, such as the input delay in samples);
+            the study's parser refuses others, and ``apply`` rounds them.
     """
 
     name: str
@@ -123,6 +126,7 @@ class Parameter:
     nominal: Callable[[ScenarioSpec, ControllerSpec | None, Any], float | None]
     smooth: bool = True
     conflicts: tuple[str, ...] = ()
+    integer: bool = False
 
 
 def _columns(leaf, columns: tuple[int, ...], values):
@@ -153,7 +157,79 @@ def _plant_inertia(i: int) -> Parameter:
         doc=f"true {AXES[i]} inertia J{axis}{axis} of the plant",
         bounds=Bounds(low=0.0, strict_low=True),
         apply=apply,
-        nominal=_constant(NOMINAL_INERTIA[i]),
+        nominal=lambda scenario, spec, controller: scenario.airframe.inertia[i],
+    )
+
+
+def _zeros(like, columns: int, values):
+    """(n, columns) zeros in ``like``'s dtype, n its leading axis: the leaf of an effect the nominal
+    loop leaves off (None), for ``apply`` to set; on the host where the values are (:func:`_columns`)."""
+    shape = (like.shape[0], columns)
+    return np.zeros(shape, like.dtype) if concrete(like, values) else jnp.zeros(shape, like.dtype)
+
+
+def _actuator_lag() -> Parameter:
+    def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
+        p = inputs.plant
+        leaf = _zeros(p.inertia, 3, values) if p.actuator_lag is None else p.actuator_lag
+        return replace(inputs, plant=replace(p, actuator_lag=_columns(leaf, (0, 1, 2), values), lagged=True))
+
+    def nominal(scenario, spec, controller) -> float | None:
+        lag = np.unique(np.asarray(scenario.airframe.actuator_lag, float))
+        return float(lag[0]) if lag.size == 1 else None
+
+    return Parameter(
+        name="actuator_lag_s",
+        kind="plant",
+        unit="s",
+        doc="first-order actuator time constant, all axes (0: no lag)",
+        bounds=_NON_NEGATIVE,
+        apply=apply,
+        nominal=nominal,
+    )
+
+
+def _input_delay() -> Parameter:
+    def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
+        p = inputs.plant
+        # The loop clips a delay to the plant's static max_delay (jaxquad.simulate), so a batch built
+        # with too small a queue would lose delays silently: refused where the values are known.
+        if concrete(values):
+            top = int(np.max(np.rint(np.asarray(values, float)), initial=0))
+            if top > p.max_delay:
+                raise ValueError(
+                    f"input_delay_samples up to {top} on a plant with max_delay = {p.max_delay}: the "
+                    "batch's Plant needs max_delay >= the largest delay the study can give"
+                )
+        return replace(inputs, plant=replace(p, input_delay=delay_samples(values)))
+
+    return Parameter(
+        name="input_delay_samples",
+        kind="plant",
+        unit="samples",
+        doc="whole control samples between a command and its application",
+        bounds=_NON_NEGATIVE,
+        apply=apply,
+        nominal=lambda s, spec, c: float(s.airframe.input_delay),
+        smooth=False,
+        integer=True,
+    )
+
+
+def _sensor_bias(i: int, name: str, unit: str, doc: str) -> Parameter:
+    def apply(inputs: LoopInputs, values, nominal=None) -> LoopInputs:
+        s = inputs.scenario
+        leaf = _zeros(s.x0, 6, values) if s.sensor_bias is None else s.sensor_bias
+        return replace(inputs, scenario=replace(s, sensor_bias=_columns(leaf, (i,), values), biased=True))
+
+    return Parameter(
+        name=f"sensor_bias_{name}",
+        kind="plant",
+        unit=unit,
+        doc=f"constant bias on the measured {doc}",
+        bounds=_ANY,
+        apply=apply,
+        nominal=lambda s, spec, c: float(s.airframe.sensor_bias[i]),
     )
 
 
@@ -257,6 +333,19 @@ PLANT_AND_SCENARIO: dict[str, Parameter] = {
         _signal("reference", "shift", "reference_shift_s", "s", "delay of a user reference", _ANY, 0.0),
         _signal("disturbance", "scale", "disturbance_scale", "", "factor on a user disturbance", _ANY, 1.0),
         _signal("disturbance", "shift", "disturbance_shift_s", "s", "delay of a user disturbance", _ANY, 0.0),
+        _actuator_lag(),
+        _input_delay(),
+        *(
+            _sensor_bias(i, name, unit, doc)
+            for i, name, unit, doc in (
+                (0, "roll", "rad", "roll angle phi"),
+                (2, "pitch", "rad", "pitch angle theta"),
+                (4, "yaw", "rad", "yaw angle psi"),
+                (1, "p", "rad/s", "roll rate p"),
+                (3, "q", "rad/s", "pitch rate q"),
+                (5, "r", "rad/s", "yaw rate r"),
+            )
+        ),
     )
 }
 
@@ -401,7 +490,7 @@ CONTROLLER_OPTIONS: dict[str, dict[str, Parameter]] = {
                 "pole-placement natural frequency",
                 _POSITIVE,
                 _replace_poles("wn"),
-                _spec_option("wn", DEFAULT_WN),
+                lambda scenario, spec, controller: float(spec.option_dict.get("wn", default_wn(scenario.dt))),
                 conflicts=("kp", "ki", "kd"),
             ),
             _option(
@@ -566,7 +655,7 @@ def apply_values(inputs: LoopInputs, values: dict[str, Any], *, controller: str,
         # (The nominal that apply needs, the PID's wn and zeta, comes from the spec alone.)
         inputs = entry.apply(inputs, v, entry.nominal(study.scenario, spec, None))
     if spec.model == "sampled":
-        inputs = link_model(inputs, NOMINAL_INERTIA)
+        inputs = link_model(inputs, study.scenario.airframe.inertia)
     return inputs
 
 

@@ -8,6 +8,7 @@ message starts with the offending key (``uncertain.inertia_x.low: must be <= hig
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import stat
 import tomllib
@@ -17,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from jaxquad.choices import DISTURBANCE_STEPS, LIMITS
+from jaxquad.params import PRESETS
 from jaxquad.study.controllers import check_sampled_option, parse_controller
 from jaxquad.study.errors import (
     OptionError,
@@ -33,6 +35,7 @@ from jaxquad.study.errors import (
 from jaxquad.study.nominal import nominal_value
 from jaxquad.study.paper import parse_paper
 from jaxquad.study.parameters import Parameter, lookup
+from jaxquad.study.plant import MAX_INPUT_DELAY, parse_plant
 from jaxquad.study.readings import parse_readings
 from jaxquad.study.signals import check_signals, parse_signal
 from jaxquad.study.spec import (
@@ -240,6 +243,8 @@ def _parse_distribution(key: str, t: dict, entry: Parameter, nominal: float | No
         raise StudyError(
             f"{key}.relative", "this parameter has no non-zero nominal value; give absolute values"
         )
+    if entry.integer:
+        _check_whole(key, dist, args)
     bounds = entry.bounds
     if bounds.bounded:
         if dist == "normal":
@@ -260,6 +265,21 @@ def _parse_distribution(key: str, t: dict, entry: Parameter, nominal: float | No
                         f"{', in ' + entry.unit if entry.unit else ''}), got {v}{absolute}",
                     )
     return Distribution(dist=dist, relative=relative, **args)
+
+
+def _check_whole(key: str, dist: str, args: dict) -> None:
+    """A parameter that counts (the input delay in samples) takes whole numbers: a ``choice`` or
+    ``grid`` of them, up to :data:`jaxquad.study.plant.MAX_INPUT_DELAY` (the loop's static queue)."""
+    if dist not in ("choice", "grid"):
+        raise StudyError(
+            f"{key}.dist",
+            f"takes whole numbers: use dist = 'choice' or 'grid' with integer values, not {dist!r}",
+        )
+    for i, v in enumerate(args["values"]):
+        if v != int(v) or not 0 <= v <= MAX_INPUT_DELAY:
+            raise StudyError(
+                f"{key}.values[{i}]", f"must be a whole number of samples in 0..{MAX_INPUT_DELAY}, got {v:g}"
+            )
 
 
 def _parse_uncertain(t: dict, scenario: ScenarioSpec, controllers: dict[str, ControllerSpec]):
@@ -325,6 +345,7 @@ def parse_study(data: dict, *, name: str = "study", base: Path | None = None) ->
         "paper",
         "readings",
         "root",
+        "plant",
     )
     check_keys("", data, top)
     given = Path(base) if base is not None else None
@@ -335,6 +356,11 @@ def parse_study(data: dict, *, name: str = "study", base: Path | None = None) ->
     sampler = _parse_sampler(table("sampler", data.get("sampler", {})))
     scenario = _parse_scenario(table("scenario", data.get("scenario", {})), base)
     check_precision("scenario", data.get("scenario", {}), precision)
+    if "plant" in data:
+        airframe = parse_plant(data["plant"])
+        check_precision("plant", data["plant"], precision)
+        # The paper preset as it is: the study is the one without [plant] (its hash and its results).
+        scenario = dataclasses.replace(scenario, plant=None if airframe == PRESETS["paper"] else airframe)
     ctrl_table = table("controllers", data.get("controllers", {}))
     if not ctrl_table:
         raise StudyError(
@@ -347,7 +373,9 @@ def parse_study(data: dict, *, name: str = "study", base: Path | None = None) ->
                 f"controllers.{cname!r}",
                 "a controller name names files: printable characters, without '.', '/' or spaces",
             )
-        controllers[cname] = parse_controller(cname, table(f"controllers.{cname}", t), base, scenario.dt)
+        controllers[cname] = parse_controller(
+            cname, table(f"controllers.{cname}", t), base, scenario.dt, scenario.airframe
+        )
         if not controllers[cname].user:  # a user factory casts its own options (it is given the dtype)
             check_precision(f"controllers.{cname}", t, precision)
     uncertain = _parse_uncertain(table("uncertain", data.get("uncertain", {})), scenario, controllers)

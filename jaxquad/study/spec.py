@@ -12,6 +12,7 @@ import hashlib
 import json
 from typing import Any
 
+from jaxquad.params import PRESETS, Airframe
 from jaxquad.study.errors import StudyError, integer, options
 
 PRECISIONS = ("float32", "float64")
@@ -31,6 +32,7 @@ LATER_KEYS = (
     ("scenario", "reference_signal", None),
     ("scenario", "disturbance_signal", None),
     ("scenario", "reference_step", None),
+    ("scenario", "plant", None),
 )
 #: The same for every ``controllers`` entry.
 LATER_CONTROLLER_KEYS = (("factory", ""), ("sha256", ""), ("leaves", ()))
@@ -102,6 +104,13 @@ class ScenarioSpec:
     reference_signal: SignalSpec | None = None
     disturbance_signal: SignalSpec | None = None
     reference_step: StepSpec | None = None
+    #: The study's ``[plant]``; None: the paper preset with no actuator or sensor effect.
+    plant: Airframe | None = None
+
+    @property
+    def airframe(self) -> Airframe:
+        """The airframe every loop flies (the paper's Table 1 unless ``[plant]`` says otherwise)."""
+        return self.plant if self.plant is not None else PRESETS["paper"]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 
 import jax
@@ -24,9 +25,10 @@ import numpy as np
 import pandas as pd
 
 from jaxquad.analysis.summary import summarise
-from jaxquad.errors import RunFolderError, StudyError
+from jaxquad.errors import RunFolderError, StudyError, StudyWarning
 from jaxquad.study.design import draw_design
 from jaxquad.study.errors import integer, options
+from jaxquad.study.mismatch import all_failed, model_mismatch
 from jaxquad.study.parse import load_study
 from jaxquad.study.spec import Study
 from jaxquad.sweep import cluster
@@ -231,6 +233,8 @@ def _executor(devices: int | None, scheduler: str | None) -> Executor:
 
 def _run(plan: Plan, *, devices: int | None, scheduler: str | None, progress: bool) -> Run:
     executor = _executor(devices, scheduler)  # before anything is written: a bad address exits 2
+    for message in model_mismatch(plan.study):
+        warnings.warn(StudyWarning(message), stacklevel=3)
     run = RunDir(plan.out, plan.settings, plan.key)
     status = "interrupted"
     try:
@@ -250,6 +254,8 @@ def _run(plan: Plan, *, devices: int | None, scheduler: str | None, progress: bo
                 run.finish(status)
         finally:
             executor.close()
+    for message in all_failed(results):
+        warnings.warn(StudyWarning(message), stacklevel=3)
     # The manifest as the file holds it: what load_run reads back.
     manifest = json.loads(manifest_bytes(run.manifest))
     return Run(plan.out, manifest, results, plan.study, plan.study_text.decode("utf-8-sig"))

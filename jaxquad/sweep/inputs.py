@@ -14,7 +14,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad._arrays import device_array
-from jaxquad.params import NOMINAL_INERTIA, make_limits
 from jaxquad.scenario import Scenario, Sinusoid, constant, paper_reference, step_reference
 from jaxquad.simulate import DEFAULT_YAW_ERROR_BOUND, Plant
 from jaxquad.study.controllers import build_controller
@@ -34,12 +33,32 @@ def noisy(study: Study) -> bool:
     return sampled or any(v > 0 for v in study.scenario.noise_std)
 
 
+def lagged(study: Study) -> bool:
+    """Whether any sample's actuators lag (otherwise the loop carries no actuator state)."""
+    return any(study.scenario.airframe.actuator_lag) or "actuator_lag_s" in study.uncertain_dict
+
+
+def max_delay(study: Study) -> int:
+    """The largest input delay any sample can have, in samples: the static size of the loop's queue
+    of commands (0: no queue). A sampled delay is a ``choice`` or ``grid`` of whole numbers."""
+    fixed = study.scenario.airframe.input_delay
+    dist = study.uncertain_dict.get("input_delay_samples")
+    return max(fixed, int(max(dist.values))) if dist is not None else fixed
+
+
+def biased(study: Study) -> bool:
+    """Whether any sample's sensors are biased (otherwise the loop adds no bias, not even zero)."""
+    sampled = any(k.startswith("sensor_bias_") for k in study.uncertain_dict)
+    return sampled or any(study.scenario.airframe.sensor_bias)
+
+
 def nominal_controller(study: Study, controller: str):
     """The study's controller ``controller`` with its fixed options, unbatched, in the study's precision."""
     dtype = dtype_of(study)
-    limits = make_limits(study.scenario.limits, dtype)
+    sc = study.scenario
+    limits = sc.airframe.input_limits(sc.limits, dtype)
     spec = study.controller(controller)
-    return build_controller(spec, dtype=dtype, limits=limits, dt=study.scenario.dt, check=False)
+    return build_controller(spec, dtype=dtype, limits=limits, dt=sc.dt, check=False, airframe=sc.airframe)
 
 
 def noise_keys(seed: int, samples: np.ndarray):
@@ -100,13 +119,19 @@ def nominal_inputs(study: Study, controller: str, samples: np.ndarray) -> LoopIn
         noise_key=noise_keys(study.sampler.seed, samples) if noisy(study) else _no_keys(n),
         steps=sc.steps,
         noisy=noisy(study),
+        sensor_bias=f(rows(sc.airframe.sensor_bias)) if biased(study) else None,
+        biased=biased(study),
     )
     plant = Plant(
-        inertia=f(rows(NOMINAL_INERTIA)),
+        inertia=f(rows(sc.airframe.inertia)),
         attitude_bound=f(np.full(n, sc.attitude_bound)),
         yaw_error_bound=f(np.full(n, DEFAULT_YAW_ERROR_BOUND)),
         disturbance_held=device_array(np.full(n, sc.disturbance_step == "held")),
         substeps=sc.substeps,
+        actuator_lag=f(rows(sc.airframe.actuator_lag)) if lagged(study) else None,
+        input_delay=device_array(np.full(n, sc.airframe.input_delay, np.int32)) if max_delay(study) else None,
+        lagged=lagged(study),
+        max_delay=max_delay(study),
     )
     controller_batch = _batch(nominal_controller(study, controller), n)
     return LoopInputs(controller=controller_batch, scenario=scenario, plant=plant)

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from jaxquad.report.document import Section, Text
+from jaxquad.study.plant import describe_scenario
 from jaxquad.sweep.storage import LEGACY_SETTINGS
 
 
@@ -35,7 +36,14 @@ def _computed_on(manifest: dict) -> str:
 
 
 def provenance_rows(
-    manifest: dict, run_dir: Path, study, name: str, controllers: list[str], params: list[str], notes
+    manifest: dict,
+    run_dir: Path,
+    study,
+    name: str,
+    controllers: list[str],
+    params: list[str],
+    notes,
+    warnings=(),
 ) -> tuple[tuple[str, str], ...]:
     """The title page's (label, value) rows.
 
@@ -47,6 +55,7 @@ def provenance_rows(
         controllers: the controllers reported on, in order.
         params: the study's uncertain parameters.
         notes: what could not be read or checked; each one that is not empty is a "note" row.
+        warnings: what the results should be doubted for (:mod:`jaxquad.study.mismatch`), first.
     """
     settings = manifest.get("settings", {})
     sessions = manifest.get("sessions", [])
@@ -61,6 +70,7 @@ def provenance_rows(
         ("seed", str(settings.get("seed"))),
         ("sampler", study.sampler.method if study is not None else "-"),
         ("precision", str(settings.get("precision"))),
+        ("plant", describe_scenario(study.scenario) if study is not None else "-"),
         ("controllers", ", ".join(controllers)),
         ("uncertain parameters", ", ".join(params) or "-"),
         ("chunk size", str(settings.get("chunk_size"))),
@@ -73,6 +83,7 @@ def provenance_rows(
         ("versions", ", ".join(f"{k} {v}" for k, v in versions.items())),
         ("report written", time.strftime("%Y-%m-%dT%H:%M:%S%z")),
     ]
+    prov = [("warning", w) for w in warnings] + prov
     prov += [("note", note) for note in notes if note]
     return tuple(prov)
 

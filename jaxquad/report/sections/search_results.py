@@ -41,7 +41,8 @@ def tuning_section(found: tuple[dict, pd.DataFrame] | None) -> Section | None:
     intro = Text(
         f"{t['controller']} tuned by Adam ({t['steps']} steps, learning rate {t['learning_rate']}, gradient "
         f"clipped at norm {t['clip']}, backpropagation truncated every {t['gradient_window']} samples) on "
-        f"the {t['objective']} of J = sum of squared per-axis RMSE. Diverged held-out samples: "
+        f"the {t['objective']} of J = sum of squared per-axis RMSE"
+        f"{_chatter_term(t.get('chatter_weight') or 0.0)}. Diverged held-out samples: "
         f"{t['heldout_diverged_before']} before, {t['heldout_diverged_after']} after; the largest gradient "
         f"norm was {fmt(t['max_grad_norm'])}, with {t['nonfinite_gradient_steps']} non-finite step(s). "
         f"The tuned controller is in tuning/tuned.toml; tuning/heldout/ has the held-out sweep."
@@ -110,3 +111,8 @@ def worst_case_section(found: tuple[dict, pd.DataFrame] | None) -> Section | Non
             fig,
         ),
     )
+
+
+def _chatter_term(weight: float) -> str:
+    """The objective's chatter term as the tuning ran it (none at weight 0, the default)."""
+    return f" + {weight:g} x sum of squared per-axis chatter (N m/s)" if weight else ""

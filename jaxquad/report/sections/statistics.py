@@ -16,11 +16,15 @@ import pandas as pd
 
 from jaxquad.analysis import claims as claims_mod
 from jaxquad.analysis import stats
+from jaxquad.analysis.summary import NO_SETTLING, mean_over
 from jaxquad.report import figures as F
 from jaxquad.report.document import Figure, Section, Table, Text, fmt, fmt_ci, pct_ci
+from jaxquad.study.columns import axis_columns
 
 #: The metric the distributions, sensitivity and convergence sections are about.
 KEY_METRIC = "rmse_norm_rad"
+#: The metrics of a step response, shown where some axis of the reference has a step (jaxquad.metrics).
+STEP_METRICS = (*axis_columns("overshoot_fraction"), *axis_columns("rise_time_s"))
 #: The metrics of the summary's tables.
 SUMMARY = (
     "rmse_norm_rad",
@@ -31,6 +35,9 @@ SUMMARY = (
     "max_abs_error_max_rad",
     "settling_time_s",
     "control_effort",
+    *axis_columns("chatter_nmps"),
+    *axis_columns("saturation_time_s"),
+    *STEP_METRICS,
 )
 #: The metrics of the paired comparison.
 PAIRED = ("rmse_norm_rad", "rmse_steady_mean_rad", "max_abs_error_max_rad")
@@ -48,10 +55,28 @@ CLAIM_RULE = (
 )
 
 
+def reference_settles(res) -> bool:
+    """Whether the study's reference settles (:mod:`jaxquad.metrics`): a run folder from before the
+    ``reference_settles`` column is taken to have one that does, as its report always had."""
+    return "reference_settles" not in res or bool(res["reference_settles"].astype(bool).any())
+
+
+def summary_metrics(res) -> list[str]:
+    """The metrics of :data:`SUMMARY` the summary shows: those in ``res``, but the step response's
+    where no axis has a step (NaN for every sample)."""
+    return [
+        m
+        for m in SUMMARY
+        if m in res
+        and (m not in STEP_METRICS or np.isfinite(res[m].to_numpy(np.float64, na_value=np.nan)).any())
+    ]
+
+
 def summary_section(res, controllers, desc) -> Section:
     """The means with their CIs per controller, the distributions of the per-axis RMSE, and the spread
-    and tails of every metric of :data:`SUMMARY`."""
-    metrics = [m for m in SUMMARY if m in res]
+    and tails of every metric of :func:`summary_metrics`."""
+    metrics = summary_metrics(res)
+    settles = reference_settles(res)
 
     def scaled(c, m, k):
         return desc.loc[(c, m), k] * F.display(m)[1]
@@ -60,6 +85,8 @@ def summary_section(res, controllers, desc) -> Section:
         value = fmt_ci(scaled(c, m, "mean"), scaled(c, m, "mean_ci_low"), scaled(c, m, "mean_ci_high"))
         if m != "settling_time_s":
             return value
+        if not settles:
+            return NO_SETTLING
         # Only the runs that settle have a settling time: say how many do.
         d = desc.loc[(c, m)]
         survivors = d["n_samples"] - d["n_failed"]
@@ -72,20 +99,28 @@ def summary_section(res, controllers, desc) -> Section:
 
     # Metrics as rows, controllers as columns: a column per controller fits any window, one per metric
     # would not.
+    first = metrics[0]
     means = Table(
         "Mean [95% CI] per controller",
         ("metric", *controllers),
         (
-            ("failed samples", *(str(int(desc.loc[(c, metrics[0]), "n_failed"])) for c in controllers)),
+            (
+                "mean over",
+                *(mean_over(*desc.loc[(c, first), ["n_used", "n_samples", "n_failed"]]) for c in controllers),
+            ),
             *((F.axis_label(m), *(cell(c, m) for c in controllers)) for m in metrics),
         ),
-        note="Means over the samples that did not diverge and whose value is finite; the settling time "
-        "(||e|| < 0.05 rad for good) is over the runs that settle, with their share when not all do. The CI "
-        "is a bootstrap percentile interval; a mean has none with fewer than 2 valid samples (not enough "
-        "finite samples), and '-' means no valid sample.",
+        note=f"Means over the samples that did not diverge and whose value is finite (mean over: those of "
+        f"the {F.display(first)[0]}, of all; a diverged sample is counted, never averaged in); the settling "
+        "time (||e|| < 0.05 rad for good) is over the runs that settle, with their share when not all do, "
+        "and only for a reference that settles (one that holds its final value over the end of the run). "
+        "Chatter: the total variation of the applied input per second; saturation time: the time at the "
+        "amplitude limit; overshoot (a fraction of the step) and rise time (10% to 90%) only on the axes "
+        "whose reference steps. The CI is a bootstrap percentile interval; a mean has none with fewer than "
+        "2 valid samples (not enough finite samples), and '-' means no valid sample.",
     )
     rows = []
-    for m in metrics:
+    for m in metrics if settles else [m for m in metrics if m != "settling_time_s"]:
         for c in controllers:
             d = desc.loc[(c, m)]
             rows.append(
@@ -134,7 +169,7 @@ def headline_section(res, controllers, baseline, paper, timing, desc, pairs) -> 
     for c in controllers:
         d = desc.loc[(c, KEY_METRIC)]
         mean = fmt_ci(*(d[k] * factor for k in ("mean", "mean_ci_low", "mean_ci_high")))
-        failed = f"{int(d['n_failed'])} / {int(d['n_samples'])}"
+        failed = mean_over(d["n_used"], d["n_samples"], d["n_failed"])
         if not others:  # nothing to compare with
             rows.append((c, mean, failed))
             continue
@@ -144,7 +179,10 @@ def headline_section(res, controllers, baseline, paper, timing, desc, pairs) -> 
             p = key.loc[c]
             versus, wins = _relative_cell(p), _win_cell(p, ci=False)
         rows.append((c, mean, versus, wins, failed))
-    failed_note = "failed: diverged or non-finite samples, left out of the mean."
+    failed_note = (
+        "mean over: the samples the mean is over, of all; diverged or non-finite samples are counted there, "
+        "never averaged in."
+    )
     blocks.append(
         Table(
             f"{label} per controller, against {baseline}" if others else f"{label} of {baseline}",
@@ -153,10 +191,10 @@ def headline_section(res, controllers, baseline, paper, timing, desc, pairs) -> 
                 f"mean [95% CI] [{unit}]",
                 f"vs {baseline} [95% CI]",
                 f"lower than {baseline} on",
-                "failed",
+                "mean over",
             )  # fmt: skip
             if others
-            else ("controller", f"mean [95% CI] [{unit}]", "failed"),
+            else ("controller", f"mean [95% CI] [{unit}]", "mean over"),
             tuple(rows),
             note=f"vs {baseline}: the paired relative difference of the mean (negative: lower, i.e. better, "
             f"than {baseline}); lower on: the share of samples where the controller's value is below "
