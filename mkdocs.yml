@@ -34,6 +34,7 @@ nav:
       - Worst-case search: worst-case.md
       - Your own controller: controllers.md
       - Your airframe: airframe.md
+      - How rare is failure: failure.md
   - Inside jaxquad:
       - The model and its Python API: model.md
       - The QP solver: qp.md

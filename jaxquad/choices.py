@@ -26,3 +26,5 @@ INPUT_WEIGHTS = ("feedback", "applied")
 CONSTRAINTS = ("applied", "feedback")
 #: The risk measures of a batch's per-sample costs (jaxquad.objective) that gain tuning minimises.
 OBJECTIVES = ("mean", "p95", "cvar")
+#: The failure-probability estimators of ``jaxquad failure`` (jaxquad.analysis.rare_events).
+FAILURE_METHODS = ("subset", "importance", "mc")

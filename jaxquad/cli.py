@@ -35,6 +35,7 @@ from jaxquad.choices import (
     CONSTRAINTS,
     CONTROLLER_NAMES,
     DISTURBANCE_STEPS,
+    FAILURE_METHODS,
     HORIZON_UPDATES,
     INPUT_WEIGHTS,
     LIMITS,
@@ -127,6 +128,7 @@ InputWeight = _choices("InputWeight", INPUT_WEIGHTS)
 Constraints = _choices("Constraints", CONSTRAINTS)
 PreviousInput = _choices("PreviousInput", PREVIOUS_INPUTS)
 DisturbanceStep = _choices("DisturbanceStep", DISTURBANCE_STEPS)
+FailureMethod = _choices("FailureMethod", FAILURE_METHODS)
 
 
 class Precision(StrEnum):
@@ -338,29 +340,33 @@ def simulate(
         DisturbanceStep,
         typer.Option(help="Reading: the disturbance evaluated at every RK4 stage, or held over each sample."),
     ] = "continuous",
+    run: Annotated[
+        Path | None,
+        typer.Option(
+            help="Run one sample of this run folder again (its study, parameters and precision), with "
+            "--sample and optionally --controller (default: the run's first).",
+            show_default=False,
+        ),
+    ] = None,
+    sample: Annotated[
+        int | None, typer.Option(help="The sample of --run to run again.", show_default=False)
+    ] = None,
 ) -> None:
     """Simulate one closed loop with the paper's defaults and print its metrics.
 
     The reading options choose between the paper's open readings (docs/paper-notes.md); their
-    defaults are jaxquad's."""
+    defaults are jaxquad's. With --run DIR --sample N it runs sample N of a run folder again instead."""
+    if run is not None or sample is not None:
+        _simulate_sample(ctx, run, sample, as_json, plot)
+        return
     if not (math.isfinite(inertia_scale) and inertia_scale > 0):
         raise _bad("--inertia-scale", f"must be a finite number > 0, got {inertia_scale}")
     if disturbance is not None and not math.isfinite(disturbance):
         raise _bad("--disturbance", f"must be a finite amplitude in N m, got {disturbance}")
     if not 1 <= steps <= 100_000:
         raise _bad("--steps", f"must be an integer in 1..100000, got {steps}")
-    if plot is not None:
-        fmt = plot.suffix.lstrip(".").lower()
-        if fmt not in PLOT_FORMATS:
-            raise _bad("--plot", f"file must end in one of .{', .'.join(PLOT_FORMATS)}; got {str(plot)!r}")
-        if plot.is_dir():
-            raise _bad(
-                "--plot", f"{str(plot)!r} is a folder; give a file name, e.g. {str(plot / 'loop.png')!r}"
-            )
-        if not plot.parent.is_dir():
-            raise _bad("--plot", f"folder {str(plot.parent)!r} does not exist")
+    _check_plot(plot)
 
-    from jaxquad.report.figures import save_figure_atomically, trajectory_figure
     from jaxquad.sweep.runtime import use_sequential_schedule
     from jaxquad.sweep.single import run_single
 
@@ -386,6 +392,26 @@ def simulate(
         readings={k: v.value for k, v in given.items() if v is not None},
         disturbance_step=DisturbanceStep(disturbance_step).value,
     )
+    _print_single(result, as_json, plot)
+
+
+def _check_plot(plot: Path | None) -> None:
+    """``--plot``: a file of a known format in a folder that exists."""
+    if plot is None:
+        return
+    fmt = plot.suffix.lstrip(".").lower()
+    if fmt not in PLOT_FORMATS:
+        raise _bad("--plot", f"file must end in one of .{', .'.join(PLOT_FORMATS)}; got {str(plot)!r}")
+    if plot.is_dir():
+        raise _bad("--plot", f"{str(plot)!r} is a folder; give a file name, e.g. {str(plot / 'loop.png')!r}")
+    if not plot.parent.is_dir():
+        raise _bad("--plot", f"folder {str(plot.parent)!r} does not exist")
+
+
+def _print_single(result, as_json: bool, plot: Path | None) -> None:
+    """A single loop's metrics on stdout (a table, or one JSON object) and its figure in ``plot``."""
+    from jaxquad.report.figures import save_figure_atomically, trajectory_figure
+
     if plot is not None:
         try:
             save_figure_atomically(
@@ -394,6 +420,36 @@ def simulate(
         except OSError as e:
             _fail(f"--plot: cannot write {str(plot)!r} ({e.strerror})")
     typer.echo(json.dumps(result.summary) if as_json else result.table())
+
+
+def _given(ctx: typer.Context, name: str) -> bool:
+    """Whether option ``name`` was given on the command line (by the source's name: typer's own
+    click is not ``click``, whose enum would never compare equal)."""
+    source = ctx.get_parameter_source(name)
+    return source is not None and source.name == "COMMANDLINE"
+
+
+#: What a rerun of a run folder's sample takes from the command line; the loop's other options are
+#: the run's own.
+_RERUN_OPTIONS = ("controller", "as_json", "plot", "run", "sample")
+
+
+def _simulate_sample(ctx: typer.Context, run: Path | None, sample: int | None, as_json: bool, plot) -> None:
+    """``simulate --run DIR --sample N``: one sample of a run folder again (jaxquad.sweep.rerun)."""
+    if run is None or sample is None:
+        missing = "--run" if run is None else "--sample"
+        raise _bad(missing, "--run DIR and --sample N go together (the sample of that run folder)")
+    given = [p.opts[0] for p in ctx.command.params if p.name not in _RERUN_OPTIONS and _given(ctx, p.name)]
+    if given:
+        raise _bad(given[0], "is the run's own with --run (its study decides the loop); leave it out")
+    _check_plot(plot)
+    from jaxquad.sweep.rerun import rerun_sample
+    from jaxquad.sweep.runtime import use_sequential_schedule
+
+    use_sequential_schedule()
+    chosen = _given(ctx, "controller")
+    result = _run(ctx, rerun_sample, run, sample, controller=ctx.params["controller"] if chosen else None)
+    _print_single(result, as_json, plot)
 
 
 @app.command(cls=_Command)
@@ -875,6 +931,71 @@ def worst_case(
         f"J = {r.worst_found['cost']:.6g} rad^2 at "
         + ", ".join(f"{k} = {v:.6g}" for k, v in r.worst_found["params"].items())
     )
+    typer.echo(f"output: {r.out}")
+
+
+@app.command("failure", cls=_Command)
+def failure(
+    ctx: typer.Context,
+    study: Annotated[
+        Path, typer.Argument(help="Study file (TOML) with a [failure] table (docs/failure.md).")
+    ],
+    controller: Annotated[
+        str | None,
+        typer.Option(
+            help="The study's controller, or a user factory module:function (added to the study). "
+            "Default: do-afmpc, else the first."
+        ),
+    ] = None,
+    method: Annotated[
+        FailureMethod,
+        typer.Option(
+            help="subset: subset simulation; importance: design points by gradients, FORM, importance "
+            "sampling; mc: plain Monte Carlo with the exact interval."
+        ),
+    ] = "subset",
+    target_cov: Annotated[float, typer.Option(help="Stop at this coefficient of variation.")] = 0.1,
+    max_evaluations: Annotated[int, typer.Option(help="At most this many closed loops.")] = 100_000,
+    samples: Annotated[
+        int,
+        typer.Option(help="Subset simulation's samples per level; importance sampling's draws; mc's batch."),
+    ] = 2000,
+    seed: Annotated[int | None, typer.Option(help="Seed. Default: the study's.")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Output folder. Default: runs/<study>/failure-<controller>.")
+    ] = None,
+) -> None:
+    """Estimate how rare the study's [failure] event is for one controller.
+
+    Maps the study's uncertain parameters to the standard normal space and runs the closed loops in
+    batches: subset simulation (the default), importance sampling around gradient-found design points,
+    or plain Monte Carlo, to --target-cov or --max-evaluations. Prints the probability with its 95%
+    interval, the CoV and the closed loops it took; writes OUT/failure.json. Bad options exit with code 2.
+    """
+    from jaxquad.search.failure import run_failure
+    from jaxquad.sweep.runtime import use_cpu_devices
+
+    use_cpu_devices()
+    r = _run(
+        ctx,
+        run_failure,
+        study,
+        controller=controller,
+        method=FailureMethod(method).value,
+        target_cov=target_cov,
+        max_evaluations=max_evaluations,
+        samples=samples,
+        seed=seed,
+        out=out,
+    )
+    cov = f"{r.cov:.3g}" if math.isfinite(r.cov) else "inf"
+    typer.echo(
+        f"{r.controller}: P(failure) = {r.probability:.4g}, 95% [{r.ci_low:.3g}, {r.ci_high:.3g}], CoV {cov} "
+        f"({r.method}, {r.evaluations} closed loops, {r.wall_s:.1f} s)"
+    )
+    for _, estimate in r.cells:
+        for note in estimate.notes:
+            typer.echo(f"Note: {note}", err=True)
     typer.echo(f"output: {r.out}")
 
 

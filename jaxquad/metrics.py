@@ -85,6 +85,8 @@ class Metrics:
         a step or that never reaches 90% of it.
     reference_settles: bool, the reference holds its final value over the end of
         the run (module docstring).
+    max_tilt_rad: the largest |phi| or |theta| over the valid samples k = 0..N, rad: how near the run
+        came to the attitude bound (a failure event's continuous margin to divergence).
     qp_max_primal_residual, qp_max_dual_residual: worst QP residuals of the run.
     qp_nonconverged_fraction: fraction of samples whose QP missed its tolerance.
     mean_horizon: average Np used.
@@ -103,6 +105,7 @@ class Metrics:
     overshoot_fraction: Array
     rise_time_s: Array
     reference_settles: Array
+    max_tilt_rad: Array
     qp_max_primal_residual: Array
     qp_max_dual_residual: Array
     qp_nonconverged_fraction: Array
@@ -215,6 +218,9 @@ def compute_metrics(
         overshoot_fraction=overshoot,
         rise_time_s=rise,
         reference_settles=jnp.all(held),
+        max_tilt_rad=jnp.max(
+            jnp.where(traj.valid, jnp.maximum(jnp.abs(traj.x[:, 0]), jnp.abs(traj.x[:, 2])), 0.0)
+        ),
         qp_max_primal_residual=jnp.max(jnp.where(valid, control.qp_primal_residual, 0.0)),
         qp_max_dual_residual=jnp.max(jnp.where(valid, control.qp_dual_residual, 0.0)),
         qp_nonconverged_fraction=jnp.sum(valid & ~control.qp_converged) / nvalid,

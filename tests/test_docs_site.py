@@ -210,7 +210,7 @@ def check_main_job(folder: Path, stdout: str) -> None:
         assert (run_dir / name).is_file(), name
     assert (folder / "do-afmpc-tracking.png").stat().st_size > 0
     check_pdf_is_the_html(run_dir)  # the check, on the paper-inertia report itself
-    assert re.search(r"^do-afmpc\s+64\s+0\s", stdout, re.M)
+    assert re.search(r"^do-afmpc\s+64 of 64 \(0 diverged\)\s", stdout, re.M)
 
 
 def check_simulate(folder: Path, stdout: str) -> None:

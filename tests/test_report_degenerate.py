@@ -137,7 +137,10 @@ def test_every_sample_failed(all_failed):
     )
     # The failures are counted, in the sentence and in the table.
     assert "Every sample failed: pid 16 of 16 (16 diverged)." in text
-    assert "pid 16 16 (100.0%) 0 (0.0%) 0 (0.0%) 16 (100.0%)" in text
+    assert "pid 16 16 (100.0%) 0 (0.0%) 0 (0.0%) 16 (100.0%) p = 1 [0.79, 1]" in text
+    # The warning that every loop of a controller diverged, in the provenance (after the study file).
+    page = re.sub(r"\s+", " ", html_mod.unescape(re.sub(r"<[^>]+>", " ", paths["html"].read_text())))
+    assert "warning controllers.pid: every one of its 16 loops diverged" in page
     # Beside every mean, how many samples it is over and how many failed.
     assert (
         "mean over 0 of 16 (16 diverged)" in text

@@ -562,3 +562,23 @@ def test_convergence_ci_shrinks_like_one_over_sqrt_n(rng):
     pts = stats.convergence(_frame({"c": x}), "m", points=[100, 400])
     w = (pts.ci_high - pts.ci_low).to_numpy()
     assert w[1] / w[0] == pytest.approx(0.5, rel=0.2)
+
+
+@pytest.mark.quick
+@pytest.mark.parametrize(("k", "n"), [(0, 1024), (1, 10), (20, 1024), (7, 7), (3, 5000)])
+def test_the_failure_probability_s_exact_interval(k, n):
+    """Clopper-Pearson from the beta distribution's quantiles (the definition, not scipy's binomtest):
+    [B(0.025; k, n - k + 1), B(0.975; k + 1, n - k)]; with no failure the one-sided bound solving
+    (1 - p)^n = 0.05."""
+    from scipy.stats import beta
+
+    p, low, high = stats.failure_probability(k, n)
+    if k == 0:
+        assert (p, low) == (0.0, 0.0) and high == pytest.approx(1 - 0.05 ** (1 / n), rel=1e-12)
+        assert (1 - high) ** n == pytest.approx(0.05, rel=1e-9)
+        assert stats.describe_probability(k, n) == f"p < {high:.2g}"
+        return
+    assert p == k / n
+    assert low == pytest.approx(beta.ppf(0.025, k, n - k + 1), rel=1e-9)
+    want_high = 1.0 if k == n else beta.ppf(0.975, k + 1, n - k)
+    assert high == pytest.approx(want_high, rel=1e-9)

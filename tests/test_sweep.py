@@ -22,6 +22,7 @@ from jaxquad.certificate import mpc_certificate
 from jaxquad.cli import app
 from jaxquad.controllers import linear_mpc, pid
 from jaxquad.dynamics import AXES
+from jaxquad.errors import StudyWarning
 from jaxquad.scenario import paper_scenario
 from jaxquad.simulate import plant, simulate
 from jaxquad.study import StudyError, draw_design, load_study
@@ -335,7 +336,8 @@ def test_parquet_schema_summary_and_manifest(tmp_path):
 
 def test_a_diverging_sample_is_counted_and_the_others_are_unaffected(tmp_path):
     grid = ("grid", "values = [1.0, 0.001]")  # every other sample: Jzz 1000x too small
-    bad = sweep(write_study(tmp_path, samples=16, inertia_z=grid), tmp_path / "bad", chunk_size=16)
+    with pytest.warns(StudyWarning, match="differs from the controller's model by more than 2x"):
+        bad = sweep(write_study(tmp_path, samples=16, inertia_z=grid), tmp_path / "bad", chunk_size=16)
     ok = sweep(
         write_study(tmp_path, samples=16, inertia_z=("grid", "values = [1.0, 1.0]"), name="ok.toml"),
         tmp_path / "ok",

@@ -31,6 +31,7 @@ Conventions shared by every function:
 from __future__ import annotations
 
 import functools
+import math
 import re
 import warnings
 
@@ -404,6 +405,30 @@ def failures(results: pd.DataFrame, *, time_at_limit_threshold: float = 0.5) -> 
     order = ["diverged", "qp_nonconverged", "saturated", "any_failure"]
     columns = ["controller", "n_samples", *order, *(f"{k}_fraction" for k in order)]
     return pd.DataFrame(rows, columns=columns)
+
+
+def failure_probability(k: int, n: int, level: float = 0.95) -> tuple[float, float, float]:
+    """(estimate, low, high) of a failure probability from ``k`` failures in ``n`` independent loops:
+    k / n and the exact (Clopper-Pearson) interval at ``level`` (scipy's binomial test). With no
+    failure the interval is one-sided, [0, 1 - (1 - level)^(1/n)], the bound "p < 2.9e-3" of 0 in
+    1,024 at 95% (a two-sided interval would spend half its level on a lower end that is 0 anyway)."""
+    if n <= 0:
+        return math.nan, math.nan, math.nan
+    if k == 0:
+        return 0.0, 0.0, 1.0 - (1.0 - level) ** (1.0 / n)
+    ci = sps.binomtest(int(k), int(n)).proportion_ci(confidence_level=level, method="exact")
+    return k / n, float(ci.low), float(ci.high)
+
+
+def describe_probability(k: int, n: int, level: float = 0.95) -> str:
+    """:func:`failure_probability` as a report writes it: ``p < 0.0029`` for no failure in 1,024,
+    ``p = 0.0195 [0.012, 0.03]`` for 20."""
+    p, low, high = failure_probability(k, n, level)
+    if not math.isfinite(p):
+        return "-"
+    if k == 0:
+        return f"p < {high:.2g}"
+    return f"p = {p:.3g} [{low:.2g}, {high:.2g}]"
 
 
 # ---------------------------------------------------------------------------

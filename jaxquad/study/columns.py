@@ -71,6 +71,7 @@ SUMMARY_METRICS = (
     *axis_columns("saturation_time_s"),
     *axis_columns("overshoot_fraction"),
     *axis_columns("rise_time_s"),
+    "max_tilt_rad",
     "reference_settles",
 )
 #: Metrics computed from the per-axis columns (:func:`jaxquad.analysis.claims.with_derived`).

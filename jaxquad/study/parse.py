@@ -32,6 +32,7 @@ from jaxquad.study.errors import (
     text,
     vector,
 )
+from jaxquad.study.failure import parse_failure
 from jaxquad.study.nominal import nominal_value
 from jaxquad.study.paper import parse_paper
 from jaxquad.study.parameters import Parameter, lookup
@@ -346,6 +347,7 @@ def parse_study(data: dict, *, name: str = "study", base: Path | None = None) ->
         "readings",
         "root",
         "plant",
+        "failure",
     )
     check_keys("", data, top)
     given = Path(base) if base is not None else None
@@ -391,6 +393,7 @@ def parse_study(data: dict, *, name: str = "study", base: Path | None = None) ->
     paper = table("paper", data.get("paper", {}))
     parse_paper(paper, controllers=tuple(controllers), timing=timing.enabled)
     readings = parse_readings(data.get("readings", {}), sampler.samples)
+    failure = parse_failure(data["failure"], precision) if "failure" in data else None
     return Study(
         name=sname,
         description=desc,
@@ -403,6 +406,7 @@ def parse_study(data: dict, *, name: str = "study", base: Path | None = None) ->
         paper=paper,
         readings=readings,
         folder=str(given) if given is not None else "",
+        failure=failure,
     )
 
 

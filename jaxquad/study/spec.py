@@ -161,6 +161,24 @@ class ReadingsSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class Condition:
+    """One condition of a failure event (:mod:`jaxquad.study.failure`): ``metric`` ``diverged`` (no
+    ``op`` or ``threshold``), or a results column, per-axis family or derived metric that fails when
+    ``op`` (``>`` or ``>=``) ``threshold``, in the metric's own unit (rad for a threshold given in deg)."""
+
+    metric: str
+    op: str | None = None
+    threshold: float | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class FailureSpec:
+    """A study's ``[failure]``: a closed loop fails when any of the conditions ``any`` holds."""
+
+    any: tuple[Condition, ...]
+
+
+@dataclasses.dataclass(frozen=True)
 class Study:
     name: str
     description: str
@@ -175,6 +193,8 @@ class Study:
     #: The study file's folder ("" for none), where its relative file names, modules and ``root``
     #: are found: a run records it, to read the study again.
     folder: str = dataclasses.field(default="", compare=False)
+    #: The study's ``[failure]`` event (None: the study has none).
+    failure: FailureSpec | None = None
 
     @property
     def controller_names(self) -> tuple[str, ...]:
@@ -217,6 +237,8 @@ class Study:
         d.pop("description", None)
         d.pop("readings", None)  # the readings' own runs are separate sweeps
         d.pop("folder", None)
+        if d.get("failure") is None:  # added later, as LATER_KEYS: a study without it keeps its hash
+            d.pop("failure", None)
         # Keys added after run folders began to record this hash count only when set, so that the
         # folders of studies that do not set them keep their hash (and resume).
         for table, key, default in LATER_KEYS:

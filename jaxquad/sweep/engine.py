@@ -28,6 +28,7 @@ from jaxquad.analysis.summary import summarise
 from jaxquad.errors import RunFolderError, StudyError, StudyWarning
 from jaxquad.study.design import draw_design
 from jaxquad.study.errors import integer, options
+from jaxquad.study.failure import judge_results
 from jaxquad.study.mismatch import all_failed, model_mismatch
 from jaxquad.study.parse import load_study
 from jaxquad.study.spec import Study
@@ -261,6 +262,15 @@ def _run(plan: Plan, *, devices: int | None, scheduler: str | None, progress: bo
     return Run(plan.out, manifest, results, plan.study, plan.study_text.decode("utf-8-sig"))
 
 
+def with_failure_event(study: Study, results: pd.DataFrame) -> pd.DataFrame:
+    """The results with the study's ``[failure]`` judged on every row: ``failed`` (the event holds)
+    and ``limit_state`` (its continuous g, <= 0 on failure); unchanged without the table."""
+    if study.failure is None:
+        return results
+    judged = judge_results(study, results)
+    return results.assign(failed=judged.failed, limit_state=judged.limit_state)
+
+
 def _execute(plan: Plan, run: RunDir, executor: Executor, progress: bool) -> pd.DataFrame:
     """The chunks still to compute, then the consolidated files."""
     study, chunks, names = plan.study, plan.chunks, list(plan.study.controller_names)
@@ -286,7 +296,7 @@ def _execute(plan: Plan, run: RunDir, executor: Executor, progress: bool) -> pd.
 
         for task, rows in executor.run(tasks, report):
             run.write_chunk(task.controller, task.index, rows)
-    results = run.read_chunks(names, chunks)
+    results = with_failure_event(study, run.read_chunks(names, chunks))
     run.write_output("results.parquet", results)
     run.write_output("summary.csv", summarise(results))
     # Times are measurements: a resumed sweep keeps those it made (traces are recomputed, the same).

@@ -91,6 +91,13 @@ class SingleRun:
         return "\n".join(lines)
 
 
+def metrics_summary(metrics) -> dict:
+    """A loop's metrics as JSON-ready values (NaN as None), with the RMSE in deg too."""
+    out = {f.name: _py(getattr(metrics, f.name)) for f in dataclasses.fields(metrics)}
+    out["rmse_deg"] = [None if v is None else math.degrees(v) for v in out["rmse_rad"]]
+    return out
+
+
 def read_plant(given: str, key: str = "plant") -> Airframe:
     """The airframe a command names: a preset (:data:`jaxquad.choices.PLANT_PRESETS`), or a TOML file
     with a ``[plant]`` table (a study file's, or one of its own); OptionError naming ``key``."""
@@ -187,8 +194,7 @@ def run_single(
         result = single_loop(
             ctrl, scen, true_plant(true.inertia, disturbance_step=disturbance_step, dtype=dtype)
         )
-    metrics = {f.name: _py(getattr(result.metrics, f.name)) for f in dataclasses.fields(result.metrics)}
-    metrics["rmse_deg"] = [None if v is None else math.degrees(v) for v in metrics["rmse_rad"]]
+    metrics = metrics_summary(result.metrics)
     amp = float(np.max(np.asarray(scen.disturbance.amplitude)))
     summary = {
         "controller": controller,

@@ -11,14 +11,23 @@ def failures_section(res) -> Section:
     controller."""
     f = stats.failures(res)
     kinds = [c for c in f.columns if c not in ("controller", "n_samples") and not c.endswith("_fraction")]
+    # With a [failure] table the sweep judged every sample against it (the results' "failed").
+    event = res.groupby("controller", sort=False)["failed"].sum() if "failed" in res else None
     rows = tuple(
         (
             r["controller"],
             str(int(r["n_samples"])),
             *(f"{int(r[k])} ({100 * r[k + '_fraction']:.1f}%)" for k in kinds),
+            stats.describe_probability(int(r["diverged"]), int(r["n_samples"])),
+            *(
+                ()
+                if event is None
+                else (stats.describe_probability(int(event[r["controller"]]), int(r["n_samples"])),)
+            ),
         )
         for _, r in f.iterrows()
     )
+    event_column = () if event is None else ("P([failure] event), 95%",)
     return Section(
         "failures",
         "Failures",
@@ -26,12 +35,21 @@ def failures_section(res) -> Section:
             Text(_failure_counts(f)),
             Table(
                 "Failed samples per controller",
-                ("controller", "samples", *(k.replace("_", " ") for k in kinds)),
+                (
+                    "controller",
+                    "samples",
+                    *(k.replace("_", " ") for k in kinds),
+                    "P(diverged), 95%",
+                    *event_column,
+                ),
                 rows,
                 note="diverged: the state left the attitude bound or became non-finite; qp nonconverged: "
                 "at least "
                 "one QP missed its tolerance; saturated: an input at its limit more than half of the time; "
-                "any failure: any of these.",
+                "any failure: any of these. P(diverged): the probability that a loop of the study's "
+                "distribution diverges, k / n with its exact (Clopper-Pearson) 95% interval, or with no "
+                "divergence the exact one-sided 95% bound 1 - 0.05^(1/n) (3.0 / n for large n); P([failure] "
+                "event): the same for the study's failure event, where it has one.",
             ),
         ),
     )

@@ -1,0 +1,129 @@
+"""``jaxquad failure``: the estimators on the closed loop (jaxquad.search.failure), against brute-force
+Monte Carlo over the same loops, and its options' bad input.
+
+The study: PID at hover against a sine disturbance whose amplitude is N(0.1, 0.013) N m with the roll
+inertia +-20%; a loop fails when it diverges or an angle leaves 0.16 rad. The yaw limit is 0.131 N m,
+so a disturbance above it, 2.4 std out, cannot be held: p is about 1e-2, which 1e5 brute-force loops
+resolve to a CoV of 3%.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from jaxquad.cli import app
+
+runner = CliRunner()
+STUDY = """
+name = "hover-rare"
+precision = "float64"
+[sampler]
+samples = 64
+seed = 1
+[scenario]
+reference = "hover"
+steps = 60
+[scenario.disturbance]
+amplitude = 0.1
+[controllers.pid]
+type = "pid"
+[uncertain.disturbance_amplitude]
+dist = "normal"
+mean = 0.1
+std = 0.013
+[uncertain.inertia_x]
+dist = "uniform"
+low = 0.8
+high = 1.2
+relative = true
+[failure]
+any = ["diverged", "max_abs_error_rad > 0.16"]
+"""
+
+
+@pytest.fixture
+def study_file(tmp_path):
+    path = tmp_path / "hover.toml"
+    path.write_text(STUDY)
+    return path
+
+
+@pytest.mark.slow
+def test_subset_simulation_on_the_closed_loop_agrees_with_brute_force(study_file, tmp_path):
+    """1e5 brute-force loops (the estimators' own mc, exact interval) against subset simulation to
+    CoV 0.2 with at least 10x fewer loops: the intervals overlap."""
+    from jaxquad.search.failure import run_failure
+
+    brute = run_failure(
+        study_file,
+        controller="pid",
+        method="mc",
+        target_cov=None,
+        max_evaluations=100_000,
+        samples=10_000,
+        out=tmp_path / "mc",
+    )
+    assert brute.evaluations == 100_000 and 3e-3 < brute.probability < 3e-2
+    fast = run_failure(
+        study_file,
+        controller="pid",
+        method="subset",
+        target_cov=0.2,
+        max_evaluations=10_000,
+        samples=1000,
+        out=tmp_path / "subset",
+    )
+    assert fast.cov <= 0.2 and fast.evaluations <= brute.evaluations / 10
+    assert fast.ci_low <= brute.ci_high and brute.ci_low <= fast.ci_high
+    record = json.loads((tmp_path / "subset" / "failure.json").read_text())
+    assert record["probability"] == fast.probability and record["evaluations"] == fast.evaluations
+    assert record["cells"][0]["estimate"]["levels"]
+
+
+def test_the_failure_command_prints_and_writes_its_estimate(study_file, tmp_path):
+    out = tmp_path / "f"
+    args = ["failure", str(study_file), "--controller", "pid", "--method", "importance", "--samples", "500"]
+    res = runner.invoke(app, [*args, "--target-cov", "0.3", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert res.stdout.startswith("pid: P(failure) = ") and "(importance, " in res.stdout
+    record = json.loads((out / "failure.json").read_text())
+    (point,) = record["cells"][0]["design_points"][:1]
+    # The design point in physical units: a disturbance near the yaw limit, its g on the boundary.
+    assert 0.12 < point["parameters"]["disturbance_amplitude"] < 0.15 and abs(point["g"]) < 1e-2
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--method", "best"], "--method"),
+        (["--target-cov", "0"], "--target-cov: must be a positive number"),
+        (["--max-evaluations", "0"], "--max-evaluations: must be >= 1"),
+        (["--samples", "5"], "--samples: must be >= 10"),
+        (["--controller", "lqr"], "--controller"),
+        (["--seed", "-1"], "--seed: must be >= 0"),
+    ],
+)
+def test_bad_failure_options_exit_2_and_write_nothing(study_file, tmp_path, extra, needle):
+    out = tmp_path / "f"
+    res = runner.invoke(app, ["failure", str(study_file), "--out", str(out), *extra])
+    assert res.exit_code == 2 and needle in " ".join(res.output.split()), res.output
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("edit", "needle"),
+    [
+        (lambda s: s.split("[failure]")[0], "STUDY: has no [failure] table"),
+        (lambda s: s.replace("steps = 60", "steps = 60\nnoise_std = 0.001"), "STUDY: has sensor noise"),
+        (lambda s: s.replace('"max_abs_error_rad > 0.16"', '"max_abs_error_rad > -1"'), "failure.any[1]"),
+    ],
+)
+def test_a_study_the_estimators_cannot_run_exits_2(study_file, tmp_path, edit, needle):
+    study_file.write_text(edit(STUDY))
+    out = tmp_path / "f"
+    res = runner.invoke(app, ["failure", str(study_file), "--out", str(out)])
+    assert res.exit_code == 2 and needle in res.output, res.output
+    assert not out.exists()
