@@ -61,6 +61,7 @@ QUICK = {
     "bench_compile.py": ["--repeats", "1"],
     "bench_chunk_options.py": ["--repeats", "2"],
     "bench_chunk_step.py": ["--repeats", "2", "--rounds", "1"],
+    "bench_failure.py": ["--repeats", "1", "--target-cov", "0.3"],
 }
 
 

@@ -964,6 +964,7 @@ def failure(
     out: Annotated[
         Path | None, typer.Option(help="Output folder. Default: runs/<study>/failure-<controller>.")
     ] = None,
+    progress: Annotated[bool, typer.Option(help="Print each level of subset simulation on stderr.")] = True,
 ) -> None:
     """Estimate how rare the study's [failure] event is for one controller.
 
@@ -987,6 +988,7 @@ def failure(
         samples=samples,
         seed=seed,
         out=out,
+        progress=progress,
     )
     cov = f"{r.cov:.3g}" if math.isfinite(r.cov) else "inf"
     typer.echo(

@@ -419,3 +419,28 @@ def test_an_effect_sampled_out_of_its_range_is_refused(dist, needle):
     with pytest.raises(StudyError) as e:
         parse_study({"controllers": {"p": {"type": "pid"}}, "uncertain": {name: dist}})
     assert needle in str(e.value)
+
+
+def test_the_paper_pid_with_its_limits_lifted_is_stable_where_the_loop_is_linear():
+    """What docs/airframe.md says of the paper preset's PID: limits lifted, it holds hover against the
+    disturbance and tracks the references scaled to 0.1 rad; the full 1 rad manoeuvre diverges (at
+    step 11), the large-angle kinematics, not the discrete design."""
+    import dataclasses as dc
+
+    from jaxquad.params import InputLimits
+    from jaxquad.scenario import paper_scenario
+    from jaxquad.simulate import plant
+
+    with jax.enable_x64(True):
+        lifted = InputLimits(u_max=jax.numpy.full(3, 1e6), du_max=jax.numpy.full(3, 1e6))
+        ctrl = design("pid", PRESETS["paper"], dt=0.2, limits=lifted, dtype=np.float64)
+        loop = jax.jit(simulate)
+        tracking = paper_scenario("tracking", dtype=np.float64)
+        small = dc.replace(
+            tracking, reference=dc.replace(tracking.reference, amplitude=tracking.reference.amplitude * 0.1)
+        )
+        for scenario in (small, paper_scenario("hover-disturbance", dtype=np.float64)):
+            m = loop(ctrl, scenario, plant(dtype=np.float64)).metrics
+            assert not bool(m.diverged) and np.all(np.asarray(m.rmse_rad) < 0.1)
+        m = loop(ctrl, tracking, plant(dtype=np.float64)).metrics
+        assert bool(m.diverged) and int(m.diverged_step) == 11

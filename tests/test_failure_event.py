@@ -610,21 +610,33 @@ def test_a_sweep_judges_its_own_samples_and_the_report_gives_the_event_s_probabi
     from jaxquad.report.content import collect
     from jaxquad.sweep import run_sweep
 
-    study = parse_study(
-        {
-            "name": "judged",
-            "sampler": {"samples": 16, "seed": 2},
-            "scenario": {"reference": "hover", "steps": 30, "disturbance": {"amplitude": 0.1}},
-            "controllers": {"pid": {"type": "pid"}},
-            "uncertain": {"disturbance_amplitude": {"dist": "uniform", "low": 0.01, "high": 0.5}},
-            "failure": {"any": ["diverged", "max_abs_error_rad > 0.1"]},
-        }
+    # A study file (not a Python object): the report reads its parameters again from it.
+    study = tmp_path / "judged.toml"
+    study.write_text(
+        'name = "judged"\n[sampler]\nsamples = 16\nseed = 2\n'
+        '[scenario]\nreference = "hover"\nsteps = 30\n[scenario.disturbance]\namplitude = 0.1\n'
+        '[controllers.pid]\ntype = "pid"\n'
+        '[uncertain.disturbance_amplitude]\ndist = "uniform"\nlow = 0.01\nhigh = 0.5\n'
+        '[uncertain.inertia_x]\ndist = "uniform"\nlow = 0.95\nhigh = 1.05\nrelative = true\n'
+        '[failure]\nany = ["diverged", "max_abs_error_rad > 0.1"]\n'
     )
     res = run_sweep(study, out=tmp_path / "r", progress=False).results
     worst = res[["max_abs_error_roll_rad", "max_abs_error_pitch_rad", "max_abs_error_yaw_rad"]].max(axis=1)
     want = res["diverged"].to_numpy() | (worst.to_numpy() > 0.1)
     assert 0 < want.sum() < len(res) and np.array_equal(res["failed"].to_numpy(), want)
     assert np.array_equal(res["limit_state"].to_numpy() <= 0, want)
-    table = next(s for s in collect(tmp_path / "r").sections if s.id == "failures").blocks[1]
+    section = next(s for s in collect(tmp_path / "r").sections if s.id == "failures")
+    table = section.blocks[-1]
     assert table.headers[-1] == "P([failure] event), 95%"
     assert table.rows[0][-1] == describe_probability(int(want.sum()), len(res))
+    # Where it lies: the amplitude's quartiles, counted here by hand, come first (the larger spread).
+    lies = section.blocks[1]
+    assert (
+        lies.title == "Failure rate over each parameter's quartiles"
+        and lies.rows[0][1] == "disturbance_amplitude"
+    )
+    amplitude = res["disturbance_amplitude"].to_numpy()
+    edges = np.quantile(amplitude, [0, 0.25, 0.5, 0.75, 1])
+    top = amplitude >= edges[3]
+    assert lies.rows[0][3].endswith(f": {int(want[top].sum())}/{int(top.sum())}")
+    assert section.blocks[2].name == "failure-map"

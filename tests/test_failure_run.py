@@ -10,6 +10,7 @@ resolve to a CoV of 3%.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -127,3 +128,37 @@ def test_a_study_the_estimators_cannot_run_exits_2(study_file, tmp_path, edit, n
     res = runner.invoke(app, ["failure", str(study_file), "--out", str(out)])
     assert res.exit_code == 2 and needle in res.output, res.output
     assert not out.exists()
+
+
+def test_subset_simulation_reports_each_level_on_stderr(study_file, tmp_path):
+    args = ["failure", str(study_file), "--controller", "pid", "--samples", "500", "--target-cov", "0.5"]
+    res = runner.invoke(app, [*args, "--out", str(tmp_path / "f")])
+    assert res.exit_code == 0, res.output
+    levels = [line for line in res.stderr.splitlines() if "level threshold" in line]
+    record = json.loads((tmp_path / "f" / "failure.json").read_text())
+    assert len(levels) == len(record["cells"][0]["estimate"]["levels"]) >= 2
+    assert levels[-1].startswith("pid: run ") and "level threshold 0," in levels[-1]
+    quiet = runner.invoke(app, [*args, "--out", str(tmp_path / "g"), "--no-progress"])
+    assert quiet.exit_code == 0 and "level threshold" not in quiet.stderr
+
+
+SHIPPED = Path(__file__).resolve().parent.parent / "studies"
+
+
+@pytest.mark.parametrize("name", ["rare-hover", "rare-hover-pid"])
+def test_the_shipped_rare_studies_parse_with_a_failure_event(name):
+    from jaxquad.study.parse import load_study
+    from jaxquad.study.standard_normal import standard_normal_map
+
+    study = load_study(SHIPPED / f"{name}.toml")
+    assert study.name == name and study.precision == "float64" and study.failure is not None
+    assert "disturbance_amplitude" in standard_normal_map(study).names
+
+
+def test_a_tiny_failure_run_of_the_shipped_rare_study_exits_0(tmp_path):
+    out = tmp_path / "f"
+    args = ["failure", str(SHIPPED / "rare-hover.toml"), "--controller", "do-afmpc", "--method", "subset"]
+    res = runner.invoke(app, [*args, "--samples", "100", "--max-evaluations", "300", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    record = json.loads((out / "failure.json").read_text())
+    assert record["study"] == "rare-hover" and 0 < record["evaluations"] <= 300

@@ -363,6 +363,7 @@ def subset(
     max_evaluations: int | None = None,
     max_levels: int = 30,
     seed: int = 0,
+    progress: Callable[[SubsetLevel], None] | None = None,
 ) -> FailureEstimate:
     """Subset simulation with adaptive conditional sampling (module docstring; docs/failure.md).
 
@@ -384,6 +385,7 @@ def subset(
             :class:`FailureEstimate`'s ``complete``).
         max_levels: the most levels per run (``p >= p0^max_levels`` can be reached).
         seed: of ``numpy.random.default_rng``; runs follow one another on that one generator.
+        progress: called with each level as it is done (``jaxquad failure`` prints it on stderr).
 
     Returns:
         A :class:`FailureEstimate`: ``cov`` over the samples' lineages (:func:`_subset_run`), the lognormal
@@ -408,7 +410,7 @@ def subset(
     runs: list[_SubsetRun] = []
     while True:
         left = math.inf if budget is None else budget - counted.rows
-        run = _subset_run(counted, d, n, nc, rng, left, max_levels, len(runs))
+        run = _subset_run(counted, d, n, nc, rng, left, max_levels, len(runs), progress)
         runs.append(run)
         if not run.complete or target is None or _mean_cov(runs) <= target:
             break
@@ -466,7 +468,15 @@ def _mean_cov(runs: list[_SubsetRun]) -> float:
 
 
 def _subset_run(
-    g: _Counted, d: int, n: int, nc: int, rng: np.random.Generator, budget: float, max_levels: int, run: int
+    g: _Counted,
+    d: int,
+    n: int,
+    nc: int,
+    rng: np.random.Generator,
+    budget: float,
+    max_levels: int,
+    run: int,
+    progress: Callable[[SubsetLevel], None] | None = None,
 ) -> _SubsetRun:
     """One subset simulation of ``n`` samples per level and ``nc`` chains, within ``budget`` evaluations.
 
@@ -497,6 +507,8 @@ def _subset_run(
         gamma = _chain_correlation(below.reshape(nc, ns)) if chains else 0.0
         cov_i = math.sqrt(max((1 - p_i) / (p_i * n) * (1 + gamma), 0.0))
         levels.append(SubsetLevel(run, float(threshold), p_i, cost, cov_i, gamma, acceptance))
+        if progress is not None:
+            progress(levels[-1])
         np.add.at(error, lineage, (below - p_i) / (n * p_i))
         if final:
             return _finish(levels, error, g.rows - start)

@@ -431,6 +431,53 @@ def describe_probability(k: int, n: int, level: float = 0.95) -> str:
     return f"p = {p:.3g} [{low:.2g}, {high:.2g}]"
 
 
+def conditional_failure_rates(results: pd.DataFrame, params, *, bins: int = 4) -> pd.DataFrame:
+    """Where failure lies: per controller and sampled parameter, the failure rate of the samples in
+    each of ``bins`` equal-count bins of the parameter (its quantiles over the controller's samples),
+    with the exact 95% interval of :func:`failure_probability`. ``results`` must have ``failed`` (a
+    sweep of a study with ``[failure]``). ``spread`` is the largest rate less the smallest: the
+    parameters a failure hinges on come first, per controller."""
+    rows = []
+    for controller, g in _groups(results):
+        failed = g["failed"].to_numpy(bool)
+        for p in params:
+            x = g[p].to_numpy(np.float64)
+            edges = np.unique(np.quantile(x, np.linspace(0, 1, bins + 1)))
+            which = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, max(len(edges) - 2, 0))
+            for b in range(max(len(edges) - 1, 1)):
+                inside = which == b
+                n, k = int(inside.sum()), int(failed[inside].sum())
+                rate, low, high = failure_probability(k, n)
+                lo_edge = float(edges[b]) if len(edges) > 1 else float(x.min(initial=np.nan))
+                hi_edge = float(edges[b + 1]) if len(edges) > 1 else float(x.max(initial=np.nan))
+                rows.append(
+                    {
+                        "controller": controller,
+                        "parameter": p,
+                        "bin": b,
+                        "low": lo_edge,
+                        "high": hi_edge,
+                        "n": n,
+                        "failed": k,
+                        "rate": rate,
+                        "ci_low": low,
+                        "ci_high": high,
+                    }
+                )
+    out = pd.DataFrame(
+        rows,
+        columns=["controller", "parameter", "bin", "low", "high", "n", "failed", "rate", "ci_low", "ci_high"],
+    )
+    spread = out.groupby(["controller", "parameter"])["rate"].agg(lambda r: r.max() - r.min())
+    out["spread"] = [spread[(c, p)] for c, p in zip(out["controller"], out["parameter"], strict=True)]
+    first = {c: i for i, c in enumerate(results["controller"].unique())}
+    out["_order"] = out["controller"].map(first)
+    out = out.sort_values(
+        ["_order", "spread", "parameter", "bin"], ascending=[True, False, True, True], kind="stable"
+    )
+    return out.drop(columns="_order").reset_index(drop=True)
+
+
 # ---------------------------------------------------------------------------
 # Sensitivity: rank correlations and Sobol' indices.
 

@@ -155,7 +155,7 @@ def collect(run_dir: Path, helper=None) -> Report:
     paired = paired_section(controllers, baseline, pairs)
     convergence = convergence_section(res, controllers)
     rest = [
-        failures_section(res),
+        failures_section(res, inp.shared.params, inp.shared.units),
         timing_section(timing),
         tuning_section(read_search(run_dir, "tuning")),
         worst_case_section(read_search(run_dir, "worst-case")),

@@ -378,6 +378,33 @@ def scatter(res, controllers, metric, params, units):
 
 
 @styled
+def failure_map(res, controllers, px: str, py: str, units):
+    """Where failure lies: each controller's samples over the two parameters its failure hinges on
+    most, the failed ones marked (a study's ``[failure]``, the results' ``failed``)."""
+    k = len(controllers)
+    cols = min(k, 3)
+    rows = -(-k // cols)
+    fig = new_figure(0.6 + 2.4 * rows, WIDTH)
+    axes = fig.subplots(rows, cols, squeeze=False, sharex=True, sharey=True)
+    for ax in axes.ravel()[k:]:
+        ax.set_visible(False)
+    for ax, c in zip(axes.ravel(), controllers, strict=False):
+        g = res[res["controller"] == c]
+        bad = g["failed"].to_numpy(bool)
+        ax.plot(g.loc[~bad, px], g.loc[~bad, py], ".", ms=3, color="0.6", label="survived")
+        ax.plot(g.loc[bad, px], g.loc[bad, py], "x", ms=4, color="#c0392b", label="failed")
+        ax.set_title(f"{c}: {int(bad.sum())} of {len(g)} failed")
+        ax.xaxis.set_major_locator(MaxNLocator(4))
+        ax.yaxis.set_major_locator(MaxNLocator(4))
+    for ax in axes[-1]:
+        ax.set_xlabel(f"{px} [{units.get(px) or '-'}]")
+    for ax in axes[:, 0]:
+        ax.set_ylabel(f"{py} [{units.get(py) or '-'}]")
+    axes[0, 0].legend(loc="best", fontsize="small")
+    return fig
+
+
+@styled
 def sobol_bars(sob, controllers, metric):
     """First-order and total Sobol' indices per parameter, one panel per controller, with CIs."""
     k = len(controllers)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -127,11 +128,13 @@ def run_failure(
     samples: int = 2000,
     seed: int | None = None,
     out: str | Path | None = None,
+    progress: bool = False,
 ) -> FailureRun:
     """The probability of the study's ``[failure]`` event for ``controller`` by ``method`` (one of
     :data:`jaxquad.choices.FAILURE_METHODS`), to ``target_cov`` or ``max_evaluations`` closed loops;
     ``samples``: subset simulation's samples per level, importance sampling's draws, Monte Carlo's
-    batch. See the module docstring.
+    batch; ``progress``: each level of subset simulation, or each estimate, on stderr as it is done.
+    See the module docstring.
 
     Raises:
         StudyError: a bad study or option (named by its keyword), before anything is written.
@@ -172,21 +175,51 @@ def run_failure(
     with precision(study.precision):
         for i, cell in enumerate(smap.cells):
             g = ClosedLoopLimitState(study, name, smap, cell)
-            results.append(
-                (cell, _estimate(method, g, smap.d, target_cov, max_evaluations, samples, seed + i))
-            )
+            where = f" ({', '.join(f'{k} = {v:g}' for k, v in cell.values)})" if cell.values else ""
+            report = _progress(f"{name}{where}") if progress else None
+            estimate = _estimate(method, g, smap.d, target_cov, max_evaluations, samples, seed + i, report)
+            results.append((cell, estimate))
+            if progress:
+                print(
+                    f"{name}{where}: P = {estimate.probability:.4g}, {estimate.evaluations} closed loops",
+                    file=sys.stderr,
+                    flush=True,
+                )
     wall = time.perf_counter() - t0
     return _write(study, name, method, smap, results, wall, out)
 
 
-def _estimate(method, g, d, target_cov, max_evaluations, samples, seed) -> FailureEstimate:
+def _progress(label: str):
+    """One line on stderr per subset level: its threshold, conditional probability and the loops so far."""
+
+    spent = [0]
+
+    def report(level) -> None:
+        spent[0] += level.evaluations
+        print(
+            f"{label}: run {level.run}, level threshold {level.threshold:.4g}, P(level | previous) "
+            f"{level.conditional_probability:.3g}, {spent[0]} closed loops so far",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    return report
+
+
+def _estimate(method, g, d, target_cov, max_evaluations, samples, seed, progress=None) -> FailureEstimate:
     if method == "mc":
         return rare_events.mc(
             g, d, max_evaluations=max_evaluations, batch=samples, target_cov=target_cov, seed=seed
         )
     if method == "subset":
         return rare_events.subset(
-            g, d, samples=samples, target_cov=target_cov, max_evaluations=max_evaluations, seed=seed
+            g,
+            d,
+            samples=samples,
+            target_cov=target_cov,
+            max_evaluations=max_evaluations,
+            seed=seed,
+            progress=progress,
         )
     return rare_events.importance(
         g,
