@@ -1,6 +1,7 @@
 """Subset simulation of a shipped study's failure probability: OpenTURNS' ``SubsetSampling`` over
 jaxquad's jitted single closed loop, one Python call per sample, against ``jaxquad failure``'s
-batched estimator (:func:`jaxquad.search.failure.run_failure`, 256 loops per call) at the same CoV.
+batched estimator (:func:`jaxquad.search.failure.run_failure`: blocks of 64 loops sharded over one CPU
+device per core, as ``jaxquad failure`` runs them) at the same CoV.
 
 Both run in this one process, each from a cold start: the wall times include each one's compile
 (OpenTURNS' single loop is jitted once; ``run_failure`` compiles its batched program). OpenTURNS'
@@ -141,6 +142,9 @@ def main() -> None:
     import jax
     import openturns as ot
 
+    from jaxquad.sweep.runtime import use_cpu_devices
+
+    use_cpu_devices()  # as `jaxquad failure` does, before JAX's first operation
     jax.config.update("jax_enable_x64", True)
     from jaxquad.study.parse import load_study
 

@@ -36,6 +36,8 @@ _EXPORTS = {
     "motor_limits": "jaxquad.params",
     "nominal_params": "jaxquad.params",
     "paper_limits": "jaxquad.params",
+    "Airframe": "jaxquad.params",
+    "PRESETS": "jaxquad.params",
     "QPSolution": "jaxquad.qp",
     "solve_qp": "jaxquad.qp",
     "Scenario": "jaxquad.scenario",
@@ -50,6 +52,7 @@ _EXPORTS = {
     "resume_sweep": "jaxquad.sweep.engine",
     "load_run": "jaxquad.sweep.run_folder",
     "Run": "jaxquad.sweep.run_folder",
+    "run_failure": "jaxquad.search.failure",
     "JaxquadError": "jaxquad.errors",
     "StudyError": "jaxquad.errors",
     "OptionError": "jaxquad.errors",
@@ -72,9 +75,18 @@ if TYPE_CHECKING:  # what type checkers and documentation tools read
         TuningError,
     )
     from jaxquad.metrics import Metrics
-    from jaxquad.params import InputLimits, QuadParams, motor_limits, nominal_params, paper_limits
+    from jaxquad.params import (
+        PRESETS,
+        Airframe,
+        InputLimits,
+        QuadParams,
+        motor_limits,
+        nominal_params,
+        paper_limits,
+    )
     from jaxquad.qp import QPSolution, solve_qp
     from jaxquad.scenario import Scenario, paper_scenario
+    from jaxquad.search.failure import run_failure
     from jaxquad.simulate import Plant, SimResult, plant, simulate
     from jaxquad.study.parse import load_study
     from jaxquad.sweep.engine import resume_sweep, run_sweep
@@ -111,6 +123,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CONTROLLER_NAMES",
+    "PRESETS",
+    "Airframe",
     "ClusterError",
     "InputLimits",
     "JaxquadError",
@@ -140,6 +154,7 @@ __all__ = [
     "pid",
     "plant",
     "resume_sweep",
+    "run_failure",
     "run_sweep",
     "simulate",
     "solve_qp",

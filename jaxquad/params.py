@@ -255,11 +255,6 @@ class Airframe:
         u_max, du_max = self.torque_limits(reading)
         return InputLimits(u_max=device_array(u_max, dtype), du_max=device_array(du_max, dtype))
 
-    @property
-    def effects(self) -> bool:
-        """Whether any actuator or sensor effect is on (otherwise the loop is today's, bit for bit)."""
-        return any(self.actuator_lag) or self.input_delay > 0 or any(self.sensor_bias)
-
 
 #: The airframes a study names by ``[plant] preset`` (docs/airframe.md gives their sources).
 PRESETS: dict[str, Airframe] = {

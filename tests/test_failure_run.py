@@ -162,3 +162,56 @@ def test_a_tiny_failure_run_of_the_shipped_rare_study_exits_0(tmp_path):
     assert res.exit_code == 0, res.output
     record = json.loads((out / "failure.json").read_text())
     assert record["study"] == "rare-hover" and 0 < record["evaluations"] <= 300
+
+
+def test_the_closed_loop_limit_state_compiles_once_for_any_batch(study_file):
+    """The estimators ask for batches of every size: one program serves them all, and a row's g does
+    not depend on the batch it came in."""
+    from conftest import traced
+
+    from jaxquad.search.failure import ClosedLoopLimitState
+    from jaxquad.study import load_study
+    from jaxquad.study.standard_normal import standard_normal_map
+
+    study = load_study(study_file)
+    smap = standard_normal_map(study)
+    g = ClosedLoopLimitState(study, "pid", smap, smap.cells[0])
+    u = __import__("numpy").random.default_rng(0).standard_normal((300, smap.d))
+    with traced() as counts:
+        few, many = g(u[:7]), g(u)
+    assert counts["limit_state_program"] == 1 and few.shape == (7,) and many.shape == (300,)
+    assert (few == many[:7]).all()
+
+
+def test_the_limit_state_is_the_same_on_one_device_or_two(study_file, tmp_path):
+    """Rows run in 64-lane blocks whatever the device count (the sweep's rule), so g is the same bit
+    for bit: here on this process's one device, and in a process with two CPU devices (sharded); its
+    gradient to rounding."""
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    code = f"""
+import os, sys
+os.environ["JAX_NUM_CPU_DEVICES"] = sys.argv[1]
+import jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+from jaxquad.search.failure import ClosedLoopLimitState
+from jaxquad.study import load_study
+from jaxquad.study.standard_normal import standard_normal_map
+study = load_study({str(study_file)!r}); smap = standard_normal_map(study)
+g = ClosedLoopLimitState(study, "pid", smap, smap.cells[0])
+assert jax.local_device_count() == int(sys.argv[1])
+u = np.random.default_rng(0).standard_normal((300, smap.d))
+np.save(sys.argv[2], np.stack([g(u), g.gradient(u[:40])[1][:, 0].tolist() + [0.0] * 260]))
+"""
+    for n in (1, 2):
+        r = subprocess.run(
+            [sys.executable, "-c", code, str(n), str(tmp_path / f"g{n}.npy")], capture_output=True
+        )
+        assert r.returncode == 0, r.stderr.decode()[-2000:]
+    one, two = np.load(tmp_path / "g1.npy"), np.load(tmp_path / "g2.npy")
+    assert np.array_equal(one[0], two[0])
+    # The backward pass is fused differently around shard_map: the gradient agrees to rounding.
+    assert np.allclose(one[1], two[1], rtol=1e-12, atol=1e-15)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import select
 import signal
 import subprocess
 import sys
@@ -29,6 +30,8 @@ from pathlib import Path
 
 #: ``JAXQUAD_REPORT_HELPER=0`` turns the helper off (a report then runs in one process).
 ENV = "JAXQUAD_REPORT_HELPER"
+#: How often a caller waiting for the helper's answer looks up (a Ctrl-C is acted on within it), s.
+_POLL_S = 0.2
 
 
 def wanted() -> bool:
@@ -132,6 +135,7 @@ class Helper:
         (fn, args, sent), self._pending = self._pending, None
         if sent and self._alive:
             try:
+                self._wait_for_answer()
                 ok, value = pickle.load(self._inbox)
             except Exception:  # noqa: BLE001 - EOF (it died), a broken pipe or stream
                 ok, self._alive = False, False
@@ -143,6 +147,14 @@ class Helper:
                 return value
         self.fallbacks += 1
         return fn(*args)
+
+    def _wait_for_answer(self) -> None:
+        """Until the helper's answer can be read, in short waits: the kernel gives a Ctrl-C to any
+        thread of the process that does not block it (a library's thread pool may not), and only a
+        wait that returns lets this thread run Python's handler. One answer per call, so nothing is
+        left in the stream's buffer that the descriptor would not show."""
+        while not select.select([self._inbox], [], [], _POLL_S)[0]:
+            pass
 
     def call(self, fn: Callable, *args):
         """``fn(*args)`` in the helper: :meth:`submit` and :meth:`result`."""

@@ -24,6 +24,7 @@ study it ran).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import sys
@@ -33,6 +34,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, PartitionSpec
 
 from jaxquad.analysis import rare_events
 from jaxquad.analysis.rare_events import FailureEstimate, lognormal_interval
@@ -45,12 +47,14 @@ from jaxquad.study.parameters import apply_values
 from jaxquad.study.parse import load_study
 from jaxquad.study.spec import Study
 from jaxquad.study.standard_normal import Cell, StandardNormalMap, standard_normal_map
+from jaxquad.sweep.chunk import LANES
 from jaxquad.sweep.inputs import noisy, nominal_inputs
 from jaxquad.sweep.runtime import precision
 from jaxquad.sweep.storage import check_new_output, write_atomic
 
-#: Closed loops per call of the jitted program (the estimators' batches are padded to a multiple).
-BATCH = 256
+#: Blocks of LANES loops per device per call of the jitted program (the estimators' batches are padded
+#: to a multiple): 128 loops a device, wide enough to amortise a call, narrow enough to pad little.
+BLOCKS = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,36 +78,60 @@ class FailureRun:
 
 class ClosedLoopLimitState:
     """g(u) of one controller of a study, on one cell: numpy in, numpy out, any number of rows
-    (module docstring); :meth:`gradient` gives (g, dg/du). ``evaluations`` counts real rows."""
+    (module docstring). Rows run in blocks of :data:`jaxquad.sweep.chunk.LANES` lanes, as a sweep's
+    samples do, :data:`BLOCKS` blocks per local device per call, sharded over the devices; the last
+    call is padded and its spare lanes dropped, so the estimators count only real rows. A row's lane
+    is its index modulo the block width whatever the device count, so its g is the same, bit for bit,
+    on one device or several (its gradient to rounding). :meth:`gradient` gives (g, dg/du)."""
 
     def __init__(self, study: Study, controller: str, smap: StandardNormalMap, cell: Cell):
         self.study, self.controller, self.smap, self.cell = study, controller, smap, cell
-        base = nominal_inputs(study, controller, np.arange(BATCH))
+        base = nominal_inputs(study, controller, np.arange(LANES))
         self.dtype = base.plant.inertia.dtype
+        devices = jax.local_device_count()
+        self.width = LANES * BLOCKS * devices
 
-        def batch_g(u):
+        def block_g(u):
             values = smap.to_physical_jax(u, cell=cell)
             inputs = apply_values(base, values, controller=controller, study=study)
             metrics = jax.vmap(simulate)(inputs.controller, inputs.scenario, inputs.plant).metrics
             return study_limit_state(study, metrics)
 
         def total(u):
-            g = batch_g(u)
+            g = block_g(u)
             return jnp.sum(g), g
 
-        self._g = jax.jit(batch_g)
-        # The rows are independent loops: the gradient of the sum is each row's own.
-        self._value_and_grad = jax.jit(jax.value_and_grad(total, has_aux=True))
+        def block_value_and_grad(u):
+            # The lanes are independent loops: the gradient of their sum is each lane's own.
+            (_, g), grad = jax.value_and_grad(total, has_aux=True)(u)
+            return g, grad
+
+        def blocks(fn):
+            def limit_state_program(u):
+                shaped = u.reshape((-1, LANES, u.shape[-1]))
+                out = jax.lax.map(fn, shaped)
+                return jax.tree_util.tree_map(lambda v: v.reshape((-1, *v.shape[2:])), out)
+
+            if devices == 1:
+                return limit_state_program
+            mesh = Mesh(np.array(jax.local_devices()), ("samples",))
+            spec = PartitionSpec("samples")
+            sharded = jax.shard_map(
+                limit_state_program, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False
+            )
+            return functools.wraps(limit_state_program)(sharded)
+
+        self._g = jax.jit(blocks(block_g))
+        self._value_and_grad = jax.jit(blocks(block_value_and_grad))
 
     def _padded(self, fn, u: np.ndarray):
         u = np.asarray(u, np.float64)
-        n = u.shape[0]
         outs = []
-        for start in range(0, n, BATCH):
-            block = u[start : start + BATCH]
+        for start in range(0, u.shape[0], self.width):
+            block = u[start : start + self.width]
             k = block.shape[0]
-            if k < BATCH:  # the last block's spare lanes repeat its first row: one program, counted once
-                block = np.concatenate([block, np.repeat(block[:1], BATCH - k, axis=0)])
+            if k < self.width:  # spare lanes repeat the call's first row: one program, counted once
+                block = np.concatenate([block, np.repeat(block[:1], self.width - k, axis=0)])
             outs.append((fn(jnp.asarray(block, self.dtype)), k))
         return outs
 
@@ -113,7 +141,7 @@ class ClosedLoopLimitState:
 
     def gradient(self, u) -> tuple[np.ndarray, np.ndarray]:
         outs = self._padded(self._value_and_grad, u)
-        g = np.concatenate([np.asarray(aux, np.float64)[:k] for ((_, aux), _grad), k in outs])
+        g = np.concatenate([np.asarray(gv, np.float64)[:k] for (gv, _), k in outs])
         grad = np.concatenate([np.asarray(gr, np.float64)[:k] for (_, gr), k in outs])
         return g, grad
 
@@ -226,7 +254,7 @@ def _estimate(method, g, d, target_cov, max_evaluations, samples, seed, progress
         g.gradient,
         d,
         samples=samples,
-        batch=BATCH,
+        batch=g.width,
         target_cov=target_cov,
         fallback_options={"max_evaluations": max_evaluations},
         seed=seed,

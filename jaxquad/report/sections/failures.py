@@ -86,8 +86,8 @@ def where_failure_lies(res, params: list[str], units: dict[str, str]) -> tuple:
         rows,
         note="The samples of each controller in four equal-count bins of each sampled parameter, and how "
         "many of each met the study's [failure] event; spread: the largest bin's rate less the smallest's. "
-        "A parameter whose bins differ little is not where failure lies. Any listed sample runs again with "
-        "jaxquad simulate --run DIR --sample N.",
+        "A parameter whose bins differ little is not where failure lies. Any sample of the run can be run "
+        "again as one closed loop and plotted (docs/simulate.md).",
         wrap=True,
     )
     blocks = [table]
