@@ -493,19 +493,30 @@ def test_a_sweep_with_a_bad_study_stops_its_helper(tmp_path, monkeypatch):
 
 
 def test_an_interrupted_wait_stops_the_helper():
-    import signal
-    import threading
-    import time
+    """Ctrl-C (a real SIGINT) while the caller waits for the helper: the wait stops at once and the
+    helper is killed, not waited for (the call sleeps 30 s), so a PDF it was writing cannot land
+    after the caller has cleaned up. In a process of its own: a test worker's state (a library's
+    signal handling, its threads) is not a user's process."""
+    import subprocess
+    import sys
 
-    from jaxquad.report.worker import Helper
-
-    with Helper() as helper:
-        helper.submit(time.sleep, 30)
-        t = time.monotonic()
-        # Ctrl-C while the caller waits (a real SIGINT: it interrupts the blocking read).
-        threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT)).start()
-        with pytest.raises(KeyboardInterrupt):
-            helper.result()
-        # Killed, not waited for (the call sleeps 30 s): a PDF it was writing cannot land after
-        # the caller has cleaned up.
-        assert helper._process.returncode == -signal.SIGKILL and time.monotonic() - t < 30
+    code = """
+import os, signal, sys, threading, time
+from jaxquad.report.worker import Helper
+with Helper() as helper:
+    helper.submit(time.sleep, 30)
+    t = time.monotonic()
+    threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT)).start()
+    try:
+        helper.result()
+    except KeyboardInterrupt:
+        waited = time.monotonic() - t
+        print(helper._process.returncode, round(waited, 1))
+        sys.exit(0)
+print("not interrupted")
+sys.exit(1)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr[-2000:]
+    returncode, waited = r.stdout.split()
+    assert int(returncode) == -9 and float(waited) < 10
