@@ -1024,18 +1024,21 @@ def _fmt(v) -> str:
     return np.array2string(np.atleast_1d(np.asarray(v)), precision=4, separator=", ")
 
 
-def _terminated(signum, frame) -> None:
-    raise KeyboardInterrupt  # the stop Ctrl-C makes: finished chunks kept, the session marked interrupted
-
-
 def main() -> None:
     """The ``jaxquad`` command. Ctrl-C outside a command's own run (while Python imports what the
     command line needs, or prints help) exits as it does inside one: one line, code 130. SIGTERM (a
     batch scheduler's stop, ``kill``) stops the same way."""
-    signal.signal(signal.SIGTERM, _terminated)
+    from jaxquad import _stop
+
+    # SIGTERM stops as Ctrl-C does (finished chunks kept, the session marked interrupted); both are
+    # noted as well as raised, so that one raised where Python swallows it is not lost (jaxquad._stop).
+    signal.signal(signal.SIGTERM, _stop.request)
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _stop.request)
     try:
         app()
     except KeyboardInterrupt:
+        _stop.clear()
         print("Error: interrupted", file=sys.stderr)
         sys.exit(130)
 

@@ -274,3 +274,29 @@ def test_a_full_disk_during_the_report(finished, monkeypatch):
     res = runner.invoke(app, ["report", str(finished)])
     assert_error(res, 2, f"DIR: the disk is full: cannot write '{finished / 'report.html'}'")
     assert not (finished / "report.html").exists() and tmp_files(finished) == []
+
+
+@pytest.mark.quick
+def test_a_stop_raised_where_python_swallows_it_is_not_lost(monkeypatch):
+    """A signal's KeyboardInterrupt raised inside a garbage-collector callback (JAX has one) is printed
+    and dropped by Python; the command line's handler notes it too, and the next check raises it."""
+    import gc
+
+    from jaxquad import _stop
+
+    dropped = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_type))
+
+    def callback(phase, info):
+        if phase == "start":
+            _stop.request()
+
+    gc.callbacks.append(callback)
+    try:
+        gc.collect()
+    finally:
+        gc.callbacks.remove(callback)
+    assert dropped and dropped[0] is KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        _stop.check()
+    _stop.check()  # once: the stop has been raised

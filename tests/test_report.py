@@ -495,14 +495,18 @@ def test_a_sweep_with_a_bad_study_stops_its_helper(tmp_path, monkeypatch):
 def test_an_interrupted_wait_stops_the_helper():
     """Ctrl-C (a real SIGINT) while the caller waits for the helper: the wait stops at once and the
     helper is killed, not waited for (the call sleeps 30 s), so a PDF it was writing cannot land
-    after the caller has cleaned up. In a process of its own: a test worker's state (a library's
-    signal handling, its threads) is not a user's process."""
+    after the caller has cleaned up. In a process of its own, as the command line sets it up: an
+    xdist worker ignores SIGINT, which a child it starts inherits."""
     import subprocess
     import sys
 
     code = """
 import os, signal, sys, threading, time
+from jaxquad import _stop
 from jaxquad.report.worker import Helper
+# A terminal's process with the command line's handler: a test worker may have SIGINT ignored, and a
+# child inherits that.
+signal.signal(signal.SIGINT, _stop.request)
 with Helper() as helper:
     helper.submit(time.sleep, 30)
     t = time.monotonic()

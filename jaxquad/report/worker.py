@@ -28,6 +28,8 @@ import sys
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
+from jaxquad import _stop
+
 #: ``JAXQUAD_REPORT_HELPER=0`` turns the helper off (a report then runs in one process).
 ENV = "JAXQUAD_REPORT_HELPER"
 #: How often a caller waiting for the helper's answer looks up (a Ctrl-C is acted on within it), s.
@@ -154,7 +156,7 @@ class Helper:
         wait that returns lets this thread run Python's handler. One answer per call, so nothing is
         left in the stream's buffer that the descriptor would not show."""
         while not select.select([self._inbox], [], [], _POLL_S)[0]:
-            pass
+            _stop.check()
 
     def call(self, fn: Callable, *args):
         """``fn(*args)`` in the helper: :meth:`submit` and :meth:`result`."""

@@ -24,6 +24,7 @@ import jax
 import numpy as np
 import pandas as pd
 
+from jaxquad import _stop
 from jaxquad.analysis.summary import summarise
 from jaxquad.errors import RunFolderError, StudyError, StudyWarning
 from jaxquad.study.design import draw_design
@@ -288,6 +289,7 @@ def _execute(plan: Plan, run: RunDir, executor: Executor, progress: bool) -> pd.
         started = set()
 
         def report(task: ChunkTask, k: int) -> None:
+            _stop.check()  # a stop raised where Python swallowed it (jaxquad._stop)
             if k:
                 bar.advance(k, part=task.controller)
             elif task.controller not in started:
@@ -296,6 +298,7 @@ def _execute(plan: Plan, run: RunDir, executor: Executor, progress: bool) -> pd.
 
         for task, rows in executor.run(tasks, report):
             run.write_chunk(task.controller, task.index, rows)
+            _stop.check()
     results = with_failure_event(study, run.read_chunks(names, chunks))
     run.write_output("results.parquet", results)
     run.write_output("summary.csv", summarise(results))
