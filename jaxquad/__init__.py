@@ -53,6 +53,8 @@ _EXPORTS = {
     "load_run": "jaxquad.sweep.run_folder",
     "Run": "jaxquad.sweep.run_folder",
     "run_failure": "jaxquad.search.failure",
+    "resume_failure": "jaxquad.search.failure",
+    "load_failure_run": "jaxquad.sweep.failure_folder",
     "JaxquadError": "jaxquad.errors",
     "StudyError": "jaxquad.errors",
     "OptionError": "jaxquad.errors",
@@ -86,10 +88,11 @@ if TYPE_CHECKING:  # what type checkers and documentation tools read
     )
     from jaxquad.qp import QPSolution, solve_qp
     from jaxquad.scenario import Scenario, paper_scenario
-    from jaxquad.search.failure import run_failure
+    from jaxquad.search.failure import resume_failure, run_failure
     from jaxquad.simulate import Plant, SimResult, plant, simulate
     from jaxquad.study.parse import load_study
     from jaxquad.sweep.engine import resume_sweep, run_sweep
+    from jaxquad.sweep.failure_folder import load_failure_run
     from jaxquad.sweep.run_folder import Run, load_run
     from jaxquad.trajectory import Trajectory
 
@@ -144,6 +147,7 @@ __all__ = [
     "afmpc",
     "do_afmpc",
     "linear_mpc",
+    "load_failure_run",
     "load_run",
     "load_study",
     "make_controller",
@@ -153,6 +157,7 @@ __all__ = [
     "paper_scenario",
     "pid",
     "plant",
+    "resume_failure",
     "resume_sweep",
     "run_failure",
     "run_sweep",

@@ -578,17 +578,27 @@ def resume_command(
         bool, typer.Option(help="Run the study's [readings] at the end when it enables them.")
     ] = True,
 ) -> None:
-    """Continue an interrupted sweep with the study and settings it was started with.
+    """Continue an interrupted sweep, or failure run, with the study and settings it was started with.
 
     Every stored chunk is verified against the checksum the manifest recorded: a missing, truncated,
     corrupt or misplaced chunk is recomputed (and said so); the results then equal an uninterrupted
-    run's, bit for bit. A folder that another sweep is running in is refused. Exits with code 2 if
-    DIR holds no sweep.
+    run's, bit for bit. A failure run (jaxquad failure) replays its stored closed loops and runs only
+    the rest. A folder that another run is using is refused. Exits with code 2 if DIR holds neither.
     """
     from jaxquad.sweep.engine import resume_sweep
+    from jaxquad.sweep.failure_folder import is_failure_run
     from jaxquad.sweep.runtime import use_cpu_devices
 
     use_cpu_devices()
+    if is_failure_run(run_dir):
+        from jaxquad.search.failure import resume_failure
+
+        if _given(ctx, "scheduler") or _given(ctx, "devices"):
+            flag = "--scheduler" if _given(ctx, "scheduler") else "--devices"
+            raise _bad(flag, "applies to a sweep; a failure run uses this process's devices")
+        r = _sweep_or_exit(ctx, lambda: run_dir, resume_failure, run_dir, progress=progress)
+        _print_failure(ctx, r, report)
+        return
     with _report_helper(report) as helper:
         options = dict(devices=devices, scheduler=scheduler, progress=progress)
         run = _sweep_or_exit(ctx, lambda: run_dir, resume_sweep, run_dir, **options)
@@ -769,7 +779,9 @@ def report_command(
     run_dir: Annotated[
         Path,
         typer.Argument(
-            metavar="DIR", help="A finished run folder of jaxquad sweep (its --out).", show_default=False
+            metavar="DIR",
+            help="A finished run folder of jaxquad sweep or jaxquad failure (its --out).",
+            show_default=False,
         ),
     ],
 ) -> None:
@@ -777,7 +789,8 @@ def report_command(
 
     The report holds the study and its provenance, per-controller statistics with CIs, distributions,
     the paired comparison, sensitivity, convergence, traces, failures, timing and, for the paper's
-    studies, the paper's figures beside ours with a verdict on each claim. The run folder is verified
+    studies, the paper's figures beside ours with a verdict on each claim. A failure run's report holds
+    its estimate, subset levels or design points, and where failure lies. The run folder is verified
     first (every recorded checksum, one row per controller and sample). Exits with code 2 if DIR is
     not a finished, intact run folder.
     """
@@ -961,35 +974,59 @@ def failure(
         typer.Option(help="Subset simulation's samples per level; importance sampling's draws; mc's batch."),
     ] = 2000,
     seed: Annotated[int | None, typer.Option(help="Seed. Default: the study's.")] = None,
+    starts: Annotated[
+        int, typer.Option(help="importance: design-point searches (the origin, then random starts).")
+    ] = 16,
+    max_iterations: Annotated[int, typer.Option(help="importance: HL-RF iterations per search.")] = 100,
     out: Annotated[
-        Path | None, typer.Option(help="Output folder. Default: runs/<study>/failure-<controller>.")
+        Path | None, typer.Option(help="Run folder. Default: runs/<study>/failure-<controller>.")
     ] = None,
     progress: Annotated[bool, typer.Option(help="Print each level of subset simulation on stderr.")] = True,
+    report: Annotated[
+        bool, typer.Option(help="Write OUT/report.html, report.pdf and figures/ at the end (jaxquad report).")
+    ] = True,
 ) -> None:
     """Estimate how rare the study's [failure] event is for one controller.
 
     Maps the study's uncertain parameters to the standard normal space and runs the closed loops in
     batches: subset simulation (the default), importance sampling around gradient-found design points,
     or plain Monte Carlo, to --target-cov or --max-evaluations. Prints the probability with its 95%
-    interval, the CoV and the closed loops it took; writes OUT/failure.json. Bad options exit with code 2.
+    interval, the CoV and the closed loops it took; writes OUT/failure.json, OUT/evaluations.parquet
+    (every closed loop, rerun one with jaxquad simulate --run OUT --sample N) and the report. Ctrl-C or
+    kill loses at most the loops since the last level: continue with jaxquad resume OUT. Bad options
+    exit with code 2 and write nothing.
     """
     from jaxquad.search.failure import run_failure
     from jaxquad.sweep.runtime import use_cpu_devices
 
     use_cpu_devices()
-    r = _run(
-        ctx,
-        run_failure,
-        study,
+    options = dict(
         controller=controller,
         method=FailureMethod(method).value,
         target_cov=target_cov,
         max_evaluations=max_evaluations,
         samples=samples,
         seed=seed,
+        starts=starts,
+        max_iterations=max_iterations,
         out=out,
         progress=progress,
     )
+    folder = functools.partial(_failure_folder, study, out, controller)
+    r = _sweep_or_exit(ctx, folder, run_failure, study, **options)
+    _print_failure(ctx, r, report)
+
+
+def _failure_folder(study: Path, out: Path | None, controller: str | None) -> Path | None:
+    """The run folder ``jaxquad failure`` writes in (as :func:`_sweep_folder`, for a failure run)."""
+    if out is not None:
+        return out
+    sweep = _sweep_folder(study, None)
+    name = controller if controller is not None and ":" not in controller else None
+    return None if sweep is None or name is None else sweep / f"failure-{name}"
+
+
+def _print_failure(ctx: typer.Context, r, report: bool) -> None:
     cov = f"{r.cov:.3g}" if math.isfinite(r.cov) else "inf"
     typer.echo(
         f"{r.controller}: P(failure) = {r.probability:.4g}, 95% [{r.ci_low:.3g}, {r.ci_high:.3g}], CoV {cov} "
@@ -998,6 +1035,8 @@ def failure(
     for _, estimate in r.cells:
         for note in estimate.notes:
             typer.echo(f"Note: {note}", err=True)
+    if report:
+        _write_report(ctx, r.out, after_sweep=True)
     typer.echo(f"output: {r.out}")
 
 

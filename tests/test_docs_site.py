@@ -42,6 +42,7 @@ EXPECTED = {
     "docs/model.md": 2,
     "docs/controllers.md": 4,
     "docs/airframe.md": 1,
+    "docs/failure.md": 1,
 }
 
 #: The tests command of the set-up: `.ci/run` runs exactly it, and it runs this very suite, so it is

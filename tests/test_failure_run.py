@@ -90,6 +90,7 @@ def test_the_failure_command_prints_and_writes_its_estimate(study_file, tmp_path
     res = runner.invoke(app, [*args, "--target-cov", "0.3", "--out", str(out)])
     assert res.exit_code == 0, res.output
     assert res.stdout.startswith("pid: P(failure) = ") and "(importance, " in res.stdout
+    assert f"report: {out / 'report.html'}" in res.stdout and (out / "report.html").is_file()
     record = json.loads((out / "failure.json").read_text())
     (point,) = record["cells"][0]["design_points"][:1]
     # The design point in physical units: a disturbance near the yaw limit, its g on the boundary.
@@ -105,6 +106,8 @@ def test_the_failure_command_prints_and_writes_its_estimate(study_file, tmp_path
         (["--samples", "5"], "--samples: must be >= 10"),
         (["--controller", "lqr"], "--controller"),
         (["--seed", "-1"], "--seed: must be >= 0"),
+        (["--starts", "0"], "--starts: must be >= 1"),
+        (["--max-iterations", "0"], "--max-iterations: must be >= 1"),
     ],
 )
 def test_bad_failure_options_exit_2_and_write_nothing(study_file, tmp_path, extra, needle):
@@ -132,13 +135,13 @@ def test_a_study_the_estimators_cannot_run_exits_2(study_file, tmp_path, edit, n
 
 def test_subset_simulation_reports_each_level_on_stderr(study_file, tmp_path):
     args = ["failure", str(study_file), "--controller", "pid", "--samples", "500", "--target-cov", "0.5"]
-    res = runner.invoke(app, [*args, "--out", str(tmp_path / "f")])
+    res = runner.invoke(app, [*args, "--out", str(tmp_path / "f"), "--no-report"])
     assert res.exit_code == 0, res.output
     levels = [line for line in res.stderr.splitlines() if "level threshold" in line]
     record = json.loads((tmp_path / "f" / "failure.json").read_text())
     assert len(levels) == len(record["cells"][0]["estimate"]["levels"]) >= 2
     assert levels[-1].startswith("pid: run ") and "level threshold 0," in levels[-1]
-    quiet = runner.invoke(app, [*args, "--out", str(tmp_path / "g"), "--no-progress"])
+    quiet = runner.invoke(app, [*args, "--out", str(tmp_path / "g"), "--no-progress", "--no-report"])
     assert quiet.exit_code == 0 and "level threshold" not in quiet.stderr
 
 
@@ -158,7 +161,9 @@ def test_the_shipped_rare_studies_parse_with_a_failure_event(name):
 def test_a_tiny_failure_run_of_the_shipped_rare_study_exits_0(tmp_path):
     out = tmp_path / "f"
     args = ["failure", str(SHIPPED / "rare-hover.toml"), "--controller", "do-afmpc", "--method", "subset"]
-    res = runner.invoke(app, [*args, "--samples", "100", "--max-evaluations", "300", "--out", str(out)])
+    res = runner.invoke(
+        app, [*args, "--samples", "100", "--max-evaluations", "300", "--out", str(out), "--no-report"]
+    )
     assert res.exit_code == 0, res.output
     record = json.loads((out / "failure.json").read_text())
     assert record["study"] == "rare-hover" and 0 < record["evaluations"] <= 300
@@ -215,3 +220,147 @@ np.save(sys.argv[2], np.stack([g(u), g.gradient(u[:40])[1][:, 0].tolist() + [0.0
     assert np.array_equal(one[0], two[0])
     # The backward pass is fused differently around shard_map: the gradient agrees to rounding.
     assert np.allclose(one[1], two[1], rtol=1e-12, atol=1e-15)
+
+
+# ---------------------------------------------------------------------------
+# The run folder: resumed by replaying what it stored, verified, every loop rerunnable.
+
+OPTIONS = dict(controller="pid", samples=500, target_cov=0.3)
+
+
+class Interrupt:
+    """The closed-loop limit state, stopped by a KeyboardInterrupt at call ``at`` (None: never), and
+    counting the closed loops it runs."""
+
+    def __init__(self, monkeypatch, at=None):
+        from jaxquad.search.failure import ClosedLoopLimitState
+
+        self.calls = self.loops = 0
+        original = ClosedLoopLimitState.__call__
+
+        def call(g, u):
+            self.calls += 1
+            if self.calls == at:
+                raise KeyboardInterrupt
+            self.loops += len(u)
+            return original(g, u)
+
+        monkeypatch.setattr(ClosedLoopLimitState, "__call__", call)
+
+
+def _without_wall(path):
+    record = json.loads(path.read_text())
+    record.pop("wall_s")
+    return record
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    from jaxquad.search.failure import run_failure
+
+    folder = tmp_path_factory.mktemp("failure")
+    (folder / "hover.toml").write_text(STUDY)
+    return run_failure(folder / "hover.toml", out=folder / "run", **OPTIONS)
+
+
+def test_an_interrupted_failure_run_resumes_to_the_uninterrupted_estimate(
+    study_file, tmp_path, monkeypatch, uninterrupted
+):
+    """Stopped at its twelfth call (after two levels' checkpoints), then `jaxquad resume`: the stored
+    loops are replayed, not run again, and failure.json and evaluations.parquet are the uninterrupted
+    run's, bit for bit."""
+    import pandas as pd
+
+    from jaxquad.search.failure import run_failure
+
+    out = tmp_path / "f"
+    with pytest.raises(KeyboardInterrupt):
+        Interrupt(monkeypatch, at=12)
+        run_failure(study_file, out=out, **OPTIONS)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["run"] == "failure"
+    stored = len(pd.concat([pd.read_parquet(p) for p in (out / "chunks").glob("*.parquet")]))
+    assert 0 < stored < uninterrupted.evaluations
+    count = Interrupt(monkeypatch)
+    res = runner.invoke(app, ["resume", str(out), "--no-report"])
+    assert res.exit_code == 0, res.output
+    assert res.stdout.startswith("pid: P(failure) = ")
+    assert count.loops == uninterrupted.evaluations - stored
+    assert _without_wall(out / "failure.json") == _without_wall(uninterrupted.out / "failure.json")
+    before = pd.read_parquet(uninterrupted.out / "evaluations.parquet")
+    assert pd.read_parquet(out / "evaluations.parquet").equals(before)
+    assert len(before) == uninterrupted.evaluations and before["sample"].tolist() == list(range(len(before)))
+
+
+def test_a_damaged_chunk_runs_again_and_other_settings_are_refused(
+    study_file, tmp_path, monkeypatch, uninterrupted
+):
+    from jaxquad.errors import RunFolderError
+    from jaxquad.search.failure import resume_failure, run_failure
+    from jaxquad.sweep.storage import RunFolderWarning
+
+    out = tmp_path / "f"
+    with pytest.raises(KeyboardInterrupt):
+        Interrupt(monkeypatch, at=12)
+        run_failure(study_file, out=out, **OPTIONS)
+    first = sorted((out / "chunks").glob("*.parquet"))[0]
+    first.write_bytes(first.read_bytes()[:100])
+    with pytest.raises(RunFolderError, match="other settings: samples"):
+        run_failure(study_file, out=out, resume=True, **{**OPTIONS, "samples": 1000})
+    res = runner.invoke(app, ["failure", str(study_file), "--out", str(out), "--controller", "pid"])
+    assert res.exit_code == 2 and "already holds" in res.output
+    count = Interrupt(monkeypatch)
+    with pytest.warns(RunFolderWarning, match="its closed loops run again"):
+        r = resume_failure(out)
+    assert r.probability == uninterrupted.probability and r.evaluations == uninterrupted.evaluations
+    assert 500 <= count.loops < uninterrupted.evaluations  # the first level's 500 again, not the rest
+
+
+def test_simulate_reruns_any_closed_loop_of_a_failure_run(uninterrupted):
+    """A failing loop and a design point of an importance run: the rerun's g is the run's (float64
+    study: a single loop and the batch agree to rounding)."""
+    import pandas as pd
+
+    ev = pd.read_parquet(uninterrupted.out / "evaluations.parquet")
+    failing = int(ev.loc[ev["failed"], "sample"].iloc[0])
+    res = runner.invoke(
+        app, ["simulate", "--run", str(uninterrupted.out), "--sample", str(failing), "--json"]
+    )
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["failed"] and summary["limit_state"] <= 0
+    assert summary["limit_state"] == pytest.approx(summary["limit_state_recorded"], abs=1e-9)
+    assert summary["parameters"]["disturbance_amplitude"] == pytest.approx(
+        ev.loc[failing, "disturbance_amplitude"], rel=1e-12
+    )
+    bad = runner.invoke(app, ["simulate", "--run", str(uninterrupted.out), "--sample", str(len(ev))])
+    assert bad.exit_code == 2 and f"0..{len(ev) - 1}" in bad.output
+
+
+def test_where_failure_lies_in_failure_json(uninterrupted):
+    """Failure needs a disturbance above the yaw limit (2.4 std out): all of P(F) lies in the
+    amplitude's top quartile, which the map's x axis is; the rates times 1/4 sum to P(F)."""
+    r = uninterrupted.record
+    rates = r["quartile_rates"]
+    assert rates["disturbance_amplitude"][:3] == [0.0, 0.0, 0.0]
+    for name in r["parameters"]:
+        assert sum(rates[name]) / 4 == pytest.approx(r["probability"], rel=1e-9)
+    assert r["map"] == {"x": "disturbance_amplitude", "y": "inertia_x"}
+    edges = r["quartile_edges"]["disturbance_amplitude"]
+    assert edges[2] == pytest.approx(0.1) and edges[1] == pytest.approx(0.1 - 0.6745 * 0.013, rel=1e-4)
+
+
+def test_design_points_name_the_closed_loop_that_reruns_them(study_file, tmp_path):
+    from jaxquad.search.failure import run_failure
+
+    r = run_failure(
+        study_file, controller="pid", method="importance", samples=200, target_cov=0.5, out=tmp_path / "i"
+    )
+    points = r.record["cells"][0]["design_points"]
+    assert points and all(p["sample"] is not None for p in points)
+    res = runner.invoke(
+        app, ["simulate", "--run", str(r.out), "--sample", str(points[0]["sample"]), "--json"]
+    )
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["limit_state"] == pytest.approx(points[0]["g"], abs=1e-9)
+    assert points[0]["command"] == f"jaxquad simulate --run {r.out} --sample {points[0]['sample']}"

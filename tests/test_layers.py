@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from jaxquad.sweep.failure_folder import RERUN_COMMAND
+
 pytestmark = pytest.mark.quick
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -70,6 +72,20 @@ def test_the_library_names_keywords_not_command_line_flags():
         for path in sorted((ROOT / "jaxquad").rglob("*.py"))
         if path.name != "cli.py"
         for line, text in _strings(ast.parse(path.read_text()))
-        if pattern.search(text)
+        if pattern.search(text) and text != RERUN_COMMAND
     ]
     assert found == []
+
+
+def test_the_one_command_the_library_prints_is_the_command_lines():
+    """A failure run prints the command that reruns a design point (the one string outside jaxquad/cli.py
+    that spells flags): its command and flags are the command line's."""
+    import typer
+
+    from jaxquad.cli import app
+
+    words = RERUN_COMMAND.split()
+    assert words[0] == "jaxquad"
+    command = typer.main.get_command(app).commands[words[1]]
+    flags = {o for p in command.params for o in p.opts}
+    assert {w for w in words if w.startswith("--")} <= flags

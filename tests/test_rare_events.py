@@ -409,3 +409,37 @@ def test_options_are_checked_by_name():
         subset(lambda u: np.zeros((len(u), 1)), 2)
     with pytest.raises(OptionError, match="^gradient: must return shapes"):
         importance(g, lambda u: (g(u), np.zeros(len(u))), 2)
+
+
+# ---------------------------------------------------------------------------
+# Where failure lies: P(F and u_j in a quartile of its prior).
+
+
+@pytest.mark.parametrize("method", ["mc", "subset", "importance"])
+def test_quartile_probabilities_of_a_half_space(method):
+    """``g = beta - u_0`` in two dimensions: F lies in u_0's top quartile (P(F, u_0 in Q4) = p, the
+    others exactly 0), and u_1, which does not enter g, shares p equally, p / 4 per quartile. Each row
+    sums to the estimate itself. The shares of u_1 come from the estimator's samples in F: about 1,000
+    of them here (mc at beta = 2: p = 0.023 of 40,000; subset's and importance's last samples), so a
+    share of 1/4 has a standard deviation near 0.014 (more for correlated chains); 0.17..0.33 is
+    beyond 5 of them."""
+    d = 2
+
+    def g(u):
+        return beta - u[:, 0]
+
+    if method == "mc":
+        beta = 2.0
+        r = mc(g, d, max_evaluations=40_000, batch=10_000, seed=1)
+    elif method == "subset":
+        beta = 3.0
+        r = subset(g, d, samples=4000, seed=1)
+    else:
+        beta = 3.0
+        r = importance(g, lambda u: (g(u), np.broadcast_to([-1.0, 0.0], u.shape)), d, samples=4000, seed=1)
+    q = r.quartile_probabilities
+    assert q.shape == (d, 4)
+    np.testing.assert_allclose(q.sum(axis=1), r.probability, rtol=1e-12)
+    assert (q[0, :3] == 0).all() and q[0, 3] == pytest.approx(r.probability, rel=1e-12)
+    shares = q[1] / r.probability
+    assert ((0.17 < shares) & (shares < 0.33)).all(), shares

@@ -65,6 +65,10 @@ _DISTINCT = 1e-2
 #: first-order share of p is below Phi(-(beta + 3)) / Phi(-beta), a millionth at beta = 3.
 _BETA_MARGIN = 3.0
 
+#: The standard normal's quartiles: a parameter's prior quartiles on the standard normal space, since
+#: every map to physical units is increasing.
+QUARTILES = sps.norm.ppf([0.25, 0.5, 0.75])
+
 LimitState = Callable[[np.ndarray], Any]
 Gradient = Callable[[np.ndarray], tuple[Any, Any]]
 
@@ -147,6 +151,11 @@ class FailureEstimate:
             of their tangent half-spaces to first order (Boole's upper bound of their union), else NaN.
         effective_sample_size: Kish's ``(sum I w)^2 / sum (I w)^2`` of the importance weights ``w`` of the
             failed samples (``I`` the failure indicator), else NaN.
+        quartile_probabilities: (d, 4) the estimator's estimates of ``P(F and u_j in quartile q)`` (the
+            quartiles of u_j's prior, :data:`QUARTILES`) from the samples it drew the estimate from:
+            each row sums to ``probability``, and ``4 x`` an entry is ``P(F | u_j in quartile q)``.
+            Monte Carlo's samples; importance sampling's, weighted; subset simulation's last level
+            (samples of the previous level's event), times the product of the levels before it.
         notes: messages a reader must see: fallbacks, failed design-point searches, a spent budget,
             NaN evaluations.
     """
@@ -166,6 +175,7 @@ class FailureEstimate:
     form_probability: float = math.nan
     form_series_probability: float = math.nan
     effective_sample_size: float = math.nan
+    quartile_probabilities: np.ndarray | None = None
     notes: tuple[str, ...] = ()
 
     def to_json(self) -> dict:
@@ -227,6 +237,12 @@ def _nan_note(g: _Counted) -> tuple[str, ...]:
     if not g.nans:
         return ()
     return (f"{g.nans} of {g.rows} limit-state evaluations were NaN and are counted as failures (g = -inf)",)
+
+
+def _quartile_sums(u: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """(d, 4): the sums of ``weight`` over the rows of ``u`` in each quartile of each coordinate."""
+    q = np.searchsorted(QUARTILES, u, side="right")  # 0..3
+    return np.stack([np.bincount(q[:, j], weights=weight, minlength=4) for j in range(u.shape[1])])
 
 
 def lognormal_interval(probability: float, cov: float) -> tuple[float, float]:
@@ -309,9 +325,13 @@ def mc(
     rng = np.random.default_rng(seed)
     counted = _Counted(g, d)
     n = k = 0
+    quartiles = np.zeros((d, 4))
     while n < n_max:
         m = min(batch, n_max - n)
-        k += int(np.sum(counted(rng.standard_normal((m, d))) <= 0))
+        u = rng.standard_normal((m, d))
+        failed = counted(u) <= 0
+        k += int(np.sum(failed))
+        quartiles += _quartile_sums(u, failed.astype(np.float64))
         n += m
         if target is not None and k > 0 and _binomial_cov(k, n) <= target:
             break
@@ -324,6 +344,7 @@ def mc(
         ci_high=float(ci.high),
         evaluations=counted.rows,
         nan_evaluations=counted.nans,
+        quartile_probabilities=quartiles / n,
         notes=_nan_note(counted),
     )
 
@@ -345,6 +366,7 @@ class _SubsetRun:
     cov: float
     levels: tuple[SubsetLevel, ...]
     evaluations: int
+    quartiles: np.ndarray
     stopped: str = ""
     budget: bool = False
 
@@ -441,6 +463,7 @@ def subset(
         )
     used = complete or runs[-1:]
     probability = float(np.mean([r.probability for r in used]))
+    quartiles = np.mean([r.quartiles for r in used], axis=0)
     cov = _mean_cov(used)
     low, high = lognormal_interval(probability, cov)
     if not complete:
@@ -457,6 +480,7 @@ def subset(
         complete=bool(complete),
         runs=len(used),
         levels=tuple(lv for r in runs for lv in r.levels),
+        quartile_probabilities=quartiles,
         notes=(*notes, *_nan_note(counted)),
     )
 
@@ -510,15 +534,17 @@ def _subset_run(
         if progress is not None:
             progress(levels[-1])
         np.add.at(error, lineage, (below - p_i) / (n * p_i))
+        # The level's samples in F_i, as a share of all: they estimate P(F_i and u in a quartile).
+        quartiles = math.prod(lv.conditional_probability for lv in levels[:-1]) * _quartile_sums(u, below) / n
         if final:
-            return _finish(levels, error, g.rows - start)
+            return _finish(levels, error, g.rows - start, quartiles)
         if i and threshold >= levels[-2].threshold:
             stopped = f"stopped at level {i}: its threshold {threshold:.6g} is no lower than the last"
-            return _finish(levels, error, g.rows - start, stopped)
+            return _finish(levels, error, g.rows - start, quartiles, stopped)
         cost = nc * (ns - 1)
         if g.rows - start + cost > budget:
             stopped = f"stopped at level {i} (threshold {threshold:.6g} > 0): the evaluation budget ran out"
-            return _finish(levels, error, g.rows - start, stopped, budget=True)
+            return _finish(levels, error, g.rows - start, quartiles, stopped, budget=True)
         seeds = np.flatnonzero(below)
         if len(seeds) > nc:
             # Ties at the threshold (a chain that rejects repeats its sample): any nc of them are
@@ -528,18 +554,23 @@ def _subset_run(
         u, y, lam, acceptance = _acs_level(g, u[seeds], y[seeds], threshold, ns, lam, rng)
         chains = True
     stopped = f"stopped at max_levels = {max_levels} (threshold {levels[-1].threshold:.6g} > 0)"
-    return _finish(levels, error, g.rows - start, stopped)
+    return _finish(levels, error, g.rows - start, quartiles, stopped)
 
 
 def _finish(
-    levels: list[SubsetLevel], error: np.ndarray, evaluations: int, stopped: str = "", budget: bool = False
+    levels: list[SubsetLevel],
+    error: np.ndarray,
+    evaluations: int,
+    quartiles: np.ndarray,
+    stopped: str = "",
+    budget: bool = False,
 ) -> _SubsetRun:
     # The lineages are independent given the thresholds (a chain depends on its seed alone), and the
     # product of the conditional probabilities does not depend on the thresholds to first order, so
     # the lineages' totals are independent terms of ln p_hat - ln p (docs/failure.md).
     probability = math.prod(lv.conditional_probability for lv in levels)
     cov = math.sqrt(np.sum(error**2))
-    return _SubsetRun(probability, cov, tuple(levels), evaluations, stopped, budget)
+    return _SubsetRun(probability, cov, tuple(levels), evaluations, quartiles, stopped, budget)
 
 
 def _acs_level(
@@ -717,11 +748,13 @@ def importance(
     centres = points.u
     s1 = s2 = 0.0
     n = 0
+    quartiles = np.zeros((d, 4))
     while n < n_max:
         m = min(batch, n_max - n)
         u = centres[rng.integers(len(centres), size=m)] + rng.standard_normal((m, d))
         iw = np.where(counted(u) <= 0, np.exp(_log_weights(u, centres)), 0.0)
         s1, s2, n = s1 + iw.sum(), s2 + np.sum(iw**2), n + m
+        quartiles += _quartile_sums(u, iw)
         if target is not None and s1 > 0 and _is_cov(s1, s2, n) <= target:
             break
     probability = s1 / n
@@ -744,6 +777,7 @@ def importance(
         form_probability=float(form[0]),
         form_series_probability=float(form.sum()),
         effective_sample_size=float(s1**2 / s2) if s2 > 0 else 0.0,
+        quartile_probabilities=quartiles / n,
         notes=(*notes, *_nan_note(counted)),
     )
 

@@ -1,6 +1,8 @@
-"""Reports of a finished sweep: ``report.html``, ``report.pdf`` and ``figures/*.png`` in its run folder.
+"""Reports of a finished sweep or failure run: ``report.html``, ``report.pdf`` and ``figures/*.png``
+in its run folder.
 
-``content`` (:func:`~jaxquad.report.content.collect`) reads the run folder (verified by
+``content`` (:func:`~jaxquad.report.content.collect`; :func:`~jaxquad.report.content.collect_failure`
+for a failure run, ``jaxquad failure``) reads the run folder (verified by
 :func:`jaxquad.sweep.load_run`; ``source`` rereads its study file and searches) into a ``document``
 (sections of tables, figures and text, and how numbers are written), each section built by a module
 of ``sections`` (statistics from :mod:`jaxquad.analysis.stats`, paper claims from
@@ -20,14 +22,15 @@ import warnings
 from pathlib import Path
 
 from jaxquad.report import figures
-from jaxquad.report.content import collect
+from jaxquad.report.content import collect, collect_failure
 from jaxquad.report.document import Figure
 from jaxquad.report.html import render_html
 from jaxquad.report.pdf import pdf_unavailable, write_pdf
 from jaxquad.report.worker import Helper, wanted
+from jaxquad.sweep.failure_folder import is_failure_run
 from jaxquad.sweep.storage import naming, write_atomic
 
-__all__ = ["build_report", "collect", "report_helper"]
+__all__ = ["build_report", "collect", "collect_failure", "report_helper"]
 
 
 def report_helper() -> Helper | None:
@@ -43,7 +46,7 @@ def report_helper() -> Helper | None:
 
 
 def build_report(run_dir: str | os.PathLike, *, helper: Helper | None = None) -> dict[str, Path]:
-    """Write the report of the sweep in ``run_dir``.
+    """Write the report of the sweep, or of the failure run (``jaxquad failure``), in ``run_dir``.
 
     ``helper`` (:func:`report_helper`): a second process that computes some of the sections
     (:data:`jaxquad.report.content.HELPER_SECTIONS`) while this one computes the others, then lays
@@ -55,11 +58,13 @@ def build_report(run_dir: str | os.PathLike, *, helper: Helper | None = None) ->
         so the folder never holds a PDF that disagrees with the HTML).
 
     Raises:
-        RunFolderError: ``run_dir`` is not a finished, intact run folder (:func:`jaxquad.sweep.load_run`;
-            the message names the file at fault).
+        RunFolderError: ``run_dir`` is not a finished, intact run folder (:func:`jaxquad.sweep.load_run`,
+            or :func:`jaxquad.sweep.failure_folder.load_failure_run` for a failure run; the message names
+            the file at fault).
     """
     run_dir = Path(run_dir)
-    report = collect(run_dir, helper)
+    # A failure run's folder says so in its manifest; its report has no sections for a helper.
+    report = collect_failure(run_dir) if is_failure_run(run_dir) else collect(run_dir, helper)
     html = render_html(report)
     pdf_path = run_dir / "report.pdf"
     tmp = pdf_path.with_name(f".{pdf_path.name}.{os.getpid()}.tmp")

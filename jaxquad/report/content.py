@@ -1,8 +1,10 @@
-"""What a run folder's report says: :func:`collect` reads the folder and returns a
-:class:`~jaxquad.report.document.Report`, its sections in order.
+"""What a run folder's report says: :func:`collect` reads a sweep's folder and returns a
+:class:`~jaxquad.report.document.Report`, its sections in order; :func:`collect_failure` the same of a
+failure run's folder (``jaxquad failure``).
 
-The folder is read and verified by :func:`jaxquad.sweep.load_run` (and its study file reread for
-its ``[paper]`` table by :mod:`jaxquad.report.source`); each section is built by
+A sweep's folder is read and verified by :func:`jaxquad.sweep.load_run` (and its study file reread for
+its ``[paper]`` table by :mod:`jaxquad.report.source`), a failure run's by
+:func:`jaxquad.sweep.failure_folder.load_failure_run`; each section is built by
 :mod:`jaxquad.report.sections`. The sections :data:`HELPER_SECTIONS` read only :class:`_Shared` (plain,
 picklable data), so a helper process (:mod:`jaxquad.report.worker`) can compute them while this one
 computes the others; the report is the same either way.
@@ -20,6 +22,13 @@ from jaxquad.analysis import claims as claims_mod
 from jaxquad.analysis import stats
 from jaxquad.report.document import Report, Section
 from jaxquad.report.markdown import parse_markdown
+from jaxquad.report.sections.failure_run import (
+    cells_section,
+    design_points_section,
+    estimate_section,
+    levels_section,
+    where_section,
+)
 from jaxquad.report.sections.failures import failures_section
 from jaxquad.report.sections.paper_tables import paper_section
 from jaxquad.report.sections.provenance import provenance_rows, study_file_section
@@ -39,6 +48,7 @@ from jaxquad.report.sections.statistics import (
 from jaxquad.report.source import load_study_file, read_search
 from jaxquad.study.mismatch import all_failed, model_mismatch
 from jaxquad.study.parameters import unit_of
+from jaxquad.sweep.failure_folder import FailureFolder, load_failure_run
 from jaxquad.sweep.run_folder import Run, load_run, read_readings, read_traces
 from jaxquad.sweep.storage import study_folder
 
@@ -49,6 +59,29 @@ NOTES = "paper-notes.md"
 #: they need none of the statistics the others share, and they are about half of the work (the
 #: readings' verdicts, the sensitivity figures).
 HELPER_SECTIONS = ("readings", "sensitivity", "traces")
+#: The title page's rows (:func:`provenance_rows`) a failure run shares with a sweep; the others are a
+#: sweep's settings, and a failure run's own are added (:func:`_failure_provenance`).
+FAILURE_PROVENANCE = (
+    "warning",
+    "study",
+    "description",
+    "run folder",
+    "status",
+    "precision",
+    "plant",
+    "uncertain parameters",
+    "computed on",
+    "study sha256",
+    "started",
+    "finished",
+    "wall time",
+    "machine",
+    "versions",
+    "report written",
+    "note",
+)
+#: A failure run's settings the title page's other rows show already.
+_SHOWN_SETTINGS = ("study_sha256", "controller", "method", "precision")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,11 +196,73 @@ def collect(run_dir: Path, helper=None) -> Report:
     ]
     readings, sensitivity, traces = helper.result() if helper is not None else helper_sections(inp.shared)
     sections = [headline, beside_paper, readings, summary, paired, sensitivity, convergence, traces, *rest]
-    appendix = parse_markdown((resources.files("jaxquad.report") / NOTES).read_text())
     return Report(
         title=f"jaxquad report: {name}",
         subtitle=study.description if study is not None else "",
         provenance=prov,
         sections=tuple(s for s in sections if s is not None),
-        appendix=appendix,
+        appendix=notes_appendix(),
     )
+
+
+def notes_appendix() -> tuple:
+    """The appendix of every report: the interpretation defaults in force (:data:`NOTES`), which the
+    closed loops of a sweep and of a failure run alike ran under."""
+    return parse_markdown((resources.files("jaxquad.report") / NOTES).read_text())
+
+
+def collect_failure(run_dir: Path) -> Report:
+    """The report of a finished failure run's folder (``jaxquad failure``): :func:`failure_report` of
+    it, read and verified.
+
+    Raises:
+        RunFolderError: ``run_dir`` is not a finished, intact failure run
+            (:func:`jaxquad.sweep.failure_folder.load_failure_run`; the message names the file at fault).
+    """
+    return failure_report(load_failure_run(run_dir))
+
+
+def failure_report(run: FailureFolder) -> Report:
+    """The report of a failure run, from what its folder holds (``run``: a
+    :class:`~jaxquad.sweep.failure_folder.FailureFolder`): the estimate with its failure event and
+    notes, the cells, subset simulation's levels, the design points, where failure lies, and the
+    study file; the title page's provenance from the manifest."""
+    record, study = run.record, run.study
+    params = list(record.get("parameters", []))
+    discrete = list(dict.fromkeys(k for c in record.get("cells", []) for k in c.get("values", {})))
+    units = _param_units(study, [*params, *discrete])
+    name = record.get("study") or run.manifest.get("study_name", run.path.name)
+    controller = record.get("controller", run.manifest.get("settings", {}).get("controller"))
+    sections = [
+        estimate_section(record),
+        cells_section(record),
+        levels_section(record),
+        design_points_section(record, units),
+        where_section(record, run.evaluations, units),
+        study_file_section(run.study_text),
+    ]
+    return Report(
+        title=f"jaxquad failure report: {name}, {controller}",
+        subtitle=study.description if study is not None else "",
+        provenance=_failure_provenance(run, name, controller, [*params, *discrete]),
+        sections=tuple(s for s in sections if s is not None),
+        appendix=notes_appendix(),
+    )
+
+
+def _failure_provenance(run: FailureFolder, name: str, controller: str, params: list[str]):
+    """The title page's rows of a failure run: the sweep's that it shares (:data:`FAILURE_PROVENANCE`),
+    with the controller, the method and the run's settings after the run folder's status."""
+    study, manifest = run.study, run.manifest
+    note = "" if study is not None else "study.toml no longer validates: the study's own rows are left out"
+    warnings = model_mismatch(study) if study is not None else ()
+    rows = provenance_rows(manifest, run.path, study, name, [controller], params, (note,), warnings=warnings)
+    rows = [r for r in rows if r[0] in FAILURE_PROVENANCE]
+    settings = manifest.get("settings", {})
+    own = [
+        ("controller", str(controller)),
+        ("method", str(run.record.get("method", settings.get("method")))),
+        ("settings", ", ".join(f"{k} {v}" for k, v in settings.items() if k not in _SHOWN_SETTINGS) or "-"),
+    ]
+    at = next((i + 1 for i, r in enumerate(rows) if r[0] == "status"), len(rows))
+    return tuple(rows[:at] + own + rows[at:])

@@ -378,21 +378,29 @@ def scatter(res, controllers, metric, params, units):
 
 
 @styled
-def failure_map(res, controllers, px: str, py: str, units):
+def failure_map(res, controllers, px: str, py: str, units, *, by: str = "controller", marks=None):
     """Where failure lies: each controller's samples over the two parameters its failure hinges on
-    most, the failed ones marked (a study's ``[failure]``, the results' ``failed``)."""
+    most, the failed ones marked (a study's ``[failure]``, the results' ``failed``).
+
+    ``by``: the column of ``res`` whose values ``controllers`` are, one panel each (a failure run's
+    cells); ``marks``: {panel: [(x, y), ...]} drawn as stars (a failure run's design points)."""
     k = len(controllers)
     cols = min(k, 3)
     rows = -(-k // cols)
-    fig = new_figure(0.6 + 2.4 * rows, WIDTH)
+    fig = new_figure(0.6 + 2.4 * rows if k > 1 else 4.0, WIDTH)
     axes = fig.subplots(rows, cols, squeeze=False, sharex=True, sharey=True)
     for ax in axes.ravel()[k:]:
         ax.set_visible(False)
     for ax, c in zip(axes.ravel(), controllers, strict=False):
-        g = res[res["controller"] == c]
+        g = res[res[by] == c]
         bad = g["failed"].to_numpy(bool)
         ax.plot(g.loc[~bad, px], g.loc[~bad, py], ".", ms=3, color="0.6", label="survived")
         ax.plot(g.loc[bad, px], g.loc[bad, py], "x", ms=4, color="#c0392b", label="failed")
+        points = np.asarray((marks or {}).get(c) or np.zeros((0, 2)), float).reshape(-1, 2)
+        if len(points):
+            ax.plot(
+                *points.T, "*", ms=13, color=PALETTE[4], mec="black", mew=0.8, label="design point", zorder=5
+            )
         ax.set_title(f"{c}: {int(bad.sum())} of {len(g)} failed")
         ax.xaxis.set_major_locator(MaxNLocator(4))
         ax.yaxis.set_major_locator(MaxNLocator(4))
@@ -401,6 +409,35 @@ def failure_map(res, controllers, px: str, py: str, units):
     for ax in axes[:, 0]:
         ax.set_ylabel(f"{py} [{units.get(py) or '-'}]")
     axes[0, 0].legend(loc="best", fontsize="small")
+    return fig
+
+
+@styled
+def subset_levels(levels, probability: float):
+    """Subset simulation's thresholds b against P(g <= b), the product of the levels' conditional
+    probabilities so far: one line per run (and cell, ``levels["cell"]``), failure at b = 0 dashed,
+    the estimate ``probability`` dotted where it is positive."""
+    fig = new_figure(3.6)
+    ax = fig.subplots()
+    groups = list(levels.groupby(["cell", "run"], sort=False))
+    for i, ((cell, run), g) in enumerate(groups):
+        keep = g["cumulative"].to_numpy(float) > 0
+        label = f"{cell}, run {run}" if cell else f"run {run}"
+        ax.plot(
+            g["cumulative"].to_numpy(float)[keep],
+            g["threshold"].to_numpy(float)[keep],
+            "-o",
+            ms=4,
+            color=PALETTE[i % len(PALETTE)],
+            label=label,
+        )
+    ax.axhline(0, color="#c0392b", ls="--", lw=1, label="failure: g = 0")
+    if np.isfinite(probability) and probability > 0:
+        ax.axvline(probability, color="0.3", ls=":", lw=1, label=f"estimate {probability:.3g}")
+    ax.set_xscale("log")
+    ax.set_xlabel("P(g <= b), cumulative [-]")
+    ax.set_ylabel("threshold b of g [-]")
+    ax.legend(loc="best", fontsize="small", ncol=1 + (len(groups) > 6))
     return fig
 
 

@@ -66,13 +66,12 @@ from jaxquad.objective import OBJECTIVES, chatter_bound, cost, risk, tracking_co
 from jaxquad.report import figures
 from jaxquad.search.options import TuneOptions
 from jaxquad.simulate import simulate
-from jaxquad.study.controllers import build_controller, named_controller
+from jaxquad.study.controllers import add_named_controller, build_controller
 from jaxquad.study.design import draw_design
 from jaxquad.study.errors import OptionError, StudyError, integer, number, options, positive
 from jaxquad.study.parameters import family
 from jaxquad.study.parse import load_study, read_study_text, study_folder, study_from_text
-from jaxquad.study.spec import MAX_SEED, ControllerSpec, Study
-from jaxquad.study.user import entry_points
+from jaxquad.study.spec import MAX_SEED, Study
 from jaxquad.sweep.engine import run_sweep
 from jaxquad.sweep.inputs import loop_inputs
 from jaxquad.sweep.progress import ProgressBar
@@ -197,21 +196,6 @@ def _leaf(ctrl, name: str):
 
 def _with(ctrl, values: dict):
     return with_leaves(ctrl, **values) if isinstance(ctrl, UserController) else replace(ctrl, **values)
-
-
-def add_named_controller(study: Study, controller: str | None) -> tuple[Study, ControllerSpec | None]:
-    """The study with the user controller a command names (``module:function`` or an installed
-    entry point, :func:`jaxquad.study.controllers.named_controller`) added, and its spec; the study
-    as it is when ``controller`` is None or one of its own."""
-    if controller is None or controller in study.controller_names:
-        return study, None
-    if ":" not in controller and controller not in entry_points():
-        return study, None  # pick_controller names the study's controllers
-    with options():
-        spec = named_controller("controller", controller, Path.cwd())
-    if spec.name in study.controller_names:
-        raise OptionError("controller", f"the study already has a controller named {spec.name!r}")
-    return dataclasses.replace(study, controllers=(*study.controllers, spec)), spec
 
 
 def pick_controller(study: Study, controller: str | None) -> str:

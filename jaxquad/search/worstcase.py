@@ -36,8 +36,9 @@ import optax
 import pandas as pd
 
 from jaxquad.objective import DIVERGED_COST, tracking_cost
-from jaxquad.search.tune import add_named_controller, pick_controller
+from jaxquad.search.tune import pick_controller
 from jaxquad.simulate import simulate
+from jaxquad.study.controllers import add_named_controller
 from jaxquad.study.design import draw_design
 from jaxquad.study.errors import OptionError, StudyError, integer, options, positive
 from jaxquad.study.nominal import nominal_value

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -24,9 +25,20 @@ from jaxquad.controllers.design import MODEL_INERTIA, design
 from jaxquad.controllers.mpc import CONSTRAINTS, HORIZON_UPDATES, INPUT_WEIGHTS
 from jaxquad.controllers.user import check_controller, float_leaves, wrap
 from jaxquad.params import PRESETS, Airframe, default_dtype
-from jaxquad.study.errors import StudyError, boolean, choice, integer, number, table, text, vector
+from jaxquad.study.errors import (
+    OptionError,
+    StudyError,
+    boolean,
+    choice,
+    integer,
+    number,
+    options,
+    table,
+    text,
+    vector,
+)
 from jaxquad.study.parameters import CONTROLLER_OPTIONS, Bounds, family, user_field
-from jaxquad.study.spec import ControllerSpec
+from jaxquad.study.spec import ControllerSpec, Study
 from jaxquad.study.user import entry_points, resolve
 
 #: Horizons, iteration counts: a static size, so bounded to what compiles in reasonable time.
@@ -356,3 +368,18 @@ def check_sampled_option(key: str, spec: ControllerSpec, option: str) -> None:
             f"{option} places the poles, but controllers.{spec.name} fixes {', '.join(clash)}; sample "
             f"{', '.join(f'{k}_scale' for k in clash)} instead",
         )
+
+
+def add_named_controller(study: Study, controller: str | None) -> tuple[Study, ControllerSpec | None]:
+    """The study with the user controller a command names (``module:function`` or an installed
+    entry point, :func:`jaxquad.study.controllers.named_controller`) added, and its spec; the study
+    as it is when ``controller`` is None or one of its own."""
+    if controller is None or controller in study.controller_names:
+        return study, None
+    if ":" not in controller and controller not in entry_points():
+        return study, None  # pick_controller names the study's controllers
+    with options():
+        spec = named_controller("controller", controller, Path.cwd())
+    if spec.name in study.controller_names:
+        raise OptionError("controller", f"the study already has a controller named {spec.name!r}")
+    return dataclasses.replace(study, controllers=(*study.controllers, spec)), spec

@@ -160,8 +160,8 @@ def load_run(path: str | Path, *, key: str = "run_dir") -> Run:
         raise RunFolderError(
             key, f"the sweep in {str(out)!r} is not finished (manifest status {status!r}); resume it first"
         )
-    _check_records(out, manifest, key)
-    _check_files(out, manifest, key)
+    check_records(out, manifest, key)
+    check_files(out, manifest, key)
     try:
         results = pd.read_parquet(out / "results.parquet")
     except Exception as e:  # noqa: BLE001 - any unreadable file
@@ -182,7 +182,7 @@ def load_run(path: str | Path, *, key: str = "run_dir") -> Run:
     return Run(out, manifest, results, study, text, note)
 
 
-def _check_files(out: Path, manifest: dict, key: str) -> None:
+def check_files(out: Path, manifest: dict, key: str) -> None:
     """Every consolidated file and chunk the manifest records hashes to its record."""
     for name, rec in manifest.get("outputs", {}).items():
         if not (out / name).is_file() or file_sha256(out / name) != rec["sha256"]:
@@ -223,7 +223,7 @@ def _study(out: Path, manifest: dict, text: str) -> tuple[Study | None, str]:
         return None, f"the study could not be checked against the results: {STUDY} no longer validates ({e})"
 
 
-def _check_records(out: Path, manifest: dict, key: str = "run_dir") -> None:
+def check_records(out: Path, manifest: dict, key: str = "run_dir") -> None:
     """A finished run folder's own records agree: ``study.toml`` as the sweep started it, and the
     journal (empty, or the manifest's records: a kill between the two writes leaves them in both);
     RunFolderError naming the file that does not."""

@@ -3,6 +3,8 @@
 
 ``statistics`` (headline, summary, paired comparison, sensitivity, convergence, time traces, compute
 times), ``paper_tables`` (the paper's tables beside ours), ``reading_changes`` (what each open reading
-moves), ``search_results`` (gain tuning, worst-case search), ``failures`` and ``provenance``.
-:func:`jaxquad.report.content.collect` reads the run folder (:mod:`jaxquad.report.source`) and calls them.
+moves), ``search_results`` (gain tuning, worst-case search), ``failures`` and ``provenance``; and
+``failure_run``, the sections of a failure run's report (``jaxquad failure``).
+:func:`jaxquad.report.content.collect` reads a sweep's run folder (:mod:`jaxquad.report.source`) and calls
+them, :func:`jaxquad.report.content.collect_failure` a failure run's.
 """
