@@ -6,7 +6,6 @@ the estimators end to end, through ``build_report`` and ``jaxquad report``."""
 from __future__ import annotations
 
 import html as html_mod
-import json
 import re
 import types
 
@@ -16,7 +15,7 @@ import pytest
 from scipy import stats as sps
 
 from jaxquad.report.content import failure_report
-from jaxquad.report.document import Figure, Table, Text, fmt
+from jaxquad.report.document import Figure, Table, Text
 from jaxquad.report.html import render_html
 
 PARAMS = ["disturbance_amplitude", "inertia_x"]
@@ -353,55 +352,3 @@ def test_a_run_over_several_cells_shows_each_cell(tmp_path):
     }
     assert "cells" in {s.id for s in report.sections}
     assert any(isinstance(b, Text) and b.mono for s in report.sections for b in s.blocks)
-
-
-# ---------------------------------------------------------------------------
-# End to end: a tiny failure run's folder and its report.
-
-STUDY = """
-name = "hover-rare"
-precision = "float64"
-[sampler]
-samples = 64
-seed = 1
-[scenario]
-reference = "hover"
-steps = 60
-[scenario.disturbance]
-amplitude = 0.1
-[controllers.pid]
-type = "pid"
-[uncertain.disturbance_amplitude]
-dist = "normal"
-mean = 0.1
-std = 0.013
-[uncertain.inertia_x]
-dist = "uniform"
-low = 0.8
-high = 1.2
-relative = true
-[failure]
-any = ["diverged", "max_abs_error_rad > 0.16"]
-"""
-
-
-def test_the_report_of_a_failure_run_folder(tmp_path):
-    """build_report (what `jaxquad report DIR` calls) on a failure run's folder writes its report."""
-    from jaxquad.report import build_report
-    from jaxquad.search.failure import run_failure
-
-    study = tmp_path / "hover.toml"
-    study.write_text(STUDY)
-    out = tmp_path / "failure"
-    run = run_failure(study, controller="pid", method="subset", samples=200, target_cov=0.5, out=out)
-    paths = build_report(out)
-    assert paths["html"] == out / "report.html" and paths["pdf"] == out / "report.pdf"
-    assert {"figure:subset-levels", "figure:failure-map"} <= set(paths)
-    for key, p in paths.items():
-        assert p.read_bytes()[:4] in (b"\x89PNG", b"%PDF", b"<!DO"), key
-    assert not list(out.rglob("*.tmp"))
-    text = " ".join(html_mod.unescape(re.sub(r"<[^>]+>", " ", paths["html"].read_text())).split())
-    record = json.loads((out / "failure.json").read_text())
-    assert record["probability"] == run.probability > 0
-    assert f"P(failure) = {fmt(run.probability)}, 95% [{fmt(run.ci_low)}, {fmt(run.ci_high)}]" in text
-    assert f"{run.evaluations} closed loops" in text and "Intermediate levels" in text

@@ -364,3 +364,48 @@ def test_design_points_name_the_closed_loop_that_reruns_them(study_file, tmp_pat
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["limit_state"] == pytest.approx(points[0]["g"], abs=1e-9)
     assert points[0]["command"] == f"jaxquad simulate --run {r.out} --sample {points[0]['sample']}"
+
+
+def test_a_failure_folder_that_is_unfinished_or_damaged_is_refused_naming_it(
+    study_file, tmp_path, monkeypatch, uninterrupted
+):
+    """The report and the rerun read a failure run through its verified reader: an interrupted run
+    says to resume it, a changed evaluations.parquet is named; resume takes no sweep option."""
+    import shutil
+
+    from jaxquad.search.failure import run_failure
+
+    out = tmp_path / "f"
+    with pytest.raises(KeyboardInterrupt):
+        Interrupt(monkeypatch, at=3)
+        run_failure(study_file, out=out, **OPTIONS)
+    res = runner.invoke(app, ["report", str(out)])
+    assert res.exit_code == 2 and "not finished" in res.output and f"jaxquad resume {out}" in res.output
+    res = runner.invoke(app, ["resume", str(out), "--devices", "1"])
+    assert res.exit_code == 2 and "--devices" in res.output
+    damaged = tmp_path / "d"
+    shutil.copytree(uninterrupted.out, damaged)
+    (damaged / "evaluations.parquet").write_bytes(b"not parquet")
+    res = runner.invoke(app, ["simulate", "--run", str(damaged), "--sample", "0"])
+    assert res.exit_code == 2 and "evaluations.parquet" in res.output, res.output
+
+
+def test_the_report_of_a_failure_run_folder(uninterrupted):
+    """build_report (what `jaxquad report DIR` and the end of `jaxquad failure` call) on a failure run's
+    folder: the page, its PDF and figures, with the run's estimate as the report writes numbers."""
+    import html
+    import re
+
+    from jaxquad.report import build_report
+    from jaxquad.report.document import fmt
+
+    run, out = uninterrupted, uninterrupted.out
+    paths = build_report(out)
+    assert paths["html"] == out / "report.html" and paths["pdf"] == out / "report.pdf"
+    assert {"figure:subset-levels", "figure:failure-map"} <= set(paths)
+    for key, p in paths.items():
+        assert p.read_bytes()[:4] in (b"\x89PNG", b"%PDF", b"<!DO"), key
+    assert not list(out.rglob("*.tmp"))
+    text = " ".join(html.unescape(re.sub(r"<[^>]+>", " ", paths["html"].read_text())).split())
+    assert f"P(failure) = {fmt(run.probability)}, 95% [{fmt(run.ci_low)}, {fmt(run.ci_high)}]" in text
+    assert f"{run.evaluations} closed loops" in text and "Intermediate levels" in text
