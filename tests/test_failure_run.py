@@ -308,7 +308,12 @@ def test_a_damaged_chunk_runs_again_and_other_settings_are_refused(
     with pytest.raises(RunFolderError, match="other settings: samples"):
         run_failure(study_file, out=out, resume=True, **{**OPTIONS, "samples": 1000})
     res = runner.invoke(app, ["failure", str(study_file), "--out", str(out), "--controller", "pid"])
-    assert res.exit_code == 2 and "already holds" in res.output
+    assert res.exit_code == 2 and "already holds a failure run" in res.output
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / "manifest.json").write_text("{}")
+    res = runner.invoke(app, ["failure", str(study_file), "--out", str(sweep), "--controller", "pid"])
+    assert res.exit_code == 2 and "already holds a sweep" in res.output
     count = Interrupt(monkeypatch)
     with pytest.warns(RunFolderWarning, match="its closed loops run again"):
         r = resume_failure(out)

@@ -57,7 +57,6 @@ from jaxquad.sweep.chunk import LANES
 from jaxquad.sweep.failure_folder import (
     EVALUATIONS,
     FAILURE_JSON,
-    FAILURE_RUN,
     RERUN_COMMAND,
     EvaluationJournal,
     is_failure_run,
@@ -66,6 +65,7 @@ from jaxquad.sweep.failure_folder import (
 from jaxquad.sweep.inputs import noisy, nominal_inputs
 from jaxquad.sweep.runtime import device_kind, precision
 from jaxquad.sweep.storage import (
+    FAILURE_RUN,
     RunDir,
     check_out,
     default_out,
@@ -239,7 +239,7 @@ def run_failure(
                 "uncertain", "no continuous uncertain parameter: there is nothing to estimate over"
             )
     out = run_folder(Path(out) if out is not None else default_out(study.name) / f"failure-{name}")
-    check_out(out, resume=resume)
+    check_out(out, resume=resume, what="failure run")
     settings = {
         "study_sha256": study.digest(),
         "controller": given if given is not None else name,
@@ -252,7 +252,7 @@ def run_failure(
         "max_iterations": max_iterations,
         "precision": study.precision,
     }
-    run = RunDir(out, settings)
+    run = RunDir(out, settings, what="failure run")
     info = {
         "run": FAILURE_RUN,
         "study_name": study.name,

@@ -42,6 +42,7 @@ from jaxquad.study.parse import study_from_text
 from jaxquad.study.spec import Study
 from jaxquad.sweep.run_folder import check_files, check_records
 from jaxquad.sweep.storage import (
+    FAILURE_RUN,
     MANIFEST,
     STUDY,
     RunDir,
@@ -54,8 +55,6 @@ from jaxquad.sweep.storage import (
     study_folder,
 )
 
-#: The manifest's ``run`` entry of a failure run (a sweep's has none).
-FAILURE_RUN = "failure"
 FAILURE_JSON = "failure.json"
 EVALUATIONS = "evaluations.parquet"
 #: evaluations.parquet's first columns: the row (the closed loop's number in the run), the estimator's

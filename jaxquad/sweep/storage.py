@@ -80,6 +80,8 @@ PYTHON_OBJECT_STUDY = "# study given as a Python object"
 RUNS = Path("runs")
 #: What a message about a folder that holds a sweep suggests.
 _ELSEWHERE = "resume it, or choose another folder"
+#: The manifest's ``run`` entry of a failure run's folder (jaxquad failure; a sweep's has none).
+FAILURE_RUN = "failure"
 #: Settings a run folder that does not record them implicitly had (such folders ran 64-lane blocks).
 LEGACY_SETTINGS = {"lanes": 64}
 #: Versions whose change can change results in the last bits: a resume across them is said so.
@@ -283,10 +285,11 @@ class RunDir:
         key: the keyword that named the folder, for errors (``out``; ``run_dir`` for a resume).
     """
 
-    def __init__(self, out: Path, settings: dict, key: str = "out"):
+    def __init__(self, out: Path, settings: dict, key: str = "out", what: str = "sweep"):
         self.out = Path(out)
         self.settings = settings
         self.key = key
+        self.what = what
         self.manifest: dict = {}
         self._lock: filelock.BaseFileLock | None = None
         self.opened = False
@@ -316,12 +319,14 @@ class RunDir:
         except filelock.Timeout:
             self._lock = None
             raise RunFolderError(
-                self.key, f"{str(self.out)!r} is in use by another sweep{_holder(self.out)}"
+                self.key, f"{str(self.out)!r} is in use by another {self.what}{_holder(self.out)}"
             ) from None
         try:
             if (self.out / MANIFEST).exists():
                 if not resume:  # another sweep began here since check_out looked
-                    raise RunFolderError(self.key, f"{str(self.out)!r} already holds a sweep: {_ELSEWHERE}")
+                    raise RunFolderError(
+                        self.key, f"{str(self.out)!r} already holds a {held_run(self.out)}: {_ELSEWHERE}"
+                    )
                 self.manifest = self._continued(info.get("code", {}))
             else:
                 self.manifest = self._new()
@@ -378,9 +383,9 @@ class RunDir:
                 changed = f"; the code or data it runs has changed since: {changed}"
             raise RunFolderError(
                 named[0] if named else "study",
-                f"the sweep in {str(self.out)!r} was started with other settings: {what}{changed}; resume "
-                "it with the same ones (or none: they are taken from the run folder), or choose another "
-                "folder",
+                f"the {self.what} in {str(self.out)!r} was started with other settings: {what}{changed}; "
+                "resume it with the same ones (or none: they are taken from the run folder), or choose "
+                "another folder",
             )
         before = old.get("versions", {})
         changed = {
@@ -392,8 +397,8 @@ class RunDir:
             what = ", ".join(f"{k} {a} then, {b} now" for k, (a, b) in changed.items())
             warnings.warn(
                 RunFolderWarning(
-                    f"the sweep in {str(self.out)!r} was started with other versions ({what}): the chunks "
-                    "computed now may differ from the earlier ones in the last bits"
+                    f"the {self.what} in {str(self.out)!r} was started with other versions ({what}): the "
+                    "chunks computed now may differ from the earlier ones in the last bits"
                 ),
                 stacklevel=3,
             )
@@ -613,14 +618,14 @@ def changed_code(before: dict, now: dict) -> str:
     )
 
 
-def check_out(out: Path, *, resume: bool, key: str = "out") -> None:
-    """``out`` (as :func:`run_folder` gives it) can hold this sweep: a new or empty folder, or
-    (``resume``) a run folder; not in use by a live sweep; writable."""
+def check_out(out: Path, *, resume: bool, key: str = "out", what: str = "sweep") -> None:
+    """``out`` (as :func:`run_folder` gives it) can hold this ``what`` (a sweep, a failure run): a new or
+    empty folder, or (``resume``) a run folder; not in use by a live run; writable."""
     if _in_use(out):
-        raise RunFolderError(key, f"{str(out)!r} is in use by another sweep{_holder(out)}")
+        raise RunFolderError(key, f"{str(out)!r} is in use by another {what}{_holder(out)}")
     if (out / MANIFEST).exists():
         if not resume:
-            raise RunFolderError(key, f"{str(out)!r} already holds a sweep: {_ELSEWHERE}")
+            raise RunFolderError(key, f"{str(out)!r} already holds a {held_run(out)}: {_ELSEWHERE}")
     elif out.is_dir() and any(out.iterdir()):
         raise RunFolderError(
             key,
@@ -628,6 +633,16 @@ def check_out(out: Path, *, resume: bool, key: str = "out") -> None:
             "writes only into a new or empty folder): choose another folder",
         )
     check_writable(out, key)
+
+
+def held_run(out: Path) -> str:
+    """What the run folder ``out`` holds, in words: a failure run (its manifest's ``run`` is
+    :data:`FAILURE_RUN`) or a sweep."""
+    try:
+        failure = json.loads((out / MANIFEST).read_text()).get("run") == FAILURE_RUN
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        failure = False
+    return "failure run" if failure else "sweep"
 
 
 def _in_use(out: Path) -> bool:
