@@ -887,17 +887,21 @@ def tune(
         _write_report(ctx, result.out / "heldout", after_sweep=True)
 
 
+#: The ``--controller`` of the searches (worst case, failure): one of the study's, or a user factory.
+NamedController = Annotated[
+    str | None,
+    typer.Option(
+        help="The study's controller, or a user factory module:function (added to the study). "
+        "Default: do-afmpc, else the first."
+    ),
+]
+
+
 @app.command("worst-case", cls=_Command)
 def worst_case(
     ctx: typer.Context,
     study: Annotated[Path, typer.Argument(help="Study file (TOML): its uncertain parameters are the box.")],
-    controller: Annotated[
-        str | None,
-        typer.Option(
-            help="The study's controller, or a user factory module:function (added to the study). "
-            "Default: do-afmpc, else the first."
-        ),
-    ] = None,
+    controller: NamedController = None,
     samples: Annotated[int | None, typer.Option(help="Monte Carlo samples. Default: the study's.")] = None,
     seed: Annotated[int | None, typer.Option(help="Design seed. Default: the study's.")] = None,
     starts: Annotated[int, typer.Option(help="Searches, started from the worst samples.")] = 4,
@@ -953,13 +957,7 @@ def failure(
     study: Annotated[
         Path, typer.Argument(help="Study file (TOML) with a [failure] table (docs/failure.md).")
     ],
-    controller: Annotated[
-        str | None,
-        typer.Option(
-            help="The study's controller, or a user factory module:function (added to the study). "
-            "Default: do-afmpc, else the first."
-        ),
-    ] = None,
+    controller: NamedController = None,
     method: Annotated[
         FailureMethod,
         typer.Option(
