@@ -444,3 +444,27 @@ def test_the_paper_pid_with_its_limits_lifted_is_stable_where_the_loop_is_linear
             assert not bool(m.diverged) and np.all(np.asarray(m.rmse_rad) < 0.1)
         m = loop(ctrl, tracking, plant(dtype=np.float64)).metrics
         assert bool(m.diverged) and int(m.diverged_step) == 11
+
+
+def test_simulate_flies_the_plant_files_actuator_lag_delay_and_bias(tmp_path):
+    """`jaxquad simulate --plant FILE` with an actuator lag, an input delay and a sensor bias flies the
+    loop a study with that [plant] sweeps (the sweep's inputs, tested against numpy in test_effects.py),
+    not the loop without them that its header would misname."""
+    from jaxquad.study.parse import study_from_text
+    from jaxquad.sweep.single import metrics_summary, run_single, single_loop
+
+    effects = "actuator_lag = 0.05\ninput_delay = 1\nsensor_bias = [0.01, 0, -0.01, 0, 0.02, 0]\n"
+    plant = tmp_path / "lagged.toml"
+    plant.write_text("[plant]\npreset = \"paper\"\n" + effects)
+    one = run_single(controller="pid", steps=20, plant=str(plant))
+    plain = run_single(controller="pid", steps=20)
+    study = study_from_text(
+        'precision = "float64"\n[sampler]\nsamples = 1\n[scenario]\nreference = "tracking"\nsteps = 20\n'
+        '[controllers.pid]\ntype = "pid"\n[plant]\npreset = "paper"\n' + effects,
+        name="lagged",
+    )
+    inputs = jax.tree_util.tree_map(lambda v: v[0], nominal_inputs(study, "pid", np.arange(1)))
+    swept = single_loop(inputs.controller, inputs.scenario, inputs.plant)
+    rmse = np.asarray(metrics_summary(swept.metrics)["rmse_rad"])
+    np.testing.assert_allclose(one.summary["rmse_rad"], rmse, rtol=1e-9)
+    assert not np.allclose(plain.summary["rmse_rad"], rmse, rtol=1e-3)

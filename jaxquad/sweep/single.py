@@ -190,10 +190,18 @@ def run_single(
             ctrl = design(controller, airframe, dt=dt, limits=lim, dtype=dtype, **readings)
             ctrl.validate()
         scen = paper_scenario(scenario, disturbance_amplitude=disturbance, steps=steps, dt=dt, dtype=dtype)
+        if any(airframe.sensor_bias):
+            bias = np.asarray(airframe.sensor_bias, dtype)
+            scen = dataclasses.replace(scen, sensor_bias=bias, biased=True)
         true = scale_inertia(airframe.quad_params(dtype), inertia_scale)
-        result = single_loop(
-            ctrl, scen, true_plant(true.inertia, disturbance_step=disturbance_step, dtype=dtype)
+        loop_plant = true_plant(
+            true.inertia,
+            disturbance_step=disturbance_step,
+            actuator_lag=airframe.actuator_lag,
+            input_delay=airframe.input_delay,
+            dtype=dtype,
         )
+        result = single_loop(ctrl, scen, loop_plant)
     metrics = metrics_summary(result.metrics)
     amp = float(np.max(np.asarray(scen.disturbance.amplitude)))
     summary = {
