@@ -586,8 +586,8 @@ def resume_command(
     the rest. A folder that another run is using is refused. Exits with code 2 if DIR holds neither.
     """
     from jaxquad.sweep.engine import resume_sweep
-    from jaxquad.sweep.failure_folder import is_failure_run
     from jaxquad.sweep.runtime import use_cpu_devices
+    from jaxquad.sweep.storage import is_failure_run
 
     use_cpu_devices()
     if is_failure_run(run_dir):
@@ -1019,9 +1019,13 @@ def _failure_folder(study: Path, out: Path | None, controller: str | None) -> Pa
     """The run folder ``jaxquad failure`` writes in (as :func:`_sweep_folder`, for a failure run)."""
     if out is not None:
         return out
-    sweep = _sweep_folder(study, None)
-    name = controller if controller is not None and ":" not in controller else None
-    return None if sweep is None or name is None else sweep / f"failure-{name}"
+    from jaxquad.errors import JaxquadError
+    from jaxquad.search.failure import default_failure_folder
+
+    try:
+        return default_failure_folder(study, controller)
+    except JaxquadError:  # a study or controller that did not validate: no run began
+        return None
 
 
 def _print_failure(ctx: typer.Context, r, report: bool) -> None:

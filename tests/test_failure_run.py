@@ -414,3 +414,16 @@ def test_the_report_of_a_failure_run_folder(uninterrupted):
     text = " ".join(html.unescape(re.sub(r"<[^>]+>", " ", paths["html"].read_text())).split())
     assert f"P(failure) = {fmt(run.probability)}, 95% [{fmt(run.ci_low)}, {fmt(run.ci_high)}]" in text
     assert f"{run.evaluations} closed loops" in text and "Intermediate levels" in text
+
+
+def test_ctrl_c_says_how_to_continue_in_the_default_folder(study_file, tmp_path, monkeypatch):
+    """No --out and no --controller: the message names the folder the run chose (the study's only
+    controller) and the command that continues it."""
+    monkeypatch.chdir(tmp_path)
+    Interrupt(monkeypatch, at=3)
+    res = runner.invoke(app, ["failure", str(study_file), "--samples", "500", "--no-report"])
+    assert res.exit_code == 130, res.output
+    assert "continue with jaxquad resume runs/hover-rare/failure-pid" in res.output
+    assert (
+        json.loads(Path("runs/hover-rare/failure-pid/manifest.json").read_text())["status"] == "interrupted"
+    )

@@ -27,8 +27,7 @@ from jaxquad.report.document import Figure
 from jaxquad.report.html import render_html
 from jaxquad.report.pdf import pdf_unavailable, write_pdf
 from jaxquad.report.worker import Helper, wanted
-from jaxquad.sweep.failure_folder import is_failure_run
-from jaxquad.sweep.storage import naming, write_atomic
+from jaxquad.sweep.storage import is_failure_run, naming, write_atomic
 
 __all__ = ["build_report", "collect", "collect_failure", "report_helper"]
 

@@ -49,7 +49,6 @@ from jaxquad.simulate import simulate
 from jaxquad.study.controllers import add_named_controller
 from jaxquad.study.errors import StudyError, choice, integer, options, positive
 from jaxquad.study.failure import study_limit_state
-from jaxquad.study.parameters import apply_values
 from jaxquad.study.parse import load_study
 from jaxquad.study.spec import Study
 from jaxquad.study.standard_normal import Cell, StandardNormalMap, standard_normal_map
@@ -59,16 +58,16 @@ from jaxquad.sweep.failure_folder import (
     FAILURE_JSON,
     RERUN_COMMAND,
     EvaluationJournal,
-    is_failure_run,
     u_columns,
 )
-from jaxquad.sweep.inputs import noisy, nominal_inputs
+from jaxquad.sweep.inputs import noisy, nominal_inputs, standard_normal_inputs
 from jaxquad.sweep.runtime import device_kind, precision
 from jaxquad.sweep.storage import (
     FAILURE_RUN,
     RunDir,
     check_out,
     default_out,
+    is_failure_run,
     read_manifest,
     run_folder,
     sha256,
@@ -122,8 +121,7 @@ class ClosedLoopLimitState:
         self.width = call_width()
 
         def block_g(u):
-            values = smap.to_physical_jax(u, cell=cell)
-            inputs = apply_values(base, values, controller=controller, study=study)
+            inputs = standard_normal_inputs(base, study, controller, smap, cell, u)
             metrics = jax.vmap(simulate)(inputs.controller, inputs.scenario, inputs.plant).metrics
             return study_limit_state(study, metrics)
 
@@ -238,7 +236,7 @@ def run_failure(
             raise StudyError(
                 "uncertain", "no continuous uncertain parameter: there is nothing to estimate over"
             )
-    out = run_folder(Path(out) if out is not None else default_out(study.name) / f"failure-{name}")
+    out = run_folder(Path(out) if out is not None else _default_folder(study, name))
     check_out(out, resume=resume, what="failure run")
     settings = {
         "study_sha256": study.digest(),
@@ -280,6 +278,19 @@ def run_failure(
     return FailureRun(
         name, method, p, low, high, cov, record["evaluations"], record["wall_s"], tuple(results), out, record
     )
+
+
+def default_failure_folder(study: Study | str | Path, controller: str | None = None) -> Path:
+    """The run folder of a failure run given no ``out``: ``runs/<study>/failure-<controller>``, the
+    controller as :func:`run_failure` picks it (a user factory's by its name)."""
+    if not isinstance(study, Study):
+        study = load_study(Path(study))
+    study, added = add_named_controller(study, controller)
+    return _default_folder(study, added.name if added is not None else pick_controller(study, controller))
+
+
+def _default_folder(study: Study, controller: str) -> Path:
+    return default_out(study.name) / f"failure-{controller}"
 
 
 def resume_failure(run_dir: str | Path, *, progress: bool = False) -> FailureRun:
@@ -381,11 +392,7 @@ def _estimate(g, gradient, d, settings, seed, progress=None) -> FailureEstimate:
 
 
 def _physical(smap: StandardNormalMap):
-    def physical(u, cell):
-        c = smap.cells[cell]
-        return smap.to_physical(u, cell=c if smap.discrete else None)
-
-    return physical
+    return lambda u, cell: smap.to_physical(u, cell=smap.cells[cell])
 
 
 def _earlier_wall(run: RunDir) -> float:
@@ -441,9 +448,9 @@ def _where_failure_lies(smap: StandardNormalMap, results) -> dict:
         return {"quartile_rates": None, "quartile_edges": None, "map": None}
     rates = 4 * sum(w * np.asarray(q) for w, q in parts)
     # The edges are the continuous parameters': any cell's values will do for the discrete ones.
-    cell = smap.cells[0] if smap.discrete else None
     probabilities = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
-    edges = smap.to_physical(np.repeat(special_ndtri(probabilities)[:, None], smap.d, axis=1), cell=cell)
+    u = np.repeat(special_ndtri(probabilities)[:, None], smap.d, axis=1)
+    edges = smap.to_physical(u, cell=smap.cells[0])
     order = np.argsort(-(rates.max(axis=1) - rates.min(axis=1)), kind="stable")
     return {
         "quartile_rates": {name: rates[j].tolist() for j, name in enumerate(smap.names)},
@@ -466,7 +473,7 @@ def _design_points(smap: StandardNormalMap, index: int, cell: Cell, r: FailureEs
     dp = r.design_points
     if dp is None or len(dp.u) == 0:
         return []
-    values = smap.to_physical(np.asarray(dp.u), cell=cell if smap.discrete else None)
+    values = smap.to_physical(np.asarray(dp.u), cell=cell)
     rows = frame[frame["cell"] == index]
     held = rows[u_columns(smap.d)].to_numpy()
     points = []

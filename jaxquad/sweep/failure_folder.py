@@ -95,7 +95,6 @@ class EvaluationJournal:
         self._pending: list[pd.DataFrame] = []
         self._next_chunk = 0
         self._last = time.monotonic()
-        self.replayed = 0
         self._load()
 
     # -- the folder's calls -----------------------------------------------------------------------
@@ -155,7 +154,6 @@ class EvaluationJournal:
         if stored is not None:
             self._check(k, stored, cell, kind, u)
             self.calls.append(stored)
-            self.replayed += len(stored)
             value = stored["g"].to_numpy()
             grad = stored[[f"dg_{c}" for c in u_columns(self.d)]].to_numpy() if kind == "gradient" else None
             return value, grad
@@ -237,17 +235,6 @@ class FailureFolder:
     evaluations: pd.DataFrame
     study: Study | None
     study_text: str
-
-
-def is_failure_run(path: str | Path) -> bool:
-    """Whether ``path`` holds a failure run's manifest (finished or not)."""
-    manifest = Path(path) / MANIFEST
-    if not manifest.is_file():
-        return False
-    try:
-        return read_manifest(Path(path)).get("run") == FAILURE_RUN
-    except RunFolderError:
-        return False
 
 
 def load_failure_run(path: str | Path, *, key: str = "run_dir") -> FailureFolder:

@@ -83,6 +83,15 @@ def _no_keys(n: int):
     return device_array(np.zeros((n, *key.shape), key.dtype))
 
 
+def standard_normal_inputs(base: LoopInputs, study: Study, controller: str, smap, cell, u) -> LoopInputs:
+    """The loops ``base`` (one per row of ``u``) at the points ``u`` of the standard normal space, the
+    discrete parameters at ``cell``'s values: ``smap``, the study's
+    :class:`~jaxquad.study.standard_normal.StandardNormalMap`, maps them to physical values, and the
+    registry puts those on the loops, differentiably in u. The failure estimators' loops and a rerun of
+    one of them are built here alike."""
+    return apply_values(base, smap.to_physical_jax(u, cell=cell), controller=controller, study=study)
+
+
 def nominal_inputs(study: Study, controller: str, samples: np.ndarray) -> LoopInputs:
     """The nominal closed loop of ``controller``, one per entry of ``samples`` (their numbers give
     the noise keys). Values are formed in float64 and rounded once to the study's precision, on the

@@ -21,14 +21,14 @@ from jaxquad.study.controllers import add_named_controller
 from jaxquad.study.design import draw_design
 from jaxquad.study.errors import OptionError
 from jaxquad.study.failure import study_limit_state
-from jaxquad.study.parameters import apply_values
 from jaxquad.study.plant import describe_scenario
 from jaxquad.study.standard_normal import standard_normal_map
-from jaxquad.sweep.failure_folder import is_failure_run, load_failure_run, u_columns
-from jaxquad.sweep.inputs import design_rows, loop_inputs, nominal_inputs
+from jaxquad.sweep.failure_folder import load_failure_run, u_columns
+from jaxquad.sweep.inputs import design_rows, loop_inputs, nominal_inputs, standard_normal_inputs
 from jaxquad.sweep.run_folder import load_run
 from jaxquad.sweep.runtime import precision
 from jaxquad.sweep.single import SingleRun, metrics_summary, single_loop
+from jaxquad.sweep.storage import is_failure_run
 
 
 def rerun_sample(run_dir: str | Path, sample: int, controller: str | None = None) -> SingleRun:
@@ -60,22 +60,9 @@ def rerun_sample(run_dir: str | Path, sample: int, controller: str | None = None
         one = jax.tree_util.tree_map(lambda v: v[0], inputs)
         result = single_loop(one.controller, one.scenario, one.plant)
     values = {k: float(v[0]) for k, v in rows.items()}
-    summary = {
-        "run": str(run.path),
-        "sample": int(sample),
-        "controller": controller,
-        "parameters": values,
-        "steps": study.scenario.steps,
-        "dt": study.scenario.dt,
-        "precision": study.precision,
-        **metrics_summary(result.metrics),
-    }
+    head = {"run": str(run.path), "sample": int(sample), "controller": controller, "parameters": values}
     given = ", ".join(f"{k} = {v:.6g}" for k, v in values.items()) or "the nominal loop"
-    title = (
-        f"{controller}, sample {sample} of {run.path}: {given}; {study.scenario.steps} samples of "
-        f"{study.scenario.dt:g} s\nplant: {describe_scenario(study.scenario)}"
-    )
-    return SingleRun(trajectory=result.trajectory, limits=one.controller.limits, summary=summary, title=title)
+    return _single_run(study, result, one, head, f"{controller}, sample {sample} of {run.path}: {given}")
 
 
 def rerun_failure_sample(run_dir: str | Path, sample: int, controller: str | None = None) -> SingleRun:
@@ -102,15 +89,15 @@ def rerun_failure_sample(run_dir: str | Path, sample: int, controller: str | Non
     u = row[u_columns(smap.d)].to_numpy(np.float64)[None, :]
     with precision(study.precision):
         base = nominal_inputs(study, name, np.arange(1))
-        values = smap.to_physical_jax(jnp.asarray(u, base.plant.inertia.dtype), cell=cell)
-        inputs = apply_values(base, values, controller=name, study=study)
+        point = jnp.asarray(u, base.plant.inertia.dtype)
+        inputs = standard_normal_inputs(base, study, name, smap, cell, point)
         one = jax.tree_util.tree_map(lambda v: v[0], inputs)
         result = single_loop(one.controller, one.scenario, one.plant)
         batch = jax.tree_util.tree_map(lambda v: jnp.asarray(v)[None], result.metrics)
         rerun_g = float(study_limit_state(study, batch)[0])
     physical = {k: float(v[0]) for k, v in smap.to_physical(u, cell=cell).items()}
     g = float(row["g"])
-    summary = {
+    head = {
         "run": str(folder.path),
         "sample": int(sample),
         "controller": name,
@@ -119,16 +106,25 @@ def rerun_failure_sample(run_dir: str | Path, sample: int, controller: str | Non
         "limit_state": rerun_g if np.isfinite(rerun_g) else None,
         "limit_state_recorded": g if np.isfinite(g) else None,
         "failed": bool(row["failed"]),
+    }
+    given = ", ".join(f"{k} = {v:.6g}" for k, v in physical.items())
+    verdict = "failed" if row["failed"] else "did not fail"
+    title = f"{name}, closed loop {sample} of the failure run {folder.path} ({verdict}, g = {g:.6g}): {given}"
+    return _single_run(study, result, one, head, title)
+
+
+def _single_run(study, result, one, head: dict, title: str) -> SingleRun:
+    """The rerun loop ``result`` of ``one`` (its inputs) as ``jaxquad simulate`` shows it: ``head``, then
+    the loop's length and precision and its metrics; ``title``, then its length and plant."""
+    summary = {
+        **head,
         "steps": study.scenario.steps,
         "dt": study.scenario.dt,
         "precision": study.precision,
         **metrics_summary(result.metrics),
     }
-    given = ", ".join(f"{k} = {v:.6g}" for k, v in physical.items())
-    verdict = "failed" if row["failed"] else "did not fail"
     title = (
-        f"{name}, closed loop {sample} of the failure run {folder.path} ({verdict}, g = {g:.6g}): "
-        f"{given}; {study.scenario.steps} samples of {study.scenario.dt:g} s\n"
+        f"{title}; {study.scenario.steps} samples of {study.scenario.dt:g} s\n"
         f"plant: {describe_scenario(study.scenario)}"
     )
     return SingleRun(trajectory=result.trajectory, limits=one.controller.limits, summary=summary, title=title)

@@ -635,14 +635,18 @@ def check_out(out: Path, *, resume: bool, key: str = "out", what: str = "sweep")
     check_writable(out, key)
 
 
-def held_run(out: Path) -> str:
-    """What the run folder ``out`` holds, in words: a failure run (its manifest's ``run`` is
-    :data:`FAILURE_RUN`) or a sweep."""
+def is_failure_run(path: str | Path) -> bool:
+    """Whether ``path`` holds a failure run's manifest (its ``run`` is :data:`FAILURE_RUN`), finished or
+    not: which reader a folder goes to (each verifies the manifest's seal)."""
     try:
-        failure = json.loads((out / MANIFEST).read_text()).get("run") == FAILURE_RUN
+        return json.loads((Path(path) / MANIFEST).read_text()).get("run") == FAILURE_RUN
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
-        failure = False
-    return "failure run" if failure else "sweep"
+        return False
+
+
+def held_run(out: Path) -> str:
+    """What the run folder ``out`` holds, in words."""
+    return "failure run" if is_failure_run(out) else "sweep"
 
 
 def _in_use(out: Path) -> bool:
