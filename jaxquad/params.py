@@ -248,7 +248,7 @@ class Airframe:
 
     def input_limits(self, reading: str = "paper", dtype=None) -> InputLimits:
         """:meth:`torque_limits` in ``dtype``; the paper preset's are :func:`make_limits`' (Section
-        6's numbers, or the rotors' formed in ``dtype``), as before there were airframes."""
+        6's numbers, or the rotors' formed in ``dtype``), so that the paper's studies keep their bits."""
         dtype = dtype or default_dtype()
         if self.preset == "paper":
             return make_limits(reading, dtype)

@@ -8,8 +8,8 @@ evaluated in continuous time at every stage (the reading ``disturbance_step =
 "continuous"``), or held at d(k dt) over the sample (``"held"``).
 
 Three effects between the controller and the plant, each off by default and
-switched by a static field, so that a loop without them is the same program
-as before they existed (the same operations, the same scan carry):
+switched by a static field, so that a loop without them compiles to the
+loop of the plant alone (the same operations, the same scan carry: its results are those bits):
 
 - sensor bias: a constant (6,) added to what the controller measures
   (:class:`jaxquad.scenario.Scenario`, ``biased``);

@@ -455,7 +455,7 @@ def test_simulate_flies_the_plant_files_actuator_lag_delay_and_bias(tmp_path):
 
     effects = "actuator_lag = 0.05\ninput_delay = 1\nsensor_bias = [0.01, 0, -0.01, 0, 0.02, 0]\n"
     plant = tmp_path / "lagged.toml"
-    plant.write_text("[plant]\npreset = \"paper\"\n" + effects)
+    plant.write_text('[plant]\npreset = "paper"\n' + effects)
     one = run_single(controller="pid", steps=20, plant=str(plant))
     plain = run_single(controller="pid", steps=20)
     study = study_from_text(

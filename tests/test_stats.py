@@ -582,3 +582,13 @@ def test_the_failure_probability_s_exact_interval(k, n):
     assert low == pytest.approx(beta.ppf(0.025, k, n - k + 1), rel=1e-9)
     want_high = 1.0 if k == n else beta.ppf(0.975, k + 1, n - k)
     assert high == pytest.approx(want_high, rel=1e-9)
+
+
+def test_conditional_failure_rates_of_a_parameter_with_one_value():
+    """A parameter held at one value (a `grid` of one, a fixed column): one bin, both edges that value."""
+
+    res = pd.DataFrame(
+        {"controller": "pid", "sample": range(4), "failed": [True, False, False, True], "j": 0.029}
+    )
+    (row,) = stats.conditional_failure_rates(res, ["j"]).itertuples()
+    assert (row.low, row.high, row.n, row.failed) == (0.029, 0.029, 4, 2)

@@ -448,8 +448,9 @@ def conditional_failure_rates(results: pd.DataFrame, params, *, bins: int = 4) -
                 inside = which == b
                 n, k = int(inside.sum()), int(failed[inside].sum())
                 rate, low, high = failure_probability(k, n)
-                lo_edge = float(edges[b]) if len(edges) > 1 else float(x.min(initial=np.nan))
-                hi_edge = float(edges[b + 1]) if len(edges) > 1 else float(x.max(initial=np.nan))
+                # One distinct value: one bin, both of its edges that value.
+                lo_edge = float(edges[b])
+                hi_edge = float(edges[b + 1]) if len(edges) > 1 else lo_edge
                 rows.append(
                     {
                         "controller": controller,

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxquad.controllers.mpc import afmpc, do_afmpc, linear_mpc
+from jaxquad.controllers.mpc import DEFAULT_W, afmpc, do_afmpc, linear_mpc
 from jaxquad.controllers.pid import DEFAULT_WN, pid
 from jaxquad.params import PRESETS, Airframe, default_dtype
 
@@ -29,8 +29,6 @@ DESIGN_DT = 0.2
 #: Below this sample time (1 MHz) the PID's bandwidth stops growing with the rate: its gains (J wn^2)
 #: would overflow before any loop could use them.
 MIN_DESIGN_DT = 1e-6
-#: The MPC family's default input weights, on Section 6's limits (the paper's numbers).
-DEFAULT_W = (0.075, 0.075, 0.045)
 #: The keyword options every built-in takes from the airframe, and the one a study may give instead.
 MODEL_INERTIA = "model_inertia"
 

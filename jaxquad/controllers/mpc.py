@@ -324,6 +324,11 @@ def shift_multipliers(y: Array, n_c: int) -> Array:
     return jnp.concatenate([amp.ravel(), rate.ravel()])
 
 
+#: The input weights diag(W) of Section 6, in N m on its limits (jaxquad.controllers.design scales them
+#: to another airframe's).
+DEFAULT_W = (0.075, 0.075, 0.045)
+
+
 def _mpc(
     *,
     centers_deg,
@@ -332,7 +337,7 @@ def _mpc(
     rules_active=None,
     inertia=NOMINAL_INERTIA,
     q=(1.0, 1.0, 1.0),
-    w=(0.075, 0.075, 0.045),
+    w=DEFAULT_W,
     sigma_deg: float = DEFAULT_SIGMA_DEG,
     observer_lambda=(0.5, 0.5, 0.5),
     threshold: float = 0.01,

@@ -341,7 +341,8 @@ def loss_function(spec: TuneSpec):
         )
         run = functools.partial(simulate, gradient_window=spec.gradient_window)
         metrics = jax.vmap(run)(ctrl, inputs.scenario, inputs.plant).metrics
-        weighted = spec.chatter_weight  # the bound only with a weight: the default loss is as before
+        # The bound only with a weight: without one the loss is the tracking cost alone.
+        weighted = spec.chatter_weight
         bound = chatter_bound(inputs.controller.limits.du_max, inputs.scenario.dt) if weighted else None
         costs = tracking_cost(metrics, chatter_weight=spec.chatter_weight, bound=bound)
         return risk(costs, spec.objective), (costs, metrics.diverged)

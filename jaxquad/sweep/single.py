@@ -14,6 +14,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from jaxquad.analysis.summary import NO_SETTLING
 from jaxquad.choices import PLANT_PRESETS
 from jaxquad.controllers import CONTROLLER_NAMES
 from jaxquad.controllers.design import design
@@ -78,7 +79,7 @@ class SingleRun:
             lines.append(f"{name:<34}{unit:<12}" + "".join(f"{num(v):>10}" for v in s[key]))
         settled = "not settled" if s["settling_time_s"] is None else num(s["settling_time_s"])
         if not s["reference_settles"]:
-            settled = "n/a (reference does not settle)"
+            settled = NO_SETTLING
         rows = (
             ("settling time (||e|| < 0.05 rad)", "s", settled),
             ("control effort", "N^2 m^2 s", num(s["control_effort"])),
